@@ -17,3 +17,9 @@ def test_readme_has_two_commands_and_ci_runs_the_second():
     assert cmds[0].startswith("python3 -m venv .venv && ") and cmds[1].startswith("python3 -m venv .venv && ")
     ci = (ROOT / ".ci" / "run").read_text().splitlines()
     assert cmds[1] in ci
+
+
+def test_the_main_job_deploys_the_shipped_pretrained_policy_and_writes_a_recording():
+    first = readme_commands()[0]
+    assert "tether deploy --robot panda --policy policies/pretrained/panda-reach" in first and "--log run.rrd" in first
+    assert (ROOT / "policies" / "pretrained" / "panda-reach" / "manifest.json").is_file()

@@ -405,12 +405,13 @@ def test_policy_specs(panda) -> None:
         make_policy("pd:nowhere", panda, RATE)
 
 
-def test_a_directory_spec_goes_to_the_artifact_hook(panda, tmp_path) -> None:
-    import tether.policies.artifact as artifact
+def test_a_directory_spec_is_loaded_as_an_artifact_and_refused_when_it_is_not_one(panda, tmp_path) -> None:
+    from tether.policies.artifact import ArtifactError
 
-    if hasattr(artifact, "load_policy"):
-        pytest.skip("the policies package provides its loader: tested there")
-    with pytest.raises(PolicySpecError, match="cannot run trained artifacts yet"):
+    with pytest.raises(ArtifactError, match=r"manifest.json is missing \[missing_file\]"):
+        make_policy(str(tmp_path), panda, RATE)
+    (tmp_path / "manifest.json").write_text("{not json")
+    with pytest.raises(ArtifactError, match="manifest"):
         make_policy(str(tmp_path), panda, RATE)
 
 
