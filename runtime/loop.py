@@ -16,10 +16,11 @@ Timing (as ros2_control does it):
   total is the compute time of the tick; the recorder's batch sending (``service``) runs afterwards
   in the slack before the deadline, bounded so that it leaves a guard, and is reported on its own.
 
-Nothing a policy does takes the loop down: an exception, a late answer (over ``policy_budget_s``:
-wall time in real time, CPU time with the simulated clock) or a bad vector (NaN, wrong shape: the
-safety layer's input guard) ends in the safety layer's stop for the cause ``invalid_command``, with
-the reason logged. A :class:`~tether.runtime.backend.BackendFault` from read/write is
+Nothing a policy does takes the loop down: an exception, late answers (over ``policy_budget_s``
+on ``policy_late_ticks`` consecutive ticks: wall time in real time, CPU time with the simulated
+clock; a single late answer, as one preemption by the OS causes, is counted, not a stop) or a bad
+vector (NaN, wrong shape: the safety layer's input guard) ends in the safety layer's stop for the
+cause ``invalid_command``, with the reason logged. A :class:`~tether.runtime.backend.BackendFault` from read/write is
 ``layer.fault(reason)``; a tick without a state feeds the layer no state, so it brakes (blind stop).
 
 SIGINT/SIGTERM during :meth:`ControlLoop.run`: a controlled stop (the configured category for the
@@ -226,6 +227,7 @@ class RunSummary:
     sim_s: float = 0.0  # backend time advanced (s)
     stop_reached_rest: bool | None = None  # after an interrupt / end-of-run stop
     policy_errors: int = 0
+    policy_late: int = 0  # policy calls over their budget (a stop after policy_late_ticks in a row)
     faults: int = 0
     margins: dict[str, float] | None = None
     first_violations: dict[str, str] = field(default_factory=dict)
@@ -267,8 +269,10 @@ class ControlLoop:
         monitor: a :class:`~tether.runtime.monitor.ViolationMonitor`; with the MuJoCo twin it sees every
             physics substep (the backend's ``on_substep``) and the hulls after every tick.
         clock: :class:`SimulatedClock` (default) or :class:`RealTimeClock` at ``rate_hz``.
-        policy_budget_s: a policy call longer than this (s) stops the robot (default: half the period);
-            wall time (perf_counter) in real time, the policy's CPU time with the simulated clock.
+        policy_budget_s: a policy call longer than this (s) is late (default: half the period); wall
+            time (perf_counter) in real time, the policy's CPU time with the simulated clock.
+        policy_late_ticks: this many late policy calls in a row stop the robot (default 3); each late
+            call is counted (``RunSummary.policy_late``) and its answer still goes through the layer.
         stop_timeout_s: after an interrupt, tick at most this long (s) for the stop to reach rest.
         stop_at_end: at the end of the duration, stop (cause ``user``) and tick until at rest, instead
             of ending with the last command applied (a hardware backend wants this).
@@ -278,7 +282,7 @@ class ControlLoop:
     def __init__(self, backend: Backend, policy: Policy, safety_layer: SafetyLayer, rate_hz: float,
                  recorder: Recorder | None = None, monitor: ViolationMonitor | None = None,
                  clock: Clock | None = None, *, policy_budget_s: float | None = None,
-                 stop_timeout_s: float = 5.0, stop_at_end: bool = False,
+                 policy_late_ticks: int = 3, stop_timeout_s: float = 5.0, stop_at_end: bool = False,
                  progress: Callable[[Progress], None] | None = None, progress_every_s: float = 1.0,
                  service_guard_s: float | None = None, handle_signals: bool = True) -> None:
         self.rate_hz = check_rate(rate_hz)
@@ -299,6 +303,8 @@ class ControlLoop:
         budget = 0.5 * self.period_s if policy_budget_s is None else float(policy_budget_s)
         if not (budget > 0 and math.isfinite(budget)):
             raise LoopConfigError(f"policy budget must be > 0 s, got {policy_budget_s!r}")
+        if not (isinstance(policy_late_ticks, int) and policy_late_ticks >= 1):
+            raise LoopConfigError(f"policy_late_ticks must be an integer >= 1, got {policy_late_ticks!r}")
         if not (stop_timeout_s >= 0 and math.isfinite(stop_timeout_s)):
             raise LoopConfigError(f"stop timeout must be >= 0 s, got {stop_timeout_s!r}")
         if isinstance(backend, PeriodicBackend):
@@ -311,6 +317,7 @@ class ControlLoop:
         self.robot = robot
         self.recorder, self.monitor = recorder, monitor
         self.policy_budget_s = budget
+        self.policy_late_ticks = policy_late_ticks
         self.stop_timeout_s = float(stop_timeout_s)
         self.stop_at_end = bool(stop_at_end)
         self.progress, self.progress_every_s = progress, float(progress_every_s)
@@ -426,7 +433,7 @@ class ControlLoop:
         stops: list[dict[str, Any]] = []
         stop_times: list[float] = []
         events = {"overrun": 0, "policy": 0, "fault": 0}
-        policy_errors = faults = 0
+        policy_errors = faults = policy_late = late_run = 0
         unknown_names: set[str] = set()
         inv_cat = layer.config.stop_category["invalid_command"]
         user_cat = layer.config.stop_category["user"]
@@ -528,9 +535,14 @@ class ControlLoop:
                 used = cpu() - c1
             t2 = pc()
             if problem is None and state is not None and (t2 - t1 if realtime else used) > budget_ns:
-                took = (t2 - t1 if realtime else used) / 1e3
-                problem = (f"policy overran its budget: {took:.0f} us > {budget_ns / 1e3:.0f} us"
-                           + ("" if realtime else " of CPU time"))
+                policy_late += 1
+                late_run += 1
+                if late_run >= self.policy_late_ticks:
+                    took = (t2 - t1 if realtime else used) / 1e3
+                    problem = (f"policy overran its budget on {late_run} ticks in a row: {took:.0f} us > "
+                               f"{budget_ns / 1e3:.0f} us" + ("" if realtime else " of CPU time"))
+            else:
+                late_run = 0
             if problem is not None:
                 policy_errors += 1
                 layer.stop(inv_cat, problem, "invalid_command", now=now)
@@ -664,7 +676,7 @@ class ControlLoop:
             log=str(rec.path) if rec is not None and rec.path is not None else None, interrupted=interrupted,
             nominal_rate_hz=self.rate_hz, realtime=clock.realtime, skipped_periods=clock.skipped,
             duration_s=n * self.period_s + clock.skipped * self.period_s, wall_s=wall, sim_s=backend.time - sim0,
-            stop_reached_rest=reached_rest, policy_errors=policy_errors, faults=faults,
+            stop_reached_rest=reached_rest, policy_errors=policy_errors, policy_late=policy_late, faults=faults,
             margins=mon.margins.as_dict() if mon is not None else None,
             first_violations=dict(mon.first) if mon is not None else {}, service_us=service, mean_us=mean_us,
             stop_times_s=stop_times,

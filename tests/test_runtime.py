@@ -64,14 +64,14 @@ class RaisesAt(Policy):
         self.budget_s = 0.0
 
     def act(self, obs: Observation) -> np.ndarray:
-        if obs.tick == self.tick:
+        if obs.tick == self.tick or (self.bad == "slow3" and self.tick <= obs.tick < self.tick + 3):
             if self.bad == "raise":
                 raise RuntimeError("boom")
             if self.bad == "nan":
                 return np.full(self.nv, np.nan)
             if self.bad == "shape":
                 return np.zeros(self.nv + 1)
-            if self.bad == "slow":  # CPU-bound: the simulated clock's budget is CPU time
+            if self.bad.startswith("slow"):  # CPU-bound: the simulated clock's budget is CPU time
                 end = time.thread_time() + 3 * self.budget_s
                 while time.thread_time() < end:
                     pass
@@ -144,14 +144,26 @@ def test_policy_raising_mid_run_is_a_logged_stop(panda, tmp_path) -> None:
 
 @pytest.mark.parametrize(("bad", "reason"), [("nan", "invalid command"),
                                              ("shape", "invalid command"),
-                                             ("slow", "policy overran its budget")])
+                                             ("slow3", "policy overran its budget on 3 ticks in a row")])
 def test_bad_policy_output_is_a_stop(panda, bad, reason) -> None:
     policy = RaisesAt(panda, 20, bad)
     loop = make_run(panda, policy, monitor=False, policy_budget_s=0.01)
     policy.budget_s = loop.policy_budget_s
     summary = loop.run(ticks=60)
+    stop_tick = 22 if bad == "slow3" else 20
     assert summary.ticks == 60 and len(summary.stops) == 1
-    assert summary.stops[0]["tick"] == 20 and summary.stops[0]["reason"].startswith(reason), summary.stops
+    assert summary.stops[0]["tick"] == stop_tick and summary.stops[0]["reason"].startswith(reason), summary.stops
+    assert summary.policy_late == (3 if bad == "slow3" else 0)
+
+
+def test_one_late_policy_answer_is_counted_not_a_stop(panda) -> None:
+    # one late answer is what a single preemption by the OS looks like: the answer still goes through
+    # the safety layer, the lateness is counted, the robot keeps moving
+    policy = RaisesAt(panda, 20, "slow")
+    loop = make_run(panda, policy, monitor=False, policy_budget_s=0.01)
+    policy.budget_s = loop.policy_budget_s
+    summary = loop.run(ticks=60)
+    assert summary.stops == [] and summary.policy_late == 1 and summary.policy_errors == 0
 
 
 class FaultyTwin(MujocoTwin):
@@ -286,6 +298,9 @@ def test_loop_rejects_bad_configuration(panda) -> None:
             ControlLoop(MujocoTwin(panda), policy, layer, rate)
     with pytest.raises(LoopConfigError, match="dt"):
         ControlLoop(MujocoTwin(panda), policy, layer, 250.0)
+    for late in (0, 1.5):
+        with pytest.raises(LoopConfigError, match="policy_late_ticks"):
+            ControlLoop(MujocoTwin(panda), policy, layer, RATE, policy_late_ticks=late)
     loop = ControlLoop(MujocoTwin(panda), policy, layer, RATE)
     for kwargs in ({"duration_s": -1.0}, {"duration_s": 0.0}, {"ticks": 0}, {}):
         with pytest.raises(LoopConfigError):
