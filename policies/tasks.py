@@ -613,6 +613,7 @@ class TetherEnv(gym.Env):
         if stop is not None or failure is not None:
             terminated = True
             reward -= w.stop_penalty
+            self._success = False  # an episode that ends unsafe (or stopped) is not a success, whatever came before
             if stop is not None:
                 stats["stops"] += 1
                 stats["stop"] = stop

@@ -490,6 +490,15 @@ class SafetyLayer:
             qdd_des = -self.config.hold_stiffness * err - self.config.hold_damping * s.dq
             # friction would hold a joint a little off its hold posture: push through it when off by > 1 mrad
             tau = np.clip(s.M @ qdd_des + s.h_rigid - friction * np.tanh(err / 1e-3), lo, hi)
+            # The hold starts when the joints pass through rest, possibly while the rate-limited
+            # torque is still ramping: a joint near a limit can swing back toward it. The position
+            # and velocity barriers (bounds on qdd) still apply: where the PD law would break them,
+            # take the torque closest to it that keeps them.
+            qdd = s.Minv @ tau + s.qdd_free
+            if np.any(qdd < qlo) or np.any(qdd > qhi):
+                ok, tau_b, _ = self._solve(s, tau, lo, hi, qlo, qhi, None)
+                if ok:
+                    tau = tau_b
         self.tau_prev = tau
         mode = "stopping" if st.phase == "braking" else "stopped"
         return self._stop_command(tau, tau_cmd, mode, reason)

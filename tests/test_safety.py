@@ -425,6 +425,16 @@ def test_fuzz_campaign_has_zero_violations(name, rate, robot_factory):
     assert res.interventions > 0
 
 
+def test_a_stop_that_starts_holding_while_its_torque_still_ramps_keeps_the_limit(robot_factory):
+    """Regression: a category-2 stop next to UR5's wrist_1 limit passed through rest while the
+    rate-limited torque was still ramping; the hold's PD law let the joint swing 1.1 mrad past the
+    limit. The hold now keeps the position and velocity barriers."""
+    robot = robot_factory("ur5")
+    res = run_campaign(robot, "limits", ticks=1300, rate_hz=1000.0, seed=1)
+    assert res.stops_by_cause.get("infeasible", 0) > 0  # the stop (and so the hold) did happen
+    assert res.total_violations == 0, res.first_violations
+
+
 def test_monitor_catches_what_an_unfiltered_command_does(panda):
     """The monitor is not a formality: without the layer, the same attack violates the limits."""
     twin = panda.twin()

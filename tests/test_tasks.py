@@ -117,6 +117,14 @@ def test_unsafe_commands_terminate_unshielded_but_are_filtered_when_shielded(pan
             break
     assert term and not trunc and info["failure"] and raw._steps < 40  # full torque: a velocity limit within 0.4 s
     assert r < -raw.config.rewards.stop_penalty + 1.0
+    # an episode that ends unsafe is no success, even after the target was held
+    raw.reset(seed=4)
+    raw._success = True
+    for a in actions:
+        _, _, term, _, info = raw.step(a)
+        if term:
+            break
+    assert term and info["failure"] and info["is_success"] is False
 
     env = TetherEnv(panda, "reach", action_mode="torque", shielded=True)
     env.reset(seed=4)
