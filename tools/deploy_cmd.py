@@ -87,8 +87,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def number(value: str | None, flag: str, *, positive: bool = False, nonneg: bool = False,
-           integer: bool = False) -> float | int | None:
-    """A flag's value as a finite number, or CommandError naming the flag."""
+           integer: bool = False, fraction: bool = False) -> float | int | None:
+    """A flag's value as a finite number (``fraction``: in (0, 1]), or CommandError naming the flag."""
     if value is None:
         return None
     try:
@@ -101,6 +101,8 @@ def number(value: str | None, flag: str, *, positive: bool = False, nonneg: bool
         raise CommandError(f"{flag} must be > 0, got {value}")
     if nonneg and x < 0:
         raise CommandError(f"{flag} must be >= 0, got {value}")
+    if fraction and not 0 < x <= 1:
+        raise CommandError(f"{flag} must be in (0, 1], got {value}")
     if integer:
         if x != int(x):
             raise CommandError(f"{flag} must be an integer, got {value}")

@@ -83,23 +83,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _number(value: str | None, flag: str, *, integer: bool = False, positive: bool = False,
             nonneg: bool = False, fraction: bool = False) -> Any:
-    if value is None:
-        return None
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        raise CommandError(f"{flag} {value!r} is not a number") from None
-    if not math.isfinite(x):
-        raise CommandError(f"{flag} must be finite, got {value}")
-    if integer and x != int(x):
-        raise CommandError(f"{flag} must be an integer, got {value}")
-    if positive and x <= 0:
-        raise CommandError(f"{flag} must be > 0, got {value}")
-    if nonneg and x < 0:
-        raise CommandError(f"{flag} must be >= 0, got {value}")
-    if fraction and not 0 < x <= 1:
-        raise CommandError(f"{flag} must be in (0, 1], got {value}")
-    return int(x) if integer else x
+    from tether.tools.deploy_cmd import number
+
+    return number(value, flag, integer=integer, positive=positive, nonneg=nonneg, fraction=fraction)
 
 
 def _choice(value: str, flag: str, choices: tuple[str, ...]) -> str:
