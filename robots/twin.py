@@ -95,7 +95,7 @@ class Twin:
         self.armature = _per_joint(armature, robot.armature, "armature")
         self.damping = _per_joint(damping, robot.damping, "damping")
         self.frictionloss = _per_joint(frictionloss, robot.friction, "frictionloss")
-        spec = self._build_spec(robot, hard_stops)
+        spec = self._build_spec(robot, hard_stops, timestep)
         spec.option.timestep = timestep
         spec.option.integrator = INTEGRATORS[integrator]
         if not gravity:
@@ -119,7 +119,7 @@ class Twin:
         self.set_state(robot.home, np.zeros(robot.nv))
 
     # ------------------------------------------------------------------ build
-    def _build_spec(self, robot: Robot, hard_stops: bool) -> mujoco.MjSpec:
+    def _build_spec(self, robot: Robot, hard_stops: bool, timestep: float) -> mujoco.MjSpec:
         try:
             spec = mujoco.MjSpec.from_string(robot.urdf_xml)
         except ValueError as exc:
@@ -155,6 +155,11 @@ class Twin:
             j.armature = float(self.armature[i])
             j.damping = _vector_param(j.damping, float(self.damping[i]))
             j.frictionloss = float(self.frictionloss[i])
+            # MuJoCo's friction loss is a soft velocity constraint (default time constant 20 ms):
+            # while a joint decelerates faster than that constraint asks, its "friction" weakens
+            # and even pushes the joint on, which dry friction never does. Its stiffest setting
+            # (time constant of two physics steps) makes it Coulomb friction, f opposing motion.
+            j.solref_friction = [2.0 * timestep, 1.0]
             tau = float(robot.urdf_limits.tau_max[i])
             act = spec.add_actuator()
             act.name = f"motor_{name}"

@@ -54,7 +54,9 @@ class SafetyConfig:
     #: m: the collision barrier keeps every checked pair at least this far apart.
     collision_min_distance: float = 0.01
     #: Fraction (0, 1] of the pair's approach deceleration (from the joints' braking) the barrier plans with.
-    collision_braking_fraction: float = 0.5
+    #: That deceleration assumes every joint's torque turned to pulling the pair apart, which the joints'
+    #: own barriers and the rate bound seldom leave; 0.3 (not 0.5) keeps UR10's fast approaches feasible.
+    collision_braking_fraction: float = 0.3
     #: At most this many nearest pairs get a constraint per tick.
     collision_max_pairs: int = 6
     #: Turn the self-collision barrier off (for robots without collision geometry, or benchmarks).

@@ -208,6 +208,31 @@ def test_twin_parameters(panda):
         panda.twin(integrator="verlet")
 
 
+def test_twin_dry_friction_opposes_motion_while_a_joint_brakes(robot_factory):
+    """MuJoCo's friction loss is a soft velocity constraint; with its default 20 ms time constant a
+    joint braked hard sees its 'friction' fade and even push it on (Z1's wrist overshot its limits
+    that way). The twin makes it Coulomb friction: -f sign(dq) for as long as the joint moves."""
+    z1 = robot_factory("z1")
+    twin = z1.twin()
+    j = z1.joint_names.index("joint4")
+    dof = twin.dof_adr[j]
+    f = float(z1.friction[j])
+    assert f > 0
+    dq = np.zeros(z1.nv)
+    dq[j] = 2.0
+    twin.set_state(z1.home, dq)
+    tau = z1.gravity(z1.home)
+    tau[j] -= 4.0  # Nm: braking at ~100 rad/s^2, far harder than a 20 ms time constant asks for
+    moving = 0
+    while True:
+        twin.step(tau)
+        if twin.state()[1][j] < 0.05:
+            break
+        moving += 1
+        assert twin.data.qfrc_constraint[dof] == pytest.approx(-f, rel=0.02), moving
+    assert moving >= 5
+
+
 def test_include_gripper_joints():
     r = load(config={"robot": {"name": "panda_with_fingers", "loader": "panda", "ee_frame": "panda_hand_tcp"},
                      "joints": {"include": ["panda_finger_joint1", "panda_finger_joint2"]}})

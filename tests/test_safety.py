@@ -435,6 +435,15 @@ def test_a_stop_that_starts_holding_while_its_torque_still_ramps_keeps_the_limit
     assert res.total_violations == 0, res.first_violations
 
 
+@pytest.mark.parametrize("name, attack, rate, ticks", [
+    ("z1", "limits", 250.0, 400),  # was 1 mrad past joint4's limit at tick 25 (twin friction fading while braking)
+    ("ur10", "bang-bang", 250.0, 700),  # was 0.2 mm into upper_arm~wrist_3 (collision braking planned too hard)
+])
+def test_long_campaign_regressions(name, attack, rate, ticks, robot_factory):
+    res = run_campaign(robot_factory(name), attack, ticks=ticks, rate_hz=rate, seed=1)
+    assert res.total_violations == 0, res.first_violations
+
+
 def test_monitor_catches_what_an_unfiltered_command_does(panda):
     """The monitor is not a formality: without the layer, the same attack violates the limits."""
     twin = panda.twin()
