@@ -174,13 +174,6 @@ class SelfCollisionBarrier:
         self._budget = 0.0
         self._budget_at = np.zeros(len(self.pairs))
         self._active = np.ones(len(self.pairs), dtype=bool)
-        self._active_key: bytes | None = None
-        ng = len(self.gm.geometryObjects)
-        self._pair_first = np.array([self.gm.collisionPairs[i].first for i in range(len(self.pairs))], dtype=np.int64)
-        self._pair_second = np.array([self.gm.collisionPairs[i].second for i in range(len(self.pairs))],
-                                     dtype=np.int64)
-        self._all_pairs_map = np.zeros((ng, ng), dtype=bool)
-        self._all_pairs_map[self._pair_first, self._pair_second] = True
         self.nearest_index, self.nearest_distance = 0, np.inf
         link_pairs = {name: k for k, name in enumerate(dict.fromkeys(p.name for p in self.pairs))}
         self._link_pair_id = np.array([link_pairs[p.name] for p in self.pairs], dtype=np.int64)
@@ -209,30 +202,20 @@ class SelfCollisionBarrier:
             self._active = kernels.coherence_mask(self.distances, self._budget_at, self._budget, self.d_influence)
         self._prev_positions = None if positions is None else positions.copy()
         if self._active.all():
-            self._set_active(None)
             pin.computeDistances(self.gm, self.gd)
             self.distances = np.array([r.min_distance for r in self._results])
             self._budget_at[:] = self._budget
         elif self._active.any():
-            self._set_active(self._active)
-            pin.computeDistances(self.gm, self.gd)
-            idx = np.flatnonzero(self._active)
-            self.distances[idx] = [self._results[i].min_distance for i in idx]
+            # pair by pair: ~0.6 us a call, cheaper than re-masking the GeometryData (~10 us)
+            idx = np.flatnonzero(self._active).tolist()
+            gm, gd, results, compute = self.gm, self.gd, self._results, pin.computeDistance
+            for i in idx:
+                compute(gm, gd, i)
+            self.distances[idx] = [results[i].min_distance for i in idx]
             self._budget_at[idx] = self._budget
         k = int(np.argmin(self.distances))
         self.nearest_index, self.nearest_distance = k, float(self.distances[k])
         return self.distances
-
-    def _set_active(self, mask: np.ndarray | None) -> None:
-        """Tell Pinocchio which pairs computeDistances should compute (None: all)."""
-        key = None if mask is None else mask.tobytes()
-        if key == self._active_key:
-            return
-        self._active_key = key
-        cmap = self._all_pairs_map if mask is None else np.zeros_like(self._all_pairs_map)
-        if mask is not None:
-            cmap[self._pair_first[mask], self._pair_second[mask]] = True
-        self.gd.setActiveCollisionPairs(self.gm, cmap, True)
 
     def closest_points(self, near: np.ndarray, data: pin.Data, s: TickState) -> tuple[np.ndarray, ...]:
         """Closest points and unit normals (from a to b) of pairs ``near``, from the last distances;
