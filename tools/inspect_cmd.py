@@ -8,6 +8,7 @@ run the rerun CLI with tether's analytics-off environment (``rerun_env``).
 from __future__ import annotations
 
 import argparse
+import subprocess
 import time
 import urllib.parse
 from pathlib import Path
@@ -79,15 +80,23 @@ def _open(path: Path, port: int) -> int:
 def _serve_web(path: Path, port: int, web_port: int) -> int:
     from tether.runtime.recording import open_viewer
 
-    proc = open_viewer(path, web=True, port=port, web_port=web_port)
     url = urllib.parse.quote(f"rerun+http://127.0.0.1:{port}/proxy", safe="")
-    info(f"serving {path}: open http://127.0.0.1:{web_port}/?url={url}  (Ctrl-C stops)")
+    proc = open_viewer(path, web=True, port=port, web_port=web_port)
+    # However this process ends (Ctrl-C at any point, an error), the server goes with it: a viewer
+    # left behind would keep the ports, and the terminal's pipes, open.
     try:
+        info(f"serving {path}: open http://127.0.0.1:{web_port}/?url={url}  (Ctrl-C stops)")
         code = proc.wait()
     except KeyboardInterrupt:
-        proc.terminate()
-        proc.wait(timeout=10)
         return EXIT_OK
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
     if code:
         info(f"tether inspect: the web viewer exited with code {code} (port {web_port} or {port} in use?)")
         return EXIT_FAILED
