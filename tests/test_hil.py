@@ -60,8 +60,8 @@ def hil(robot, faults: str | None = None, policy: str = "hold", rate: float = 50
 
     backend.read = traced  # type: ignore[method-assign]
     with sim:
-        summary = ControlLoop(backend, make_policy(policy, robot, rate), layer, rate, monitor=mon).run(
-            duration_s=duration)
+        pol = make_policy(policy, robot, rate) if isinstance(policy, str) else policy
+        summary = ControlLoop(backend, pol, layer, rate, monitor=mon).run(duration_s=duration)
     assert not [t for t in threading.enumerate() if t.name.startswith("hil-")]  # the threads are gone
     return summary, backend, sim, np.array(states[1:])  # states[0] is the loop's warm-up read
 
@@ -141,6 +141,32 @@ def test_hil_follows_the_direct_twin_within_quantisation(robot_factory, name, po
     assert s_hil.stops == s_twin.stops == []
     assert abs(s_hil.interventions["total"] - s_twin.interventions["total"]) <= 0.02 * s_twin.ticks
     assert not any(s_hil.violations.values())
+
+
+def test_the_pretrained_policy_reaches_the_same_targets_through_hil_as_on_the_twin(robot_factory) -> None:
+    """A policy trained on the twin, deployed through the CAN bus (quantised 16/12-bit frames, the
+    simulated actuators' MIT law): the same episodes (same seed) end at the same distances from
+    their targets, and succeed alike."""
+    import tether.policies
+
+    robot = robot_factory("panda")
+    spec = str(Path(tether.policies.__file__).parent / "pretrained" / "panda-reach")
+    rate, duration = 100.0, 8.05  # four 2 s reach episodes (each is scored when the next one starts)
+    on_twin = make_policy(spec, robot, rate, seed=7)
+    twin = MujocoTwin(robot, physics_dt=0.001, control_dt=1.0 / rate)
+    s_twin = ControlLoop(twin, on_twin, SafetyLayer(robot, dt=1.0 / rate), rate).run(duration_s=duration)
+    through_can = make_policy(spec, robot, rate, seed=7)
+    s_hil, _, _, _ = hil(robot, policy=through_can, rate=rate, duration=duration, name="panda")
+    d_twin = np.array([e["distance_m"] for e in on_twin.history])
+    d_hil = np.array([e["distance_m"] for e in through_can.history])
+    assert len(d_twin) == len(d_hil) == 4
+    np.testing.assert_allclose([e["target"] for e in through_can.history], [e["target"] for e in on_twin.history])
+    tolerance = on_twin.config.success_tolerance_m
+    assert ((d_twin <= tolerance) == (d_hil <= tolerance)).all(), (d_twin, d_hil)
+    assert (d_twin <= tolerance).sum() >= 3  # the policy does reach
+    print("final distances (m), twin", d_twin, "HIL", d_hil)
+    assert np.abs(d_twin - d_hil).max() < 0.005, (d_twin, d_hil)
+    assert s_hil.stops == s_twin.stops == [] and not any(s_hil.violations.values())
 
 
 # --------------------------------------------------------------------------- faults
