@@ -8,6 +8,7 @@ run the rerun CLI with tether's analytics-off environment (``rerun_env``).
 from __future__ import annotations
 
 import argparse
+import signal
 import subprocess
 import time
 import urllib.parse
@@ -81,6 +82,10 @@ def _serve_web(path: Path, port: int, web_port: int) -> int:
     from tether.runtime.recording import open_viewer
 
     url = urllib.parse.quote(f"rerun+http://127.0.0.1:{port}/proxy", safe="")
+    # Ctrl-C and SIGTERM stop the server even where SIGINT came in ignored (a job started with '&'
+    # by a script ignores it, and Python then never raises KeyboardInterrupt).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     proc = open_viewer(path, web=True, port=port, web_port=web_port)
     # However this process ends (Ctrl-C at any point, an error), the server goes with it: a viewer
     # left behind would keep the ports, and the terminal's pipes, open.
