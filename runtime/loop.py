@@ -629,11 +629,13 @@ class ControlLoop:
                 later.clear()
                 # a send may overrun its budget by its own length (ms on a loaded machine): keep a
                 # decaying estimate of by how much, and leave that much more of the slack alone
+                # (decayed every tick, sends or not: one slow send must not stop logging for good)
                 budget = clock.slack() - self.service_guard_s - overshoot_s
+                overshoot_s *= 0.99
                 if budget > 50e-6:
                     rec.service(budget)
                     service_ns[k] = pc() - t6
-                    overshoot_s = max(service_ns[k] * 1e-9 - budget, 0.999 * overshoot_s)
+                    overshoot_s = max(service_ns[k] * 1e-9 - budget, overshoot_s)
             if k % gc_every == gc_every - 1 and clock.slack() > self.service_guard_s + 200e-6:
                 gc.collect(0)  # young garbage only (~50 us); see _gc_paused
             if self.progress is not None and now >= next_progress:

@@ -378,7 +378,9 @@ class Recorder:
     ``append`` only copies into preallocated buffers (a few us). Every ``capacity`` ticks the batch is
     sent with ``send_columns``: at once (``deferred_send=False``), or, with ``deferred_send=True``, a
     second buffer takes the next ticks while the full one is sent piecewise by :meth:`service` in the
-    loop's slack time (if the second one fills first, the rest is sent at once, so nothing is lost).
+    loop's slack time; if it fills before those sends are done, a spare buffer (at most
+    ``max_batches`` in all) takes the ticks, and only past that is the backlog sent at once
+    (``inline_drains`` counts it), so nothing is lost and the tick is not stalled by a slow send.
     ``close`` sends what is left and finalises the file; it is idempotent.
     """
 
@@ -399,6 +401,7 @@ class Recorder:
         stages: Sequence[str] = STAGES,
         deferred_send: bool = False,
         log_robot: bool = True,
+        max_batches: int = 8,
     ) -> None:
         if rate_hz <= 0 or not math.isfinite(rate_hz):
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
@@ -425,8 +428,12 @@ class Recorder:
         self._jobs: deque[Callable[[], None]] = deque()
         self._unit_offsets = np.arange(self.capacity + 1, dtype=np.int32)
         nj, nc = len(self.joint_names), len(self.constraint_names)
-        self._buffers = [_Buffers(self.capacity, nj, nc, len(self.stages)) for _ in range(2 if deferred_send else 1)]
+        self._shape = (self.capacity, nj, nc, len(self.stages))
+        self._buffers = [_Buffers(*self._shape) for _ in range(2 if deferred_send else 1)]
         self._active = self._buffers[0]
+        self._free: deque[_Buffers] = deque(self._buffers[1:])  # neither filling nor waiting to be sent
+        self.max_batches = max(2, int(max_batches))
+        self.inline_drains = 0  # full batches that had to send the backlog at once (no spare buffer)
         self._stage_index = {s: i for i, s in enumerate(self.stages)}
         self._stage_index["total"] = len(self.stages)
         # Names that arrive as strings per tick are stored as small integer codes (cheap dict lookup).
@@ -725,11 +732,18 @@ class Recorder:
             self._run_jobs(self._batch_jobs(full))
             self._reset(full)
             return
-        if self._jobs:  # the previous batch is not sent yet and its buffer is needed now
+        # Even building the sends (~0.1-0.5 ms) waits for service(); they read `full`, left untouched
+        # until its last send, which returns it to the pool.
+        self._jobs.append(lambda: self._jobs.extend([*self._batch_jobs(full), lambda: self._free.append(full)]))
+        if self._free:
+            other = self._free.popleft()
+        elif len(self._buffers) < self.max_batches:
+            other = _Buffers(*self._shape)  # sends lag behind (a slow one, a busy machine): one more batch
+            self._buffers.append(other)
+        else:
+            self.inline_drains += 1
             self._drain()
-        other = self._buffers[1] if full is self._buffers[0] else self._buffers[0]
-        # Even building the sends (~0.1-0.5 ms) waits for service(); they read `full`, left untouched.
-        self._jobs.append(lambda: self._jobs.extend(self._batch_jobs(full)))
+            other = self._free.popleft()
         self._reset(other)
         self._active = other
 

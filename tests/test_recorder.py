@@ -231,7 +231,8 @@ def test_deferred_sending_loses_and_duplicates_nothing(tmp_path: Path) -> None:
                    deferred_send=True)
     record(rec, run, 0, 1000, service_every=7)  # batches sent in the slack time
     assert rec.pending_sends >= 0
-    record(rec, run, 1000)  # no service at all: the full batch is sent when the next one fills
+    record(rec, run, 1000)  # no service at all: spare buffers take the ticks, nothing is sent inline
+    assert rec.inline_drains == 0 and rec.pending_sends > 0
     rec.flush()
     assert rec.pending_sends == 0
     rec.close()
@@ -240,6 +241,19 @@ def test_deferred_sending_loses_and_duplicates_nothing(tmp_path: Path) -> None:
     np.testing.assert_array_equal(s.tick, np.arange(2300))
     np.testing.assert_array_equal(s.values, run["dq"][:, 6])
     assert data.transform_rows_for("panda_joint1") == 115
+
+
+def test_deferred_sending_past_its_spare_buffers_sends_the_backlog_and_loses_nothing(tmp_path: Path) -> None:
+    path = tmp_path / "backlog.rrd"
+    run = synthetic_run(2300)
+    rec = Recorder(urdf_robot("panda"), rate_hz=1000, constraint_names=CONSTRAINTS, path=path, capacity=400,
+                   deferred_send=True, max_batches=2)
+    record(rec, run, 0)  # never serviced: with two buffers only, each full batch sends the backlog
+    assert rec.inline_drains == 2  # batches 2 and 4 found no spare buffer (each drain frees both)
+    rec.close()
+    s = read_recording(path).joint("panda_joint3", "tau_safe")
+    np.testing.assert_array_equal(s.tick, np.arange(2300))
+    np.testing.assert_array_equal(s.values, run["tau_safe"][:, 2])
 
 
 def test_file_of_a_killed_process_is_readable(tmp_path: Path) -> None:
