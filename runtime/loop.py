@@ -31,6 +31,7 @@ closed (complete, with footer) before the previous signal handlers are restored.
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import gc
 import math
@@ -106,7 +107,7 @@ def _gc_paused() -> Any:
 # ------------------------------------------------------------------------ clocks
 
 
-class Clock:
+class Clock(abc.ABC):
     """Tick release times on an absolute grid ``k * period``; see the module doc."""
 
     realtime = False
@@ -122,21 +123,21 @@ class Clock:
     def start(self) -> None:
         self.index = self.overruns = self.skipped = 0
 
+    @abc.abstractmethod
     def now(self) -> float:
         """Seconds since start on this clock's timeline."""
-        raise NotImplementedError
 
     def release(self) -> float:
         """The current tick's release time (s since start)."""
         return self.index * self.period_s
 
+    @abc.abstractmethod
     def slack(self) -> float:
         """Seconds left until the current tick's deadline."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def wait(self) -> int:
         """Wait for the next release. Returns the periods skipped: 0 on time, >= 1 after an overrun."""
-        raise NotImplementedError
 
 
 class SimulatedClock(Clock):

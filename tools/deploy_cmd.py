@@ -66,8 +66,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", default="0", help="seed of the random policy and the noise (default 0)")
     p.add_argument("--physics-dt", default="0.001", metavar="S", help="physics step; must divide the period "
                                                                       "(default 0.001)")
-    p.add_argument("--policy-budget", metavar="S", help="a policy call longer than this stops the robot "
-                                                        "(default: half the period)")
+    p.add_argument("--policy-budget", metavar="S", help="a policy call longer than this is late; 3 late calls "
+                                                        "in a row stop the robot (default: half the period)")
     p.add_argument("--stop-timeout", default="5", metavar="S", help="after Ctrl-C, tick at most this long for "
                                                                     "the stop to reach rest (default 5)")
     c = p.add_argument_group("CAN backend (--backend can)")
@@ -215,14 +215,9 @@ def run_deploy(args: argparse.Namespace) -> int:
     for flag in ("motors", "interface", "channel", "can_log"):
         if getattr(args, flag) is not None:
             raise CommandError(f"--{flag.replace('_', '-')} needs --backend can")
-    from tether.runtime.loop import check_rate
     from tether.runtime.mujoco_backend import BackendConfigError, check_physics_dt
 
-    rate = number(args.rate, "--rate") if args.rate is not None else _default_rate(args.policy)
-    try:
-        rate = check_rate(rate)
-    except ValueError as exc:
-        raise CommandError(f"--rate: {exc}") from None
+    rate = checked_rate(number(args.rate, "--rate") if args.rate is not None else _default_rate(args.policy))
     duration = number(args.duration, "--duration", positive=True)
     physics_dt = number(args.physics_dt, "--physics-dt", positive=True)
     try:
@@ -285,6 +280,16 @@ def run_deploy(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def checked_rate(rate: float) -> float:
+    """A control rate (Hz) the loop runs at, or CommandError naming --rate."""
+    from tether.runtime.loop import check_rate
+
+    try:
+        return check_rate(rate)
+    except ValueError as exc:
+        raise CommandError(f"--rate: {exc}") from None
+
+
 def _default_rate(policy_spec: str) -> float:
     """A trained artifact runs at the rate it was trained at (another rate is refused when it loads)."""
     if Path(policy_spec).is_dir():
@@ -299,7 +304,6 @@ def _default_rate(policy_spec: str) -> float:
 def run_deploy_can(args: argparse.Namespace) -> int:
     """`tether deploy --backend can`: the same loop on MIT actuators (real time, stop at the end)."""
     from tether.robots import load
-    from tether.runtime.loop import check_rate
     from tether.runtime.policies import make_policy
     from tether.safety import SafetyConfig
     from tether.tools import hil_cmd
@@ -309,11 +313,7 @@ def run_deploy_can(args: argparse.Namespace) -> int:
     used = [f"--{f.replace('_', '-')}" for f in PERTURBATION_FLAGS if getattr(args, f) is not None]
     if used:
         raise CommandError(f"{', '.join(used)}: perturbations change the MuJoCo twin; --backend can drives real motors")
-    rate = number(args.rate, "--rate") if args.rate is not None else _default_rate(args.policy)
-    try:
-        rate = check_rate(rate)
-    except ValueError as exc:
-        raise CommandError(f"--rate: {exc}") from None
+    rate = checked_rate(number(args.rate, "--rate") if args.rate is not None else _default_rate(args.policy))
     duration = number(args.duration, "--duration", positive=True)
     seed = number(args.seed, "--seed", nonneg=True, integer=True)
     budget = number(args.policy_budget, "--policy-budget", positive=True)

@@ -299,8 +299,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--safety-config", metavar="TOML", help="SafetyConfig file ([safety] table)")
     p.add_argument("--stale-ticks", default="20", metavar="N", help="a motor silent for more than N ticks stops "
                                                                    "the robot (default 20)")
-    p.add_argument("--policy-budget", metavar="S", help="a policy call longer than this stops the robot "
-                                                        "(default: half the period)")
+    p.add_argument("--policy-budget", metavar="S", help="a policy call longer than this is late; 3 late calls "
+                                                        "in a row stop the robot (default: half the period)")
     p.add_argument("--stop-timeout", default="5", metavar="S", help="tick at most this long for a stop to reach "
                                                                     "rest (default 5)")
     p.set_defaults(func=run_hil)
@@ -320,8 +320,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _common(args: argparse.Namespace, *, unique_virtual: bool) -> tuple[Robot, MotorMap, float]:
     from tether.robots import load
-    from tether.runtime.loop import check_rate
-    from tether.tools.deploy_cmd import number
+    from tether.tools.deploy_cmd import checked_rate, number
 
     rate = number(getattr(args, "rate", None), "--rate")
     robot = load(args.robot)
@@ -333,10 +332,7 @@ def _common(args: argparse.Namespace, *, unique_virtual: bool) -> tuple[Robot, M
         rate = _default_rate(policy)  # a trained artifact runs at its own rate
     if rate is None:
         rate = mm.default_rate_hz
-    try:
-        rate = check_rate(rate)
-    except ValueError as exc:
-        raise CommandError(f"--rate: {exc}") from None
+    rate = checked_rate(rate)
     mm = override_bus_arguments(mm, args.interface, args.channel, unique_virtual=unique_virtual)
     check_map(mm, robot, rate)
     return robot, mm, rate

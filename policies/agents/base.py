@@ -17,6 +17,7 @@ states go into the checkpoint, so a resumed run continues bit for bit on CPU.
 
 from __future__ import annotations
 
+import abc
 import copy
 import dataclasses
 import math
@@ -29,7 +30,7 @@ from torch import nn
 
 from ..normalize import RunningNormalizer
 from ..replay import Batch
-from .networks import polyak_update
+from .networks import DeterministicActor, QEnsemble, polyak_update
 
 __all__ = [
     "DeterministicPolicyAgent",
@@ -145,7 +146,7 @@ def make_adam(params: list[nn.Parameter] | list[torch.Tensor], lr: float, fused:
     return torch.optim.Adam(params, lr=lr, foreach=True)
 
 
-class OffPolicyAgent:
+class OffPolicyAgent(abc.ABC):
     """Base class. Subclasses build ``self.actor`` (with ``normalized``/``export_layers``) and the
     critics in :meth:`_build`, name what is saved in :meth:`_modules` / :meth:`_optimizers`, and
     implement :meth:`update` (the algorithm itself) and :meth:`_explore`.
@@ -192,14 +193,17 @@ class OffPolicyAgent:
         self._init_exploration()
 
     # ------------------------------------------------------------------------------ to implement
+    @abc.abstractmethod
     def _build(self) -> None:
-        raise NotImplementedError
+        """Create the networks, their targets and optimisers on ``self.device``."""
 
+    @abc.abstractmethod
     def _modules(self) -> dict[str, nn.Module]:
-        raise NotImplementedError
+        """The modules a checkpoint saves, by name."""
 
+    @abc.abstractmethod
     def _optimizers(self) -> dict[str, torch.optim.Optimizer]:
-        raise NotImplementedError
+        """The optimisers a checkpoint saves, by name."""
 
     def _init_exploration(self) -> None:
         return None
@@ -210,13 +214,14 @@ class OffPolicyAgent:
     def _load_extra_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
         return None
 
+    @abc.abstractmethod
     def update(self, batch: Batch, metrics: bool = True) -> dict[str, float]:
-        raise NotImplementedError
+        """One gradient step of the algorithm on ``batch``; its metrics when ``metrics``."""
 
+    @abc.abstractmethod
     def _explore(self, obs_t: torch.Tensor) -> torch.Tensor:
         """Stochastic action for data collection: normalised obs ``(obs_dim,)`` or ``(B, obs_dim)`` ->
         ``(act_dim,)`` or ``(B, act_dim)``, clipped to the action box."""
-        raise NotImplementedError
 
     def polyak_targets(self) -> None:
         """``theta' <- tau theta + (1 - tau) theta'`` for every (target, online) pair of the algorithm."""
@@ -364,9 +369,31 @@ class DeterministicPolicyConfig(OffPolicyConfig):
 
 
 class DeterministicPolicyAgent(OffPolicyAgent):
-    """Acting for a deterministic actor: ``a = clip(mu(s) + scale * noise, low, high)``."""
+    """A deterministic actor with ``n_critics`` critics, both with targets (DDPG: 1, TD3: 2), and its
+    acting: ``a = clip(mu(s) + scale * noise, low, high)``."""
 
     config: DeterministicPolicyConfig
+    n_critics: ClassVar[int] = 1
+
+    def _build(self) -> None:
+        c = self.config
+        self.actor = DeterministicActor(self.obs_dim, self.act_dim, c.hidden_sizes, self.action_low, self.action_high)
+        self.critic = QEnsemble(self.obs_dim, self.act_dim, c.hidden_sizes, n=self.n_critics)
+        self.actor.to(self.device)
+        self.critic.to(self.device)
+        self.actor_target = frozen_copy(self.actor)
+        self.critic_target = frozen_copy(self.critic)
+        self.actor_opt = make_adam(list(self.actor.parameters()), c.actor_lr, c.fused_adam)
+        self.critic_opt = make_adam(list(self.critic.parameters()), c.critic_lr, c.fused_adam)
+        self._online_params = [*self.actor.parameters(), *self.critic.parameters()]
+        self._target_params = [*self.actor_target.parameters(), *self.critic_target.parameters()]
+
+    def _modules(self) -> dict[str, nn.Module]:
+        return {"actor": self.actor, "critic": self.critic, "actor_target": self.actor_target,
+                "critic_target": self.critic_target}
+
+    def _optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"actor": self.actor_opt, "critic": self.critic_opt}
 
     def _init_exploration(self) -> None:
         c = self.config

@@ -18,11 +18,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from torch import nn
 
 from ..replay import Batch
-from .base import DeterministicPolicyAgent, DeterministicPolicyConfig, frozen_copy, make_adam
-from .networks import DeterministicActor, QEnsemble
+from .base import DeterministicPolicyAgent, DeterministicPolicyConfig
 
 __all__ = ["TD3", "TD3Config", "clipped_double_q_target", "smoothed_target_action"]
 
@@ -73,29 +71,7 @@ class TD3(DeterministicPolicyAgent):
     config_cls = TD3Config
     config: TD3Config
 
-    def _build(self) -> None:
-        c = self.config
-        self.actor = DeterministicActor(self.obs_dim, self.act_dim, c.hidden_sizes, self.action_low, self.action_high)
-        self.critic = QEnsemble(self.obs_dim, self.act_dim, c.hidden_sizes, n=2)  # twin critics Q1, Q2
-        self.actor.to(self.device)
-        self.critic.to(self.device)
-        self.actor_target = frozen_copy(self.actor)
-        self.critic_target = frozen_copy(self.critic)
-        self.actor_opt = make_adam(list(self.actor.parameters()), c.actor_lr, c.fused_adam)
-        self.critic_opt = make_adam(list(self.critic.parameters()), c.critic_lr, c.fused_adam)
-        self._online_params = [*self.actor.parameters(), *self.critic.parameters()]
-        self._target_params = [*self.actor_target.parameters(), *self.critic_target.parameters()]
-
-    def _modules(self) -> dict[str, nn.Module]:
-        return {
-            "actor": self.actor,
-            "critic": self.critic,
-            "actor_target": self.actor_target,
-            "critic_target": self.critic_target,
-        }
-
-    def _optimizers(self) -> dict[str, torch.optim.Optimizer]:
-        return {"actor": self.actor_opt, "critic": self.critic_opt}
+    n_critics = 2  # twin critics Q1, Q2
 
     def update(self, batch: Batch, metrics: bool = True) -> dict[str, float]:
         """One TD3 gradient step on ``batch`` (raw observations; normalised here if enabled)."""
