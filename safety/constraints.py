@@ -120,6 +120,11 @@ class CollisionRows:
     full: object = None  # () -> h of the same rows planned with all the braking the limits give (lazy)
 
 
+#: Pinocchio's one-DOF joint models (shortname) by kind, for the coherence levers
+_REVOLUTE = {f"JointModel{k}{a}" for k in ("R", "RUB") for a in "XYZ"}
+_PRISMATIC = {f"JointModelP{a}" for a in "XYZ"}
+
+
 class SelfCollisionBarrier:
     """Keeps every checked pair at least ``d_min`` (m) apart.
 
@@ -165,57 +170,109 @@ class SelfCollisionBarrier:
         self._support_a = support[[p.joint_a for p in self.pairs]] if self.pairs else np.zeros((0, nv), np.int8)
         self._support_b = support[[p.joint_b for p in self.pairs]] if self.pairs else np.zeros((0, nv), np.int8)
         # temporal coherence (see update_distances)
-        pin.forwardKinematics(self.model, robot.data, robot.home)
-        self.reach = max(1.0, max(float(np.linalg.norm(robot.data.oMi[j].translation))
-                                  for j in range(self.model.njoints)) + 0.3)
+        self.lever = self._levers(robot)
         self._prev_positions: np.ndarray | None = None
-        self.full_every = 20
-        self._tick = -1
-        self._budget = 0.0
-        self._budget_at = np.zeros(len(self.pairs))
-        self._active = np.ones(len(self.pairs), dtype=bool)
+        self._refresh = 0  # round robin: one pair computed afresh each call, whatever the bound says
+        self._moved = np.zeros(len(self.pairs))  # bound on how far each pair approached since computed
+        self._active_idx = np.arange(len(self.pairs))
+        self._idx_buf = np.empty(len(self.pairs), dtype=np.int64)
         self.nearest_index, self.nearest_distance = 0, np.inf
         link_pairs = {name: k for k, name in enumerate(dict.fromkeys(p.name for p in self.pairs))}
         self._link_pair_id = np.array([link_pairs[p.name] for p in self.pairs], dtype=np.int64)
         self.distances = np.full(len(self.pairs), np.inf)
         self._empty = CollisionRows(np.zeros((0, nv)), np.zeros(0), np.zeros(0, dtype=np.int64), np.ones(0))
 
+    def _levers(self, robot: Robot) -> np.ndarray:
+        """``lever[p, k]`` (m per rad, or per m): how far a unit move of DOF k can move pair p's
+        geometries relative to each other, at any configuration.
+
+        Only the DOFs between the two geometries' joints move one relative to the other (a DOF
+        supporting both moves them together). A revolute DOF k moves a point at most by its
+        distance from k's axis times the angle, and that distance is at most the chain of joint
+        offsets from k to the geometry's joint plus the geometry's bounding radius in its joint's
+        frame (triangle inequality, whatever the joints in between do); a prismatic DOF moves it by
+        the displacement. Other joint types get the robot's reach (2 L per unit, as a bound
+        that holds for any joint).
+        """
+        m, gm = self.model, self.gm
+        nv = robot.nv
+        pin.forwardKinematics(m, robot.data, robot.home)
+        reach = max(1.0, max(float(np.linalg.norm(robot.data.oMi[j].translation)) for j in range(m.njoints)) + 0.3)
+        offset = np.array([float(np.linalg.norm(m.jointPlacements[j].translation)) for j in range(m.njoints)])
+
+        def radius(go: pin.GeometryObject) -> float:
+            g = go.geometry
+            g.computeLocalAABB()
+            centre = go.placement.act(np.asarray(g.aabb_center, dtype=float))
+            return float(np.linalg.norm(centre)) + float(g.aabb_radius)
+
+        lever = np.zeros((len(self.pairs), nv))
+        for n, p in enumerate(self.pairs):
+            for geom, joint, other in ((p.geom_a, p.joint_a, p.joint_b), (p.geom_b, p.joint_b, p.joint_a)):
+                r_geom = radius(gm.geometryObjects[gm.getGeometryId(geom)])
+                chain = list(m.supports[joint])  # root .. joint
+                shared = set(m.supports[other])
+                for pos, k in enumerate(chain):
+                    if k == 0 or k in shared:
+                        continue
+                    jm = m.joints[k]
+                    kind = jm.shortname()
+                    if kind in _PRISMATIC or kind.startswith("JointModelPrismatic"):
+                        arm = 1.0
+                    elif kind in _REVOLUTE or kind.startswith("JointModelRevolute"):
+                        arm = float(offset[chain[pos + 1:]].sum()) + r_geom if pos + 1 < len(chain) else r_geom
+                    else:
+                        arm = 2.0 * reach
+                    lever[n, jm.idx_v : jm.idx_v + jm.nv] += arm
+        return lever
+
     def update_distances(self, data: pin.Data, positions: np.ndarray | None = None) -> np.ndarray:
         """Pair distances (m) from the placements in ``data`` (after forward kinematics at ``positions``).
 
-        Temporal coherence: a joint moving by dq_i moves no robot point by more than
-        ``2 L |dq_i|`` (L the robot's reach, >= 1 m for prismatic joints), so two points approach by
-        at most ``B = 4 L sum|positions - previous|`` between calls, whatever the time between
-        them. A pair last seen at distance d is at least d - B apart: only pairs whose bound falls
-        below the influence distance are computed again; the others keep their (larger, stale)
-        distance and are recomputed at least every ``full_every`` calls. Without ``positions``
-        every pair is computed.
+        Temporal coherence: between two calls a pair approaches by at most
+        ``lever @ |positions - previous|`` (see :meth:`_levers`), whatever the time between them. A
+        pair last computed at distance d, having approached by at most B since, is at least d - B
+        apart: only pairs whose bound falls below the influence distance are computed again; the
+        others keep their (larger, stale) distance. One pair a call is computed afresh anyway (round
+        robin: every pair at least once per ``len(pairs)`` calls, and no call computes them all at
+        once). The nearest pair is always exact. Without ``positions`` every pair is computed.
         """
         pin.updateGeometryPlacements(self.model, data, self.gm, self.gd)
         if not self._results:
             return self.distances
-        self._tick += 1
-        if positions is None or self._prev_positions is None or self._tick % self.full_every == 0:
-            self._active[:] = True
-        else:
-            self._budget += 4.0 * self.reach * float(np.abs(positions - self._prev_positions).sum())
-            self._active = kernels.coherence_mask(self.distances, self._budget_at, self._budget, self.d_influence)
-        self._prev_positions = None if positions is None else positions.copy()
-        if self._active.all():
+        results, dist = self._results, self.distances
+        if positions is None or self._prev_positions is None:
             pin.computeDistances(self.gm, self.gd)
-            self.distances = np.array([r.min_distance for r in self._results])
-            self._budget_at[:] = self._budget
-        elif self._active.any():
+            dist[:] = [r.min_distance for r in results]
+            self._moved[:] = 0.0
+            self._active_idx = np.arange(len(results))
+        else:
+            self._refresh = (self._refresh + 1) % len(results)
+            n = kernels.coherence_select(self.lever, positions, self._prev_positions, self._moved, dist,
+                                         self.d_influence, self._refresh, self._idx_buf)
+            idx = self._idx_buf[:n]
             # pair by pair: ~0.6 us a call, cheaper than re-masking the GeometryData (~10 us)
-            idx = np.flatnonzero(self._active).tolist()
-            gm, gd, results, compute = self.gm, self.gd, self._results, pin.computeDistance
-            for i in idx:
+            gm, gd, compute = self.gm, self.gd, pin.computeDistance
+            for i in idx.tolist():
                 compute(gm, gd, i)
-            self.distances[idx] = [results[i].min_distance for i in idx]
-            self._budget_at[idx] = self._budget
-        k = int(np.argmin(self.distances))
-        self.nearest_index, self.nearest_distance = k, float(self.distances[k])
-        return self.distances
+                dist[i] = results[i].min_distance
+            self._active_idx = idx.copy()
+            # the reported nearest pair and distance are exact: pairs that may be nearer than the
+            # nearest one (their bound dist - moved below it) are computed too (usually none)
+            while True:
+                n, k = kernels.stale_below(dist, self._moved, self._idx_buf)
+                if not n:
+                    break
+                for i in self._idx_buf[:n].tolist():
+                    compute(gm, gd, i)
+                    dist[i] = results[i].min_distance
+            self._prev_positions[:] = positions
+            self.nearest_index, self.nearest_distance = k, float(dist[k])
+            return dist
+        self._prev_positions = None if positions is None else positions.copy()
+        k = int(dist.argmin())
+        self.nearest_index, self.nearest_distance = k, float(dist[k])
+        return dist
 
     def closest_points(self, near: np.ndarray, data: pin.Data, s: TickState) -> tuple[np.ndarray, ...]:
         """Closest points and unit normals (from a to b) of pairs ``near``, from the last distances;
@@ -230,15 +287,7 @@ class SelfCollisionBarrier:
             Pa[k] = res.getNearestPoint1()
             Pb[k] = res.getNearestPoint2()
             N[k] = res.normal
-        norms = np.linalg.norm(N, axis=1)
-        bad = norms < 1e-9
-        if bad.any():  # touching points without a normal: push along the centre line, else up
-            N[bad] = Pb[bad] - Pa[bad]
-            norms[bad] = np.linalg.norm(N[bad], axis=1)
-            still = norms < 1e-9
-            N[still] = (0.0, 0.0, 1.0)
-            norms[still] = 1.0
-        N /= norms[:, None]
+        kernels.unit_normals(Pa, Pb, N)
         return Pa, Pb, N
 
     def distance_terms(self, pairs: np.ndarray, data: pin.Data, s: TickState) -> tuple[np.ndarray, np.ndarray]:
@@ -253,13 +302,11 @@ class SelfCollisionBarrier:
         ``data`` must hold the joint Jacobians (``data.J``) at s.q; their time variation is computed here.
         """
         dist = self.distances
-        near = np.flatnonzero(dist < self.d_influence)
-        if not len(near):
+        # nearest first; one row per link pair (its nearest geometry pair)
+        n_near = kernels.nearest_per_link_pair(dist, self.d_influence, self._link_pair_id, self._idx_buf)
+        if not n_near:
             return self._empty
-        if len(near) > 1:  # nearest first; one row per link pair (its nearest geometry pair)
-            near = near[np.argsort(dist[near])]
-            near = near[np.unique(self._link_pair_id[near], return_index=True)[1]]
-            near = near[np.argsort(dist[near])]
+        near = self._idx_buf[:n_near].copy()
         Pa, Pb, N = self.closest_points(near, data, s)
         sa, sb, dmin = self._support_a[near], self._support_b[near], self.d_min[near]
         G, h, scale = kernels.collision_rows(data.J, data.dJ, s.dq, sa, sb, Pa, Pb, N, dist[near], dmin,
@@ -279,7 +326,7 @@ class SelfCollisionBarrier:
         # 0 tau <= h that no torque can help: drop it; it comes back as soon as Jd grows. Rows that
         # the previous torque meets with room to spare cannot bind this tick either (the rate box
         # changes G tau by less than the room): leave them out of the QP.
-        room = h - G @ s.tau_prev - np.abs(G) @ (self._rate_max * s.dt)
-        keep = (scale > self.min_row_deceleration) & (room < 0.0)
-        idx = np.flatnonzero(keep)[: self.max_pairs]
+        n_rows = kernels.binding_rows(G, h, scale, s.tau_prev, self._rate_max * s.dt, self.min_row_deceleration,
+                                      self.max_pairs, self._idx_buf)
+        idx = self._idx_buf[:n_rows].copy()
         return CollisionRows(G[idx], h[idx], near[idx], scale[idx], lambda: full(idx))

@@ -184,6 +184,42 @@ def symmetrize_upper(A):  # noqa: ANN001,ANN201
 
 
 @njit(cache=True)
+def spd_inverse(M, out):  # noqa: ANN001,ANN201
+    """``out = M^-1`` for a symmetric positive definite M, by its Cholesky factor M = L L^T
+    (M^-1 = L^-T L^-1). False (out undefined) when M is not positive definite."""
+    n = M.shape[0]
+    L = np.zeros((n, n))
+    for j in range(n):
+        d = M[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 0.0:
+            return False
+        L[j, j] = math.sqrt(d)
+        for i in range(j + 1, n):
+            t = M[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / L[j, j]
+    Li = np.zeros((n, n))  # L^-1, lower triangular
+    for i in range(n):
+        Li[i, i] = 1.0 / L[i, i]
+        for j in range(i):
+            t = 0.0
+            for k in range(j, i):
+                t -= L[i, k] * Li[k, j]
+            Li[i, j] = t / L[i, i]
+    for i in range(n):
+        for j in range(i, n):
+            t = 0.0
+            for k in range(j, n):
+                t += Li[k, i] * Li[k, j]
+            out[i, j] = t
+            out[j, i] = t
+    return True
+
+
+@njit(cache=True)
 def braking_parameters(M, Minv, g, tau_max, rate_max, frac, dt, a_cap):  # noqa: ANN001,ANN201
     """Planned braking deceleration a, planned jerk j and the one-tick acceleration jump.
 
@@ -527,10 +563,12 @@ P_FRAC, P_DT, P_ACAP, P_POSTOL, P_VELTOL = range(5)
 
 
 @njit(cache=True)
-def tick_terms(Mu, Minvu, h, g, tau_prev, positions, dq, limits, params, M, Minv, work):  # noqa: ANN001,ANN201
+def tick_terms(Mu, h, g, tau_prev, positions, dq, limits, params, M, Minv, work):  # noqa: ANN001,ANN201
     """:func:`dynamics_terms` then :func:`tick_bounds`, written into preallocated buffers (M, Minv
     and the rows W_* of ``work``), so that the hot path allocates and boxes nothing. Returns
-    (outside, joint) as :func:`tick_bounds` does.
+    (outside, joint) as :func:`tick_bounds` does, or (3, -1) when M is not positive definite (a
+    broken model: nothing can be controlled). M^-1 comes from M's Cholesky factor (in this call:
+    a second pass of Pinocchio over the model, computeMinverse, costs several times more).
 
     ``h`` is Pinocchio's C dq + g; the joints' own viscous damping and dry friction (from the robot
     description, which the twin and the hardware have too) are added: h + b dq + f tanh(dq / v_f).
@@ -544,12 +582,9 @@ def tick_terms(Mu, Minvu, h, g, tau_prev, positions, dq, limits, params, M, Minv
         h[i] += limits[L_DAMPING, i] * dq[i] + limits[L_FRICTION, i] * math.tanh(dq[i] / FRICTION_SPEED)
     for i in range(n):
         for k in range(n):
-            if k >= i:
-                M[i, k] = Mu[i, k]
-                Minv[i, k] = Minvu[i, k]
-            else:
-                M[i, k] = Mu[k, i]
-                Minv[i, k] = Minvu[k, i]
+            M[i, k] = Mu[i, k] if k >= i else Mu[k, i]
+    if not spd_inverse(M, Minv):
+        return 3, -1
     q_min, q_max, v_plan, v_max = limits[L_QMIN], limits[L_QMAX], limits[L_VPLAN], limits[L_VMAX]
     tau_max, rate_max = limits[L_TAUMAX], limits[L_RATE]
     a, jerk, jump = braking_parameters(M, Minv, g, tau_max, rate_max, params[P_FRAC], params[P_DT], params[P_ACAP])
@@ -581,12 +616,44 @@ def tick_terms(Mu, Minvu, h, g, tau_prev, positions, dq, limits, params, M, Minv
 
 
 @njit(cache=True)
-def coherence_mask(distances, seen_at, budget, threshold):  # noqa: ANN001,ANN201
-    """Pairs whose lower bound ``distance - (budget - seen_at)`` falls below ``threshold``."""
-    out = np.empty(distances.shape[0], dtype=np.bool_)
-    for k in range(distances.shape[0]):
-        out[k] = distances[k] - (budget - seen_at[k]) < threshold
-    return out
+def coherence_select(lever, positions, previous, moved, distances, threshold, refresh, out):  # noqa: ANN001,ANN201
+    """Temporal coherence step: ``moved += lever @ |positions - previous|``; the pairs whose lower
+    bound ``distance - moved`` falls below ``threshold``, and pair ``refresh``, go to ``out``
+    (count returned) and their ``moved`` restarts at 0 (the caller computes them now)."""
+    m, n = lever.shape
+    count = 0
+    for p in range(m):
+        b = moved[p]
+        for k in range(n):
+            b += lever[p, k] * abs(positions[k] - previous[k])
+        if distances[p] - b < threshold or p == refresh:
+            out[count] = p
+            count += 1
+            b = 0.0
+        moved[p] = b
+    return count
+
+
+@njit(cache=True)
+def stale_below(distances, moved, out):  # noqa: ANN001,ANN201
+    """Stale pairs (``moved > 0``) that may be nearer than the nearest distance (their bound
+    ``distance - moved`` below it) go to ``out`` with ``moved`` reset (count returned): computing
+    them makes the nearest pair exact. Also returns the index of the nearest distance (exact when
+    the count is 0)."""
+    m = distances.shape[0]
+    level = np.inf
+    nearest = 0
+    for p in range(m):
+        if distances[p] < level:
+            level = distances[p]
+            nearest = p
+    count = 0
+    for p in range(m):
+        if moved[p] > 0.0 and distances[p] - moved[p] < level:
+            out[count] = p
+            count += 1
+            moved[p] = 0.0
+    return count, nearest
 
 
 @njit(cache=True)
@@ -611,6 +678,136 @@ def assemble_qp(Minv, qdd_free, qlo, qhi, lo, hi, G, h_rows):  # noqa: ANN001,AN
         bu[2 * n + r] = min(h_rows[r], 1e30)
         bl[2 * n + r] = -1e30
     return A, bu, bl
+
+
+@njit(cache=True)
+def motion_cost(Minv, weight, target):  # noqa: ANN001,ANN201
+    """The QP's cost in the motion a torque causes: ``H = Minv^T diag(weight) Minv`` and
+    ``f = -H target`` (``0.5 tau' H tau + f' tau`` is sum_i weight_i (qdd_i - qdd_target_i)^2 / 2
+    up to a constant, for qdd_target the motion of ``target``)."""
+    n = Minv.shape[0]
+    H = np.zeros((n, n))
+    for i in range(n):
+        for k in range(i, n):
+            acc = 0.0
+            for r in range(n):
+                acc += Minv[r, i] * weight[r] * Minv[r, k]
+            H[i, k] = acc
+            H[k, i] = acc
+    f = np.empty(n)
+    for i in range(n):
+        acc = 0.0
+        for k in range(n):
+            acc -= H[i, k] * target[k]
+        f[i] = acc
+    return H, f
+
+
+@njit(cache=True)
+def clip_if_finite(x, lo, hi):  # noqa: ANN001,ANN201
+    """(all finite, x clipped to [lo, hi]) -- the solver's answer, made exact on the box."""
+    n = x.shape[0]
+    out = np.empty(n)
+    for i in range(n):
+        v = x[i]
+        if not math.isfinite(v):
+            return False, out
+        out[i] = min(max(v, lo[i]), hi[i])
+    return True, out
+
+
+@njit(cache=True)
+def nearest_per_link_pair(distances, threshold, link_pair_id, out):  # noqa: ANN001,ANN201
+    """Pairs closer than ``threshold``, nearest first, one per link pair (its nearest geometry
+    pair): their indices go to ``out``; returns the count."""
+    m = distances.shape[0]
+    count = 0
+    for p in range(m):
+        if distances[p] < threshold:
+            out[count] = p
+            count += 1
+    # insertion sort by distance (a handful of pairs)
+    for a in range(1, count):
+        v = out[a]
+        b = a - 1
+        while b >= 0 and distances[out[b]] > distances[v]:
+            out[b + 1] = out[b]
+            b -= 1
+        out[b + 1] = v
+    kept = 0
+    for a in range(count):
+        lp = link_pair_id[out[a]]
+        seen = False
+        for b in range(kept):
+            if link_pair_id[out[b]] == lp:
+                seen = True
+                break
+        if not seen:
+            out[kept] = out[a]
+            kept += 1
+    return kept
+
+
+@njit(cache=True)
+def unit_normals(Pa, Pb, N):  # noqa: ANN001,ANN201
+    """Normalise the normals (from a to b) in place; a touching pair without one is pushed along
+    the centre line, else up."""
+    for r in range(N.shape[0]):
+        nn = math.sqrt(N[r, 0] ** 2 + N[r, 1] ** 2 + N[r, 2] ** 2)
+        if nn < 1e-9:
+            for c in range(3):
+                N[r, c] = Pb[r, c] - Pa[r, c]
+            nn = math.sqrt(N[r, 0] ** 2 + N[r, 1] ** 2 + N[r, 2] ** 2)
+            if nn < 1e-9:
+                N[r, 0], N[r, 1], N[r, 2] = 0.0, 0.0, 1.0
+                nn = 1.0
+        for c in range(3):
+            N[r, c] /= nn
+
+
+@njit(cache=True)
+def binding_rows(G, h, scale, tau_prev, rate_step, min_scale, max_rows, out):  # noqa: ANN001,ANN201
+    """Rows that can bind this tick, at most ``max_rows``, into ``out`` (count returned): the
+    torque must be able to change the pair's distance (scale > min_scale), and the previous torque
+    must not meet the row with more room than the rate box can use up (h - G tau_prev -
+    |G| rate_step < 0)."""
+    m, n = G.shape
+    count = 0
+    for r in range(m):
+        if count >= max_rows:
+            break
+        if not scale[r] > min_scale:
+            continue
+        room = h[r]
+        for k in range(n):
+            room -= G[r, k] * tau_prev[k] + abs(G[r, k]) * rate_step[k]
+        if room < 0.0:
+            out[count] = r
+            count += 1
+    return count
+
+
+@njit(cache=True)
+def pass_or_qp(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight):  # noqa: ANN001,ANN201
+    """One call for a command: (True, empty arrays) when ``tau`` meets every constraint
+    (:func:`command_satisfies`), else (False, H, f, A, bu, bl): the QP of :func:`motion_cost` and
+    :func:`assemble_qp` for it."""
+    if command_satisfies(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows):
+        return True, np.empty((0, 0)), np.empty(0), np.empty((0, 0)), np.empty(0), np.empty(0)
+    H, f = motion_cost(Minv, weight, tau)
+    A, bu, bl = assemble_qp(Minv, qdd_free, qlo, qhi, lo, hi, G, h_rows)
+    return False, H, f, A, bu, bl
+
+
+@njit(cache=True)
+def active_codes_and_change(tau, tau_cmd, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, pos_lo, pos_hi, G,
+                            h_rows):  # noqa: ANN001,ANN201
+    """:func:`active_codes` (``pos_lo``/``pos_hi`` as 0/1 floats) and the 2-norm of tau - tau_cmd."""
+    change = 0.0
+    for i in range(tau.shape[0]):
+        change += (tau[i] - tau_cmd[i]) ** 2
+    return active_codes(tau, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, pos_lo > 0.5, pos_hi > 0.5, G,
+                        h_rows), math.sqrt(change)
 
 
 @njit(cache=True)

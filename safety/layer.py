@@ -257,6 +257,10 @@ class SafetyLayer:
             tau = None
         s = self._tick_state(q, dq)
         lo, hi, qlo, qhi, pos_lo, pos_hi, outside, where = self._bounds
+        if outside == 3:  # no dynamics at this q: nothing can be planned
+            problem = "invalid state: the mass matrix is not positive definite at q (a broken model?)"
+            self.stop(self.config.stop_category["invalid_state"], problem, "invalid_state", now)
+            return self._blind_stop(problem)
         # outside the safe set?
         if self.stop_state is None:
             problem = self._outside_safe_set(s, outside, where)
@@ -267,26 +271,26 @@ class SafetyLayer:
             return self._stop_tick(s, tau, now, reason, lo, hi, qlo, qhi)
         rows = self.collision.inequalities(s, self._data) if self.collision is not None else None
         G, hrows = (rows.G, rows.h) if rows is not None else (self._no_rows_G, self._no_rows_h)
-        # fast path: the command already satisfies everything
-        if kernels.command_satisfies(tau, lo, hi, s.Minv, s.qdd_free, qlo, qhi, G, hrows):
+        # fast path: the command already satisfies everything (else the QP for it, in the same call)
+        passes, *qp = kernels.pass_or_qp(tau, lo, hi, s.Minv, s.qdd_free, qlo, qhi, G, hrows, self._inv_v2)
+        if passes:
             self.tau_prev = tau
             if self.brake_engaged:
                 self.brake_engaged = False  # after a reset: the command is tracked, the brakes may open
             return SafeCommand(tau, self._report(_EMPTY, 0.0, "pass"))
-        ok, tau_safe, violation = self._solve(s, tau, lo, hi, qlo, qhi, rows)
+        ok, tau_safe, violation = self._solve(s, tau, lo, hi, qlo, qhi, rows, qp=qp)
         if not ok or violation > self.config.infeasible_tolerance:
             reason = ("infeasible: no torque keeps every barrier at this state "
                       f"(missed by {violation:.2f} x the planned braking)")
             self.stop(self.config.stop_category["infeasible"], reason, "infeasible", now)
             return self._stop_tick(s, tau, now, reason, lo, hi, qlo, qhi)
-        codes = kernels.active_codes(tau_safe, lo, hi, self.tau_max, s.Minv, s.qdd_free, qlo, qhi, pos_lo, pos_hi,
-                                     G, hrows)
+        codes, change = kernels.active_codes_and_change(tau_safe, tau, lo, hi, self.tau_max, s.Minv, s.qdd_free, qlo,
+                                                        qhi, pos_lo, pos_hi, G, hrows)
         active = self._names_of(codes, rows)
         if self.brake_engaged and not any(a.startswith("torque_rate:") for a in active):
             self.brake_engaged = False  # after a reset: torque no longer ramping, the brakes may open
         self.tau_prev = tau_safe
-        return SafeCommand(tau_safe, self._report(active, float(np.linalg.norm(tau_safe - tau)), "filtered",
-                                                  reason=active[0] if active else None))
+        return SafeCommand(tau_safe, self._report(active, change, "filtered", reason=active[0] if active else None))
 
     # ------------------------------------------------------------------ pieces
     def _state_problem(self, q: object, dq: object) -> str | None:
@@ -306,17 +310,15 @@ class SafetyLayer:
     def _tick_state(self, q: np.ndarray, dq: np.ndarray) -> TickState:
         """Dynamics and every per-joint bound at (q, dq); the bounds are kept on ``self._bounds``."""
         m, d = self.robot.model, self._data
-        pin.computeMinverse(m, d, q)
-        Minv_upper = d.Minv
-        # M, h = C dq + g, g, the joint Jacobians and placements in one pass
+        # M, h = C dq + g, g, the joint Jacobians and placements in one pass (M^-1: in tick_terms)
         pin.computeAllTerms(m, d, q, dq)
         positions = self.robot.joint_positions(q)
         # fresh buffers each tick: a TickState (or a stop) may keep its arrays
         M, Minv, w = np.empty((self.nv, self.nv)), np.empty((self.nv, self.nv)), np.empty((12, self.nv))
-        outside, where = kernels.tick_terms(d.M, Minv_upper, d.nle, d.g, self.tau_prev, positions, dq, self._limits,
+        outside, where = kernels.tick_terms(d.M, d.nle, d.g, self.tau_prev, positions, dq, self._limits,
                                             self._params, M, Minv, w)
         self._bounds = (w[kernels.W_LO], w[kernels.W_HI], w[kernels.W_QLO], w[kernels.W_QHI],
-                        w[kernels.W_POS_LO] > 0.5, w[kernels.W_POS_HI] > 0.5, outside, where)
+                        w[kernels.W_POS_LO], w[kernels.W_POS_HI], outside, where)  # pos_*: 1.0 = position binds
         s = TickState(q, positions, dq, self.dt, M, Minv, w[kernels.W_H], w[kernels.W_FREE], self.tau_prev,
                       w[kernels.W_PREV], w[kernels.W_A], w[kernels.W_J], w[kernels.W_JUMP],  # type: ignore[arg-type]
                       self.config.braking_fraction, d.nle.copy())
@@ -339,7 +341,8 @@ class SafetyLayer:
 
     def _solve(self, s: TickState, target: np.ndarray, lo: np.ndarray, hi: np.ndarray, qlo: np.ndarray,
                qhi: np.ndarray, rows: CollisionRows | None, qdd_target: np.ndarray | None = None,
-               qdd_weight: np.ndarray | None = None) -> tuple[bool, np.ndarray, float]:
+               qdd_weight: np.ndarray | None = None, qp: list[np.ndarray] | None = None,
+               ) -> tuple[bool, np.ndarray, float]:
         """The torque whose motion is closest to the target's, s.t. the box (hard) and the barrier
         rows (hard if they can all be met, else missed as little as possible).
 
@@ -357,17 +360,26 @@ class SafetyLayer:
         nv = self.nv
         has_rows = rows is not None and len(rows.h) > 0
         Grows, hrows = (rows.G, rows.h) if has_rows else (self._no_rows_G, self._no_rows_h)  # type: ignore[union-attr]
-        G, bu_all, bl_all = kernels.assemble_qp(A, s.qdd_free, qlo, qhi, lo, hi, Grows, hrows)
-        upper, lower = bu_all[nv:], bl_all[nv:]
         # distance in the motion each torque causes: sum_i w_i ((qdd_i - qdd_target_i) / v_max_i)^2,
         # qdd = Minv tau + qdd_free; for a command, qdd_target is the motion it asked for
-        MD = A.T * (self._inv_v2 if qdd_weight is None else self._inv_v2 * qdd_weight)  # Minv^T diag(w / v_max^2)
-        H = MD @ A
-        f = -(H @ target) if qdd_target is None else -(MD @ (qdd_target - s.qdd_free))
+        if qp is not None:  # built by kernels.pass_or_qp (a command, weights 1 / v_max^2)
+            H, f, G, bu_all, bl_all = qp
+        else:
+            G, bu_all, bl_all = kernels.assemble_qp(A, s.qdd_free, qlo, qhi, lo, hi, Grows, hrows)
+            weight = self._inv_v2 if qdd_weight is None else self._inv_v2 * qdd_weight
+            if qdd_target is None:  # a command: qdd_target is the motion it asked for
+                H, f = kernels.motion_cost(A, weight, target)
+            else:
+                MD = A.T * weight  # Minv^T diag(w / v_max^2)
+                H = MD @ A
+                f = -(MD @ (qdd_target - s.qdd_free))
+        upper, lower = bu_all[nv:], bl_all[nv:]
         # Hard rows first: when a torque meets every barrier, take the closest one exactly.
         x, _f, exitflag, _info = daqp.solve(H, f, G, bu_all, bl_all, self._sense_hard[: len(bu_all)])
-        if exitflag == 1 and np.isfinite(x).all():
-            return True, np.clip(x, lo, hi), 0.0
+        if exitflag == 1:
+            finite, x_box = kernels.clip_if_finite(x, lo, hi)
+            if finite:
+                return True, x_box, 0.0
         # No torque meets every row: miss them as little as possible, in least squares, each miss
         # measured on its row's own scale (joints per v_max, rad/s^2; pairs per 0.5 m/s^2), with
         # an explicit slack e >= 0 per row: lower - e <= G tau <= upper + e; the box stays hard.

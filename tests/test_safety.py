@@ -407,6 +407,52 @@ def test_collision_constraint_is_named(panda):
     assert res.interventions > 0
 
 
+
+@pytest.mark.parametrize("name", SUPPORTED)
+def test_coherence_lever_bounds_every_pair_motion(name, robot_factory):
+    """The temporal-coherence bound: between two configurations no pair's distance changes by more
+    than ``lever @ |dpositions|``, for steps small and large, over random configurations."""
+    robot = robot_factory(name)
+    layer = SafetyLayer(robot, dt=0.001)
+    col = layer.collision
+    assert col is not None and len(col.pairs)
+    rng = np.random.default_rng(5)
+    lo, hi = robot.model.lowerPositionLimit, robot.model.upperPositionLimit
+    worst = 0.0
+    for t in range(150):
+        q1 = rng.uniform(lo, hi)
+        q2 = np.clip(q1 + rng.normal(0.0, (0.02, 0.2, 1.0)[t % 3], robot.nq), lo, hi)
+        d1, d2 = robot.collision.compute(q1).copy(), robot.collision.compute(q2).copy()
+        bound = col.lever @ np.abs(robot.joint_positions(q2) - robot.joint_positions(q1))
+        assert np.all(np.abs(d2 - d1) <= bound + 1e-9), (t, np.max(np.abs(d2 - d1) - bound))
+        worst = max(worst, float(np.max(np.abs(d2 - d1) / np.maximum(bound, 1e-12))))
+    assert worst > 0.2  # and it is not vacuous (no lever is absurdly large)
+
+
+def test_coherent_distances_are_exact_where_they_matter(panda):
+    """Along a fast sweep the layer's distances, computed only for the pairs that may have come
+    within the influence distance, equal fresh ones for every pair inside it, and the reported
+    nearest pair and distance are exact; no pair is ever nearer than its kept value allows."""
+    layer = SafetyLayer(panda, dt=0.001)
+    col = layer.collision
+    lo, hi = layer.q_min + 0.1, layer.q_max - 0.1
+    rng = np.random.default_rng(2)
+    a, b = rng.uniform(lo, hi), rng.uniform(lo, hi)
+    recomputed = []
+    for k in range(600):
+        s = 0.5 - 0.5 * math.cos(2 * math.pi * k / 600)
+        pos = a + s * (b - a) + 0.05 * np.sin(0.05 * k + np.arange(7))
+        q = panda.configuration(np.clip(pos, layer.q_min, layer.q_max))
+        cmd = layer.filter(q, np.zeros(7), panda.gravity(q), now=k * 0.001)
+        assert np.isfinite(cmd.tau).all()
+        fresh = panda.collision.compute(q)
+        inside = fresh < col.d_influence
+        assert np.allclose(col.distances[inside], fresh[inside], atol=1e-9)
+        assert cmd.report.nearest_distance == pytest.approx(fresh.min(), abs=1e-9)
+        assert cmd.report.nearest_pair == col.pairs[int(np.argmin(fresh))].name or \
+            fresh[[p.name for p in col.pairs].index(cmd.report.nearest_pair)] == pytest.approx(fresh.min(), abs=1e-9)
+        recomputed.append(len(col._active_idx))
+    assert np.median(recomputed) < len(col.pairs) / 2  # coherence saves work
 # ---------------------------------------------------------------------------- the guarantee
 
 
@@ -458,3 +504,23 @@ def test_monitor_catches_what_an_unfiltered_command_does(panda):
         mon.check_state(twin, k)
     assert mon.counts["torque"] > 0 and mon.counts["position"] + mon.counts["velocity"] > 0
 
+
+
+def test_mass_matrix_inverse_from_cholesky(robot_factory):
+    """The layer inverts M through its Cholesky factor: the same as Pinocchio's M^-1 on every robot
+    at random configurations, and a matrix that is not positive definite is refused."""
+    from tether.safety import kernels
+
+    for name in SUPPORTED:
+        robot = robot_factory(name)
+        rng = np.random.default_rng(1)
+        for _ in range(20):
+            lo = np.where(np.isfinite(robot.limits.q_min), robot.limits.q_min, -math.pi)
+            hi = np.where(np.isfinite(robot.limits.q_max), robot.limits.q_max, math.pi)
+            q = robot.configuration(rng.uniform(lo, hi))
+            M, out = robot.mass_matrix(q), np.empty((robot.nv, robot.nv))
+            assert kernels.spd_inverse(M, out)
+            ref = robot.mass_matrix_inverse(q)
+            assert np.allclose(out, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max()), name
+    bad = np.array([[1.0, 2.0], [2.0, 1.0]])  # eigenvalues 3, -1
+    assert not kernels.spd_inverse(bad, np.empty((2, 2)))
