@@ -161,26 +161,7 @@ def velocity_bounds(dq, v_max, j, T):  # noqa: ANN001,ANN201
     return lo, hi
 
 
-@njit(cache=True)
-def approach_bounds(D, v, u_now, a, j, T, jump):  # noqa: ANN001,ANN201
-    """:func:`approach_bound` over arrays (collision pairs)."""
-    out = np.empty(D.shape[0])
-    for k in range(D.shape[0]):
-        out[k] = approach_bound(D[k], v[k], u_now[k], a[k], j[k], T, jump[k])
-    return out
-
-
 # ---------------------------------------------------------------------------- dynamics of one tick
-
-
-@njit(cache=True)
-def symmetrize_upper(A):  # noqa: ANN001,ANN201
-    """Pinocchio fills only the upper triangle of M and M^-1: copy it down, in place."""
-    n = A.shape[0]
-    for i in range(n):
-        for k in range(i):
-            A[i, k] = A[k, i]
-    return A
 
 
 @njit(cache=True)
@@ -453,17 +434,6 @@ def collision_rows(J, dJ, dq, support_a, support_b, Pa, Pb, N, dist, d_min, tau_
 
 
 @njit(cache=True)
-def dynamics_terms(Mu, Minvu, h, g, tau_prev, tau_max, rate_max, frac, dt, a_cap):  # noqa: ANN001,ANN201
-    """From Pinocchio's upper-triangular M and M^-1: the full matrices, the braking parameters
-    (a, j, jump) and the accelerations at zero and at the previous torque, in one call."""
-    M = symmetrize_upper(Mu.copy())
-    Minv = symmetrize_upper(Minvu.copy())
-    a, jerk, jump = braking_parameters(M, Minv, g, tau_max, rate_max, frac, dt, a_cap)
-    free, prev = accelerations(Minv, h, tau_prev)
-    return M, Minv, a, jerk, jump, free, prev
-
-
-@njit(cache=True)
 def tick_bounds(positions, dq, qdd_prev, q_min, q_max, v_plan, v_max, a, jerk, jump, T, tau_prev, rate_max,
                 tau_max, position_tolerance, velocity_tolerance):  # noqa: ANN001,ANN201
     """The box on tau (torque limit and rate limit), the bounds on qdd (position and velocity
@@ -564,8 +534,8 @@ P_FRAC, P_DT, P_ACAP, P_POSTOL, P_VELTOL = range(5)
 
 @njit(cache=True)
 def tick_terms(Mu, h, g, tau_prev, positions, dq, limits, params, M, Minv, work):  # noqa: ANN001,ANN201
-    """:func:`dynamics_terms` then :func:`tick_bounds`, written into preallocated buffers (M, Minv
-    and the rows W_* of ``work``), so that the hot path allocates and boxes nothing. Returns
+    """M, M^-1, :func:`braking_parameters`, :func:`accelerations` and :func:`tick_bounds` in one call,
+    written into preallocated buffers (M, Minv and the rows W_* of ``work``). Returns
     (outside, joint) as :func:`tick_bounds` does, or (3, -1) when M is not positive definite (a
     broken model: nothing can be controlled). M^-1 comes from M's Cholesky factor (in this call:
     a second pass of Pinocchio over the model, computeMinverse, costs several times more).
