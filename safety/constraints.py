@@ -120,6 +120,8 @@ class CollisionRows:
     full: object = None  # () -> h of the same rows planned with all the braking the limits give (lazy)
 
 
+#: the temporal coherence computes one stale pair afresh every this many calls (round robin)
+REFRESH_EVERY = 4
 #: Pinocchio's one-DOF joint models (shortname) by kind, for the coherence levers
 _REVOLUTE = {f"JointModel{k}{a}" for k in ("R", "RUB") for a in "XYZ"}
 _PRISMATIC = {f"JointModelP{a}" for a in "XYZ"}
@@ -172,7 +174,7 @@ class SelfCollisionBarrier:
         # temporal coherence (see update_distances)
         self.lever = self._levers(robot)
         self._prev_positions: np.ndarray | None = None
-        self._refresh = 0  # round robin: one pair computed afresh each call, whatever the bound says
+        self._calls = 0  # round robin: one pair computed afresh every REFRESH_EVERY calls, whatever the bound says
         self._moved = np.zeros(len(self.pairs))  # bound on how far each pair approached since computed
         self._active_idx = np.arange(len(self.pairs))
         self._idx_buf = np.empty(len(self.pairs), dtype=np.int64)
@@ -233,9 +235,9 @@ class SelfCollisionBarrier:
         ``lever @ |positions - previous|`` (see :meth:`_levers`), whatever the time between them. A
         pair last computed at distance d, having approached by at most B since, is at least d - B
         apart: only pairs whose bound falls below the influence distance are computed again; the
-        others keep their (larger, stale) distance. One pair a call is computed afresh anyway (round
-        robin: every pair at least once per ``len(pairs)`` calls, and no call computes them all at
-        once). The nearest pair is always exact. Without ``positions`` every pair is computed.
+        others keep their (larger, stale) distance. One pair every ``REFRESH_EVERY`` calls is computed
+        afresh anyway (round robin: a check on the bound that never costs a burst). The nearest pair
+        is always exact. Without ``positions`` every pair is computed.
         """
         pin.updateGeometryPlacements(self.model, data, self.gm, self.gd)
         if not self._results:
@@ -247,9 +249,10 @@ class SelfCollisionBarrier:
             self._moved[:] = 0.0
             self._active_idx = np.arange(len(results))
         else:
-            self._refresh = (self._refresh + 1) % len(results)
+            self._calls += 1
+            refresh = (self._calls // REFRESH_EVERY) % len(results) if self._calls % REFRESH_EVERY == 0 else -1
             n = kernels.coherence_select(self.lever, positions, self._prev_positions, self._moved, dist,
-                                         self.d_influence, self._refresh, self._idx_buf)
+                                         self.d_influence, refresh, self._idx_buf)
             idx = self._idx_buf[:n]
             # pair by pair: ~0.6 us a call, cheaper than re-masking the GeometryData (~10 us)
             gm, gd, compute = self.gm, self.gd, pin.computeDistance

@@ -761,12 +761,57 @@ def binding_rows(G, h, scale, tau_prev, rate_step, min_scale, max_rows, out):  #
 def pass_or_qp(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight):  # noqa: ANN001,ANN201
     """One call for a command: (True, empty arrays) when ``tau`` meets every constraint
     (:func:`command_satisfies`), else (False, H, f, A, bu, bl): the QP of :func:`motion_cost` and
-    :func:`assemble_qp` for it."""
+    :func:`assemble_qp` for it, less the joint rows that no torque in the box can violate (the
+    range of (Minv tau)_i over the box lies inside the row's bounds): the same feasible set and
+    solution, a smaller problem (with the torque-rate box, most rows are such)."""
     if command_satisfies(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows):
         return True, np.empty((0, 0)), np.empty(0), np.empty((0, 0)), np.empty(0), np.empty(0)
     H, f = motion_cost(Minv, weight, tau)
-    A, bu, bl = assemble_qp(Minv, qdd_free, qlo, qhi, lo, hi, G, h_rows)
+    n = Minv.shape[0]
+    m = h_rows.shape[0]
+    keep = np.empty(n, dtype=np.int64)
+    kept = 0
+    for i in range(n):
+        r_lo = 0.0
+        r_hi = 0.0
+        for k in range(n):
+            a, b = Minv[i, k] * lo[k], Minv[i, k] * hi[k]
+            r_lo += min(a, b)
+            r_hi += max(a, b)
+        if not (r_lo >= qlo[i] - qdd_free[i] and r_hi <= qhi[i] - qdd_free[i]):
+            keep[kept] = i
+            kept += 1
+    A = np.empty((kept + m, n))
+    bu = np.empty(n + kept + m)
+    bl = np.empty(n + kept + m)
+    for i in range(n):
+        bu[i] = hi[i]
+        bl[i] = lo[i]
+    for r in range(kept):
+        i = keep[r]
+        for k in range(n):
+            A[r, k] = Minv[i, k]
+        bu[n + r] = min(qhi[i] - qdd_free[i], 1e30)
+        bl[n + r] = max(qlo[i] - qdd_free[i], -1e30)
+    for r in range(m):
+        for k in range(n):
+            A[kept + r, k] = G[r, k]
+        bu[n + kept + r] = min(h_rows[r], 1e30)
+        bl[n + kept + r] = -1e30
     return False, H, f, A, bu, bl
+
+
+@njit(cache=True)
+def solution_terms(x, tau_cmd, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, pos_lo, pos_hi, G,
+                   h_rows):  # noqa: ANN001,ANN201
+    """The QP's answer made exact on the box, with what the report needs, in one call:
+    (finite, tau, :func:`active_codes` at tau, |tau - tau_cmd|)."""
+    finite, tau = clip_if_finite(x, lo, hi)
+    if not finite:
+        return False, tau, np.empty(0, dtype=np.int64), 0.0
+    codes, change = active_codes_and_change(tau, tau_cmd, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, pos_lo,
+                                            pos_hi, G, h_rows)
+    return True, tau, codes, change
 
 
 @njit(cache=True)

@@ -153,6 +153,7 @@ class SafetyLayer:
         cap = cfg.braking_deceleration_max
         self._a_cap = float(cap) if cap is not None else 0.0
         self._sense_hard = np.zeros(2 * nv + 64, dtype=np.int32)
+        self._qp_models: dict[int, daqp.Model] = {}
         names = robot.joint_names
         self._names = {
             (kind, side): tuple(f"{kind}:{n}:{side}" for n in names)
@@ -272,20 +273,28 @@ class SafetyLayer:
         rows = self.collision.inequalities(s, self._data) if self.collision is not None else None
         G, hrows = (rows.G, rows.h) if rows is not None else (self._no_rows_G, self._no_rows_h)
         # fast path: the command already satisfies everything (else the QP for it, in the same call)
-        passes, *qp = kernels.pass_or_qp(tau, lo, hi, s.Minv, s.qdd_free, qlo, qhi, G, hrows, self._inv_v2)
+        passes, H, f, A, bu, bl = kernels.pass_or_qp(tau, lo, hi, s.Minv, s.qdd_free, qlo, qhi, G, hrows,
+                                                     self._inv_v2)
         if passes:
             self.tau_prev = tau
             if self.brake_engaged:
                 self.brake_engaged = False  # after a reset: the command is tracked, the brakes may open
             return SafeCommand(tau, self._report(_EMPTY, 0.0, "pass"))
-        ok, tau_safe, violation = self._solve(s, tau, lo, hi, qlo, qhi, rows, qp=qp)
-        if not ok or violation > self.config.infeasible_tolerance:
-            reason = ("infeasible: no torque keeps every barrier at this state "
-                      f"(missed by {violation:.2f} x the planned braking)")
-            self.stop(self.config.stop_category["infeasible"], reason, "infeasible", now)
-            return self._stop_tick(s, tau, now, reason, lo, hi, qlo, qhi)
-        codes, change = kernels.active_codes_and_change(tau_safe, tau, lo, hi, self.tau_max, s.Minv, s.qdd_free, qlo,
-                                                        qhi, pos_lo, pos_hi, G, hrows)
+        # the torque whose motion is closest to the command's, every row hard (see _solve)
+        x, exitflag = self._solve_command_qp(H, f, A, bu, bl)
+        solved = False
+        if exitflag == 1:
+            solved, tau_safe, codes, change = kernels.solution_terms(x, tau, lo, hi, self.tau_max, s.Minv, s.qdd_free,
+                                                                     qlo, qhi, pos_lo, pos_hi, G, hrows)
+        if not solved:  # no torque meets every row: the least miss, or a stop
+            ok, tau_safe, violation = self._solve(s, tau, lo, hi, qlo, qhi, rows)
+            if not ok or violation > self.config.infeasible_tolerance:
+                reason = ("infeasible: no torque keeps every barrier at this state "
+                          f"(missed by {violation:.2f} x the planned braking)")
+                self.stop(self.config.stop_category["infeasible"], reason, "infeasible", now)
+                return self._stop_tick(s, tau, now, reason, lo, hi, qlo, qhi)
+            codes, change = kernels.active_codes_and_change(tau_safe, tau, lo, hi, self.tau_max, s.Minv, s.qdd_free,
+                                                            qlo, qhi, pos_lo, pos_hi, G, hrows)
         active = self._names_of(codes, rows)
         if self.brake_engaged and not any(a.startswith("torque_rate:") for a in active):
             self.brake_engaged = False  # after a reset: torque no longer ramping, the brakes may open
@@ -293,6 +302,21 @@ class SafetyLayer:
         return SafeCommand(tau_safe, self._report(active, change, "filtered", reason=active[0] if active else None))
 
     # ------------------------------------------------------------------ pieces
+    def _solve_command_qp(self, H: np.ndarray, f: np.ndarray, A: np.ndarray, bu: np.ndarray,
+                          bl: np.ndarray) -> tuple[np.ndarray, int]:
+        """daqp on the command's QP, in a workspace kept per problem size: no allocation per tick,
+        and the last active set of that size as the starting guess (the answer is the same)."""
+        model = self._qp_models.get(A.shape[0])
+        if model is None:
+            model = self._qp_models[A.shape[0]] = daqp.Model()
+            model.setup(H, f, A, bu, bl, self._sense_hard[: len(bu)])
+        elif A.shape[0]:
+            model.update(H=H, f=f, A=A, bupper=bu, blower=bl)
+        else:  # daqp 0.11's update indexes A even when it has no rows
+            model.update(H=H, f=f, bupper=bu, blower=bl)
+        x, _f, exitflag, _info = model.solve()
+        return x, exitflag
+
     def _state_problem(self, q: object, dq: object) -> str | None:
         try:
             qa = np.asarray(q, dtype=float)
@@ -341,8 +365,7 @@ class SafetyLayer:
 
     def _solve(self, s: TickState, target: np.ndarray, lo: np.ndarray, hi: np.ndarray, qlo: np.ndarray,
                qhi: np.ndarray, rows: CollisionRows | None, qdd_target: np.ndarray | None = None,
-               qdd_weight: np.ndarray | None = None, qp: list[np.ndarray] | None = None,
-               ) -> tuple[bool, np.ndarray, float]:
+               qdd_weight: np.ndarray | None = None) -> tuple[bool, np.ndarray, float]:
         """The torque whose motion is closest to the target's, s.t. the box (hard) and the barrier
         rows (hard if they can all be met, else missed as little as possible).
 
@@ -362,17 +385,14 @@ class SafetyLayer:
         Grows, hrows = (rows.G, rows.h) if has_rows else (self._no_rows_G, self._no_rows_h)  # type: ignore[union-attr]
         # distance in the motion each torque causes: sum_i w_i ((qdd_i - qdd_target_i) / v_max_i)^2,
         # qdd = Minv tau + qdd_free; for a command, qdd_target is the motion it asked for
-        if qp is not None:  # built by kernels.pass_or_qp (a command, weights 1 / v_max^2)
-            H, f, G, bu_all, bl_all = qp
+        G, bu_all, bl_all = kernels.assemble_qp(A, s.qdd_free, qlo, qhi, lo, hi, Grows, hrows)
+        weight = self._inv_v2 if qdd_weight is None else self._inv_v2 * qdd_weight
+        if qdd_target is None:  # a command: qdd_target is the motion it asked for
+            H, f = kernels.motion_cost(A, weight, target)
         else:
-            G, bu_all, bl_all = kernels.assemble_qp(A, s.qdd_free, qlo, qhi, lo, hi, Grows, hrows)
-            weight = self._inv_v2 if qdd_weight is None else self._inv_v2 * qdd_weight
-            if qdd_target is None:  # a command: qdd_target is the motion it asked for
-                H, f = kernels.motion_cost(A, weight, target)
-            else:
-                MD = A.T * weight  # Minv^T diag(w / v_max^2)
-                H = MD @ A
-                f = -(MD @ (qdd_target - s.qdd_free))
+            MD = A.T * weight  # Minv^T diag(w / v_max^2)
+            H = MD @ A
+            f = -(MD @ (qdd_target - s.qdd_free))
         upper, lower = bu_all[nv:], bl_all[nv:]
         # Hard rows first: when a torque meets every barrier, take the closest one exactly.
         x, _f, exitflag, _info = daqp.solve(H, f, G, bu_all, bl_all, self._sense_hard[: len(bu_all)])

@@ -524,3 +524,26 @@ def test_mass_matrix_inverse_from_cholesky(robot_factory):
             assert np.allclose(out, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max()), name
     bad = np.array([[1.0, 2.0], [2.0, 1.0]])  # eigenvalues 3, -1
     assert not kernels.spd_inverse(bad, np.empty((2, 2)))
+
+
+def test_kept_qp_workspace_gives_the_cold_solution(panda):
+    """The command QP is solved in a daqp workspace kept per size, warm-started from the last
+    active set: over a sequence of changing problems it returns what a fresh solve returns."""
+    import daqp
+
+    layer = SafetyLayer(panda, dt=0.001)
+    rng = np.random.default_rng(4)
+    n = 7
+    for k in range(300):
+        m = int(rng.integers(0, 4))
+        B = rng.normal(size=(n, n))
+        H = B @ B.T + 0.1 * np.eye(n)
+        f = rng.normal(size=n) * 10
+        A = rng.normal(size=(m, n))
+        bu = np.concatenate([rng.uniform(0.5, 3, n), rng.uniform(0, 2, m)])
+        bl = np.concatenate([-rng.uniform(0.5, 3, n), rng.uniform(-4, -2, m)])
+        x, flag = layer._solve_command_qp(H, f, A, bu, bl)
+        x0, _, flag0, _ = daqp.solve(H, f, A, bu, bl, np.zeros(n + m, dtype=np.int32))
+        assert flag == flag0 == 1, k
+        assert np.allclose(x, x0, atol=1e-8), (k, np.abs(x - x0).max())
+    assert len(layer._qp_models) == 4
