@@ -737,24 +737,33 @@ def unit_normals(Pa, Pb, N):  # noqa: ANN001,ANN201
 
 @njit(cache=True)
 def binding_rows(G, h, scale, tau_prev, rate_step, min_scale, max_rows, out):  # noqa: ANN001,ANN201
-    """Rows that can bind this tick, at most ``max_rows``, into ``out`` (count returned): the
-    torque must be able to change the pair's distance (scale > min_scale), and the previous torque
-    must not meet the row with more room than the rate box can use up (h - G tau_prev -
-    |G| rate_step < 0)."""
+    """Rows that can bind this tick, the ``max_rows`` most urgent, into ``out`` (count returned).
+
+    A row can bind when the torque can change the pair's distance (scale > min_scale) and the
+    previous torque does not meet it with more room than the rate box can use up
+    (room = h - G tau_prev - |G| rate_step < 0). Urgency is room / scale (how far, in the row's
+    own braking deceleration, the previous torque misses it): a pair closing in fast comes before
+    pairs resting at their clearance, whatever their distances.
+    """
     m, n = G.shape
+    urgency = np.empty(m)
+    cand = np.empty(m, dtype=np.int64)
     count = 0
     for r in range(m):
-        if count >= max_rows:
-            break
         if not scale[r] > min_scale:
             continue
         room = h[r]
         for k in range(n):
             room -= G[r, k] * tau_prev[k] + abs(G[r, k]) * rate_step[k]
         if room < 0.0:
-            out[count] = r
+            cand[count] = r
+            urgency[count] = room / scale[r]
             count += 1
-    return count
+    order = np.argsort(urgency[:count])
+    kept = min(count, max_rows)
+    for a in range(kept):
+        out[a] = cand[order[a]]
+    return kept
 
 
 @njit(cache=True)
@@ -802,13 +811,21 @@ def pass_or_qp(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight):  # noq
 
 
 @njit(cache=True)
-def solution_terms(x, tau_cmd, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, pos_lo, pos_hi, G,
-                   h_rows):  # noqa: ANN001,ANN201
+def solution_terms(x, tau_cmd, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, pos_lo, pos_hi, G, h_rows, A, bu,
+                   bl):  # noqa: ANN001,ANN201
     """The QP's answer made exact on the box, with what the report needs, in one call:
-    (finite, tau, :func:`active_codes` at tau, |tau - tau_cmd|)."""
+    (valid, tau, :func:`active_codes` at tau, |tau - tau_cmd|). Not valid: not finite, or a row
+    ``bl <= A tau <= bu`` (the QP's, after the box) missed by more than the solver's tolerance."""
     finite, tau = clip_if_finite(x, lo, hi)
     if not finite:
         return False, tau, np.empty(0, dtype=np.int64), 0.0
+    n = tau.shape[0]
+    for r in range(A.shape[0]):
+        v = 0.0
+        for k in range(n):
+            v += A[r, k] * tau[k]
+        if v > bu[n + r] + 1e-6 * (1.0 + abs(bu[n + r])) or v < bl[n + r] - 1e-6 * (1.0 + abs(bl[n + r])):
+            return False, tau, np.empty(0, dtype=np.int64), 0.0
     codes, change = active_codes_and_change(tau, tau_cmd, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, pos_lo,
                                             pos_hi, G, h_rows)
     return True, tau, codes, change

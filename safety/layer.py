@@ -281,11 +281,12 @@ class SafetyLayer:
                 self.brake_engaged = False  # after a reset: the command is tracked, the brakes may open
             return SafeCommand(tau, self._report(_EMPTY, 0.0, "pass"))
         # the torque whose motion is closest to the command's, every row hard (see _solve)
-        x, exitflag = self._solve_command_qp(H, f, A, bu, bl)
+        x, exitflag = self._solve_hard_qp(H, f, A, bu, bl)
         solved = False
         if exitflag == 1:
+            # checked, not trusted: a solver's "optimal" that misses a row falls back to _solve
             solved, tau_safe, codes, change = kernels.solution_terms(x, tau, lo, hi, self.tau_max, s.Minv, s.qdd_free,
-                                                                     qlo, qhi, pos_lo, pos_hi, G, hrows)
+                                                                     qlo, qhi, pos_lo, pos_hi, G, hrows, A, bu, bl)
         if not solved:  # no torque meets every row: the least miss, or a stop
             ok, tau_safe, violation = self._solve(s, tau, lo, hi, qlo, qhi, rows)
             if not ok or violation > self.config.infeasible_tolerance:
@@ -302,18 +303,20 @@ class SafetyLayer:
         return SafeCommand(tau_safe, self._report(active, change, "filtered", reason=active[0] if active else None))
 
     # ------------------------------------------------------------------ pieces
-    def _solve_command_qp(self, H: np.ndarray, f: np.ndarray, A: np.ndarray, bu: np.ndarray,
+    def _solve_hard_qp(self, H: np.ndarray, f: np.ndarray, A: np.ndarray, bu: np.ndarray,
                           bl: np.ndarray) -> tuple[np.ndarray, int]:
-        """daqp on the command's QP, in a workspace kept per problem size: no allocation per tick,
-        and the last active set of that size as the starting guess (the answer is the same)."""
+        """daqp on a QP with every row hard (box first), in a workspace kept per problem size: no
+        allocation per tick, and the last active set of that size as the starting guess. daqp 0.11's
+        ``update`` does not notice inverted bounds (lower > upper) and then reports a wrong optimum:
+        the caller checks the answer against the rows (kernels.solution_terms)."""
         model = self._qp_models.get(A.shape[0])
         if model is None:
             model = self._qp_models[A.shape[0]] = daqp.Model()
             model.setup(H, f, A, bu, bl, self._sense_hard[: len(bu)])
         elif A.shape[0]:
-            model.update(H=H, f=f, A=A, bupper=bu, blower=bl)
+            model.update(H=H, f=f, A=A, bupper=bu, blower=bl, sense=self._sense_hard[: len(bu)])
         else:  # daqp 0.11's update indexes A even when it has no rows
-            model.update(H=H, f=f, bupper=bu, blower=bl)
+            model.update(H=H, f=f, bupper=bu, blower=bl, sense=self._sense_hard[: len(bu)])
         x, _f, exitflag, _info = model.solve()
         return x, exitflag
 

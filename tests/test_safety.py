@@ -490,6 +490,17 @@ def test_long_campaign_regressions(name, attack, rate, ticks, robot_factory):
     assert res.total_violations == 0, res.first_violations
 
 
+def test_a_pair_closing_in_fast_gets_a_row_before_pairs_resting_at_their_clearance(robot_factory):
+    """Regression: UR10 swinging at full speed (every joint at v_max) brought upper_arm~wrist_3
+    from 230 mm to contact (1.3 mm overlap) at 250 Hz. The collision rows were capped at
+    collision_max_pairs nearest first, and four structurally close pairs resting at their clearance
+    took the places; the closing pair got no row until the state was infeasible. Rows are now
+    ranked by urgency (how far the previous torque misses them, per their braking)."""
+    res = run_campaign(robot_factory("ur10"), "all", ticks=1200, rate_hz=250.0, seed=5, episode_ticks=500)
+    assert res.total_violations == 0, res.first_violations
+    assert res.smallest_margins["collision_distance_m"] > 0.0
+
+
 def test_monitor_catches_what_an_unfiltered_command_does(panda):
     """The monitor is not a formality: without the layer, the same attack violates the limits."""
     twin = panda.twin()
@@ -542,8 +553,24 @@ def test_kept_qp_workspace_gives_the_cold_solution(panda):
         A = rng.normal(size=(m, n))
         bu = np.concatenate([rng.uniform(0.5, 3, n), rng.uniform(0, 2, m)])
         bl = np.concatenate([-rng.uniform(0.5, 3, n), rng.uniform(-4, -2, m)])
-        x, flag = layer._solve_command_qp(H, f, A, bu, bl)
+        x, flag = layer._solve_hard_qp(H, f, A, bu, bl)
         x0, _, flag0, _ = daqp.solve(H, f, A, bu, bl, np.zeros(n + m, dtype=np.int32))
         assert flag == flag0 == 1, k
         assert np.allclose(x, x0, atol=1e-8), (k, np.abs(x - x0).max())
     assert len(layer._qp_models) == 4
+    # daqp 0.11's update misses inverted bounds (lower > upper) and reports an optimum: the answer
+    # is checked against the rows, so such an answer is never taken
+    from tether.safety import kernels
+
+    A = np.eye(n)[:2]
+    H, f = np.eye(n), np.zeros(n)
+    bu, bl = np.concatenate([np.ones(n), [1.0, 1.0]]), np.concatenate([-np.ones(n), [-1.0, -1.0]])
+    assert layer._solve_hard_qp(H, f, A, bu, bl)[1] == 1
+    bl_bad = bl.copy()
+    bl_bad[n] = 2.0  # row 0: 2 <= tau_0 <= 1
+    x, flag = layer._solve_hard_qp(H, f, A, bu, bl_bad)
+    assert daqp.solve(H, f, A, bu, bl_bad, np.zeros(n + 2, dtype=np.int32))[2] != 1
+    zeros = np.zeros(n)
+    valid = kernels.solution_terms(x, zeros, -np.ones(n), np.ones(n), np.ones(n), np.eye(n), zeros, zeros - 9,
+                                   zeros + 9, zeros, zeros, np.zeros((0, n)), np.zeros(0), A, bu, bl_bad)[0]
+    assert flag != 1 or not valid
