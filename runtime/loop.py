@@ -394,29 +394,16 @@ class ControlLoop:
 
     def _warm_up(self) -> None:
         """First calls outside the timed loop: the safety layer's numba kernels compile or load on
-        first use (~1 s, every code path: pass, QP, each stop), and a policy may load lazily. In real
-        time that would be a long overrun and a watchdog stop at tick 1. The layer's paths run on a
-        throwaway copy (construction is ~1 ms), so the real layer's state is untouched."""
+        first use (every code path: see SafetyLayer.warm_up), and a policy may load lazily. In real
+        time a first use mid-run is a stall of up to tens of ms that the plant does not wait for."""
         try:
             state = self.backend.read()
         except BackendFault:
             return  # the loop's first read will fault again and stop properly
-        layer = self.layer
         with contextlib.suppress(Exception):
             self.policy.act(Observation(state.q, state.dq, state.tau_measured, 0.0, 0, self.robot))
-        g = self.robot.gravity(state.q)
-        for category in (None, 2, 1, 0):
-            with contextlib.suppress(Exception):  # a layer that raises does so again in the loop, handled
-                spare = type(layer)(layer.robot, layer.config, dt=layer.dt)
-                spare.start(state.q, now=0.0)
-                spare.filter(state.q, state.dq, g, now=0.0)
-                spare.filter(state.q, state.dq, 3.0 * layer.tau_max, now=self.period_s)
-                if category is None:
-                    spare.filter(state.q, state.dq, np.full(len(g), np.nan), now=2 * self.period_s)
-                else:
-                    spare.stop(category, "warm-up", now=2 * self.period_s)
-                spare.filter(state.q, state.dq, g, now=3 * self.period_s)
-                spare.filter(state.q, state.dq + 0.01, g, now=4 * self.period_s)
+        with contextlib.suppress(Exception):  # a layer that raises does so again in the loop, handled
+            self.layer.warm_up(state.q)
 
     def _run(self, n_target: int, by_ticks: bool) -> RunSummary:
         backend, layer, policy, rec, mon, clock = (self.backend, self.layer, self.policy, self.recorder,

@@ -315,7 +315,9 @@ class SelfCollisionBarrier:
         G, h, scale = kernels.collision_rows(data.J, data.dJ, s.dq, sa, sb, Pa, Pb, N, dist[near], dmin,
                                              self._tau_max, self._rate_max, s.jump, s.qdd_prev, s.Minv, s.qdd_free,
                                              self.braking_fraction, s.dt)
-        J, dJ = data.J.copy(), data.dJ.copy()  # data changes by the time full() may run
+        # data changes by the time full() may run; copies in Pinocchio's (Fortran) order, so that
+        # collision_rows is called with one array type (each type is one more compiled version)
+        J, dJ = data.J.copy(order="F"), data.dJ.copy(order="F")
 
         def full(keep: np.ndarray) -> np.ndarray:
             """The same rows with all the braking the limits give (no planning headroom): what the

@@ -200,6 +200,60 @@ class SafetyLayer:
         """A fault reported from outside (dead motor, bus error, ...): the configured 'fault' stop."""
         return self.stop(self.config.stop_category["fault"], reason, "fault", now)
 
+    def warm_up(self, q: np.ndarray | None = None) -> None:
+        """Run every code path once on throwaway copies of this layer (its own state is untouched):
+        the compiled kernels load from numba's disk cache on first use (some ms each, ~1 s when
+        they compile), which inside a real-time loop is a stall that the plant does not wait for.
+        Paths: pass, the QP, invalid commands, each stop category while moving, collision rows (at
+        a configuration with a pair inside the influence distance), the least-miss QP."""
+        robot = self.robot
+        q = robot.home.copy() if q is None else np.asarray(q, dtype=float)
+        g = robot.gravity(q)
+        dt = self.dt
+        moving = 0.3 * self.v_max
+        for category in (None, 2, 1, 0):
+            spare = type(self)(robot, self.config, dt=dt)
+            spare.start(q, now=0.0)
+            spare.filter(q, np.zeros(self.nv), g, now=0.0)
+            spare.filter(q, moving, 3.0 * self.tau_max, now=dt)
+            if category is None:
+                spare.filter(q, moving, np.full(self.nv, np.nan), now=2 * dt)
+            else:
+                spare.stop(category, "warm-up", now=2 * dt)
+            for k in range(3, 6):  # braking while moving, then at rest
+                spare.filter(q, moving if k < 5 else np.zeros(self.nv), g, now=k * dt)
+        spare = type(self)(robot, self.config, dt=dt)
+        if spare.collision is not None and len(self._pairs):
+            near = self._warm_up_configuration()
+            if near is not None:
+                q_near, toward = near
+                spare.start(q_near, now=0.0)
+                for k in range(3):
+                    spare.filter(q_near, toward, robot.gravity(q_near) + 2.0 * self.tau_max * np.sign(toward),
+                                 now=k * dt)
+                q = q_near
+        # the least-miss QP: contradictory bounds on every joint's acceleration
+        s = spare._tick_state(q, moving)
+        lo, hi = spare._bounds[0], spare._bounds[1]
+        rows = spare.collision.inequalities(s, spare._data) if spare.collision is not None else None
+        spare._solve(s, g, lo, hi, np.full(self.nv, 1e3), np.full(self.nv, -1e3), rows)
+
+    def _warm_up_configuration(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """A configuration with a pair inside the influence distance (and outside d_min), and a joint
+        velocity closing it; None if 200 seeded samples find none."""
+        col = self.collision
+        assert col is not None
+        rng = np.random.default_rng(0)
+        lo = np.where(np.isfinite(self.q_min), self.q_min, -math.pi) + 0.05
+        hi = np.where(np.isfinite(self.q_max), self.q_max, math.pi) - 0.05
+        for _ in range(200):
+            q = self.robot.configuration(rng.uniform(lo, hi))
+            d = self.robot.collision.compute(q)
+            inside = np.flatnonzero((d < col.d_influence) & (d > col.d_min + 0.005))
+            if len(inside):
+                return q, -0.3 * self.v_max * np.sign(rng.standard_normal(self.nv))
+        return None
+
     def reset(self) -> None:
         """Clear a latched stop. Does not restart motion: the torque continues from the held value
         (rate-limited), brakes release only once the torque holds the robot again."""
@@ -294,8 +348,9 @@ class SafetyLayer:
                           f"(missed by {violation:.2f} x the planned braking)")
                 self.stop(self.config.stop_category["infeasible"], reason, "infeasible", now)
                 return self._stop_tick(s, tau, now, reason, lo, hi, qlo, qhi)
-            codes, change = kernels.active_codes_and_change(tau_safe, tau, lo, hi, self.tau_max, s.Minv, s.qdd_free,
-                                                            qlo, qhi, pos_lo, pos_hi, G, hrows)
+            _, tau_safe, codes, change = kernels.solution_terms(tau_safe, tau, lo, hi, self.tau_max, s.Minv,
+                                                                s.qdd_free, qlo, qhi, pos_lo, pos_hi, G, hrows,
+                                                                self._no_rows_G, bu, bl)  # no rows to check
         active = self._names_of(codes, rows)
         if self.brake_engaged and not any(a.startswith("torque_rate:") for a in active):
             self.brake_engaged = False  # after a reset: torque no longer ramping, the brakes may open

@@ -574,3 +574,32 @@ def test_kept_qp_workspace_gives_the_cold_solution(panda):
     valid = kernels.solution_terms(x, zeros, -np.ones(n), np.ones(n), np.ones(n), np.eye(n), zeros, zeros - 9,
                                    zeros + 9, zeros, zeros, np.zeros((0, n)), np.zeros(0), A, bu, bl_bad)[0]
     assert flag != 1 or not valid
+
+
+def test_warm_up_loads_every_kernel_a_run_uses():
+    """After SafetyLayer.warm_up, no compiled kernel loads (or compiles) during a run: in real time a
+    first use mid-run was a 25 ms stall in ``filter`` that let a sweeping Panda pass v_max. Checked
+    in a fresh interpreter (numba's dispatchers are per process), over every attack."""
+    import subprocess
+    import sys
+
+    script = textwrap.dedent("""
+        from numba.core.registry import CPUDispatcher
+        import tether.safety.kernels as K
+        from tether.robots import load
+        from tether.runtime.fuzz import ATTACKS, run_campaign
+        from tether.safety import SafetyLayer
+        late = {}
+        for name in ("panda", "double_pendulum"):
+            robot = load(name)
+            SafetyLayer(robot, dt=0.002).warm_up()
+            disp = {n: f for n, f in vars(K).items() if isinstance(f, CPUDispatcher)}
+            before = {n: len(f.signatures) for n, f in disp.items()}
+            for attack in ATTACKS:
+                run_campaign(robot, attack, ticks=600, rate_hz=500.0, seed=3)
+            late[name] = [n for n, f in disp.items() if len(f.signatures) > before[n]]
+        print(late)
+    """)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "{'panda': [], 'double_pendulum': []}", out.stdout
