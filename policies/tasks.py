@@ -409,7 +409,8 @@ class TaskModel:
         elif mode == "gravity_residual":
             tau = r.gravity(q) + cfg.residual_scale * a * self.tau_max
         else:  # joint_delta
-            tau = r.gravity(q) + r.mass_matrix(q) @ (self.kp * cfg.delta_max_rad * a - self.kd * dq)
+            # g(q) + M(q) qdd_des: Newton-Euler at zero velocity (one pass; armature included)
+            tau = r.inverse_dynamics(q, np.zeros_like(dq), self.kp * cfg.delta_max_rad * a - self.kd * dq)
         return np.clip(tau, -self.tau_max, self.tau_max)
 
     def action_scaling(self) -> dict[str, Any]:

@@ -123,11 +123,13 @@ class PDPolicy(Policy):
         self.kd = 2.0 * damping_ratio * natural_frequency  # 1/s
         self.name = name
         self._err = _angle_error(robot)
+        self._zero = np.zeros(robot.nv)
 
     def act(self, obs: Observation) -> np.ndarray:
         r = self.robot
         e = self._err(self.target, r.joint_positions(obs.q))
-        return r.gravity(obs.q) + r.mass_matrix(obs.q) @ (self.kp * e - self.kd * obs.dq)
+        # g(q) + M(q) qdd_des: Newton-Euler at zero velocity (one pass; armature included)
+        return r.inverse_dynamics(obs.q, self._zero, self.kp * e - self.kd * obs.dq)
 
 
 class SinePolicy(Policy):
@@ -156,6 +158,7 @@ class SinePolicy(Policy):
         self.kp = natural_frequency**2
         self.kd = 2.0 * natural_frequency
         self._err = _angle_error(robot)
+        self._zero = np.zeros(robot.nv)
 
     def reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(positions rad/m, velocities rad/s) of the sweep at time t (s)."""
@@ -166,7 +169,8 @@ class SinePolicy(Policy):
         r = self.robot
         q_ref, dq_ref = self.reference(obs.time)
         e = self._err(q_ref, r.joint_positions(obs.q))
-        return r.gravity(obs.q) + r.mass_matrix(obs.q) @ (self.kp * e + self.kd * (dq_ref - obs.dq))
+        # g(q) + M(q) qdd_des: Newton-Euler at zero velocity (one pass; armature included)
+        return r.inverse_dynamics(obs.q, self._zero, self.kp * e + self.kd * (dq_ref - obs.dq))
 
 
 class RandomPolicy(Policy):
