@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -183,11 +184,13 @@ def safe_start_state(robot: Robot, layer: SafetyLayer, rng: np.random.Generator,
 
 def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: float = 500.0,
                  seed: int = 0, physics_dt: float = 0.001, config: SafetyConfig | None = None,
-                 episode_ticks: int | None = None) -> FuzzResult:
+                 episode_ticks: int | None = None, stops_at: Mapping[int, int] | None = None) -> FuzzResult:
     """Run ``ticks`` control ticks of ``attack`` against a SafetyLayer on ``robot``'s twin.
 
-    The result keeps the time of every ``filter`` call and whether the layer acted, for
-    benchmarks of ``filter`` on states with active constraints.
+    ``stops_at``: {tick: category}: an operator stop of that category just before that tick's
+    ``filter`` (a stop while the attack drives the arm). The result keeps the time of every
+    ``filter`` call and whether the layer acted, for benchmarks of ``filter`` on states with
+    active constraints.
     """
     if attack not in (*ATTACKS, "all"):
         raise ValueError(f"unknown attack '{attack}' (choose from {', '.join((*ATTACKS, 'all'))})")
@@ -227,6 +230,8 @@ def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: 
         q, dq = twin.state()
         cmd = gen.command(q, dq, tick)
         now = tick * dt
+        if stops_at and tick in stops_at:
+            layer.stop(stops_at[tick], f"fuzz: operator stop at tick {tick}", now=now)
         t0 = time.perf_counter_ns()
         out = layer.filter(q, dq, cmd, now=now)
         filter_ns[tick] = time.perf_counter_ns() - t0

@@ -120,6 +120,9 @@ class CollisionRows:
     full: object = None  # () -> h of the same rows planned with all the braking the limits give (lazy)
 
 
+#: a missed collision row is infeasible only if full braking cannot keep the pair this fraction of
+#: its clearance apart (see SelfCollisionBarrier.inequalities)
+FULL_CLEARANCE_FRACTION = 0.5
 #: the temporal coherence computes one stale pair afresh every this many calls (round robin)
 REFRESH_EVERY = 4
 #: Pinocchio's one-DOF joint models (shortname) by kind, for the coherence levers
@@ -320,11 +323,19 @@ class SelfCollisionBarrier:
         J, dJ = data.J.copy(order="F"), data.dJ.copy(order="F")
 
         def full(keep: np.ndarray) -> np.ndarray:
-            """The same rows with all the braking the limits give (no planning headroom): what the
-            layer checks before calling a miss infeasible; computed only when a row is missed."""
+            """The same rows with all the braking the limits give (no planning headroom), keeping
+            the pairs FULL_CLEARANCE_FRACTION x their clearance apart: what the layer checks before
+            calling a miss infeasible; computed only when a row is missed.
+
+            The clearance is a margin, not the limit (the hulls must not touch): a pair parked at
+            its clearance while the arm slides along it sees its closest features switch (a hull is
+            a polytope: the normal jumps), so its approach speed can jump from 0 to some cm/s with
+            no distance left, which no torque undoes in one tick. Braking that eats a few um of
+            the margin is no reason to stop the robot; eating half of it is."""
             _, h_full, _ = kernels.collision_rows(J, dJ, s.dq, sa[keep], sb[keep], Pa[keep], Pb[keep], N[keep],
-                                                  dist[near][keep], dmin[keep], self._tau_max, self._rate_max,
-                                                  s.jump, s.qdd_prev, s.Minv, s.qdd_free, 1.0, s.dt)
+                                                  dist[near][keep], FULL_CLEARANCE_FRACTION * dmin[keep],
+                                                  self._tau_max, self._rate_max, s.jump, s.qdd_prev, s.Minv,
+                                                  s.qdd_free, 1.0, s.dt)
             return h_full
         # A pair whose distance no joint can change at this configuration (|Jd| ~ 0, e.g. two links
         # on either side of a joint whose axis passes through both closest points) gives a row

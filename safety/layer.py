@@ -458,9 +458,17 @@ class SafetyLayer:
             finite, x_box = kernels.clip_if_finite(x, lo, hi)
             if finite:
                 return True, x_box, 0.0
-        # No torque meets every row: miss them as little as possible, in least squares, each miss
-        # measured on its row's own scale (joints per v_max, rad/s^2; pairs per 0.5 m/s^2), with
-        # an explicit slack e >= 0 per row: lower - e <= G tau <= upper + e; the box stays hard.
+        # No torque meets every planned row. The planned rows brake at a fraction of what the limits
+        # give (headroom); the full bounds (all the braking, and for pairs half their clearance, see
+        # SelfCollisionBarrier.inequalities) are what must hold. Miss the planned rows as little as
+        # possible, in least squares, each miss measured on its row's own scale (joints per v_max,
+        # rad/s^2; pairs per 0.5 m/s^2), with an explicit slack e >= 0 per row:
+        # lower - e <= G tau <= upper + e; the box and the full bounds stay hard.
+        a_full, j_full = s.a_brake / s.frac, s.jerk / s.frac
+        _, _, flo, fhi, _, _, _, _ = kernels.tick_bounds(s.positions, s.dq, s.qdd_prev, self.q_min, self.q_max,
+                                                         self._v_plan, self.v_max, a_full, j_full, s.jump, s.dt,
+                                                         s.tau_prev, self.rate_max, self.tau_max, 1.0, 1.0)
+        h_full = rows.full() if has_rows else np.zeros(0)  # type: ignore[union-attr]
         r = len(upper)
         scale = float(np.max(np.diag(H)))
         k = np.concatenate([1.0 / self.v_max, np.full(r - nv, 2.0)])
@@ -469,25 +477,26 @@ class SafetyLayer:
         Hs[nv:, nv:] = np.diag(_SLACK_WEIGHT * k * k)
         fs = np.concatenate([f / scale, np.zeros(r)])
         I = np.eye(r)
-        As = np.block([[G, -I], [G, I]])
-        bu = np.concatenate([hi, np.full(r, 1e30), upper, np.full(r, 1e30)])
-        bl = np.concatenate([lo, np.zeros(r), np.full(r, -1e30), lower])
-        xs, _f, exitflag, _info = daqp.solve(Hs, fs, As, bu, bl, np.zeros(nv + 3 * r, dtype=np.int32))
+        full_hi = np.minimum(np.concatenate([fhi - s.qdd_free, h_full]), 1e30)
+        full_lo = np.concatenate([np.maximum(flo - s.qdd_free, -1e30), np.full(r - nv, -1e30)])
+        As = np.block([[G, -I], [G, I], [G, np.zeros((r, r))]])
+        bu = np.concatenate([hi, np.full(r, 1e30), upper, np.full(r, 1e30), full_hi])
+        bl = np.concatenate([lo, np.zeros(r), np.full(r, -1e30), lower, full_lo])
+        xs, _f, exitflag, _info = daqp.solve(Hs, fs, As, bu, bl, np.zeros(nv + 4 * r, dtype=np.int32))
+        if exitflag == 1 and np.isfinite(xs).all():
+            return True, np.clip(xs[:nv], lo, hi), 0.0
+        # Not even the full bounds hold: the least miss of the planned rows, and by how much it
+        # misses the full bounds, as a fraction of that braking (at least 1 rad/s^2 or 1 m/s^2).
+        xs, _f, exitflag, _info = daqp.solve(Hs, fs, As[: 2 * r], bu[: nv + 2 * r], bl[: nv + 2 * r],
+                                             np.zeros(nv + 3 * r, dtype=np.int32))
         if exitflag < 1 or not np.isfinite(xs).all():
             return False, target, math.inf
         x = np.clip(xs[:nv], lo, hi)
-        # Missing the planned bounds uses up the planning headroom; it is infeasible only if the
-        # torque misses even the bounds planned with all the braking the limits give (a / frac).
-        # The miss is reported as a fraction of that braking (at least 1 rad/s^2 or 1 m/s^2).
-        a_full, j_full = s.a_brake / s.frac, s.jerk / s.frac
-        _, _, flo, fhi, _, _, _, _ = kernels.tick_bounds(s.positions, s.dq, s.qdd_prev, self.q_min, self.q_max,
-                                                         self._v_plan, self.v_max, a_full, j_full, s.jump, s.dt,
-                                                         s.tau_prev, self.rate_max, self.tau_max, 1.0, 1.0)
         qdd = A @ x + s.qdd_free
         viol = float(np.max(np.maximum(qdd - fhi, flo - qdd) / np.maximum(a_full, 1.0)))
         if has_rows:
-            miss = (rows.G @ x - rows.full()) / np.maximum(rows.scale / self.config.collision_braking_fraction,
-                                                           1.0)  # type: ignore[union-attr]
+            miss = (rows.G @ x - h_full) / np.maximum(rows.scale / self.config.collision_braking_fraction,
+                                                      1.0)  # type: ignore[union-attr]
             viol = max(viol, float(np.max(miss)))
         return True, x, max(viol, 0.0)
 

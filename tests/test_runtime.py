@@ -97,6 +97,18 @@ def test_sine_hits_every_joint_limit_with_zero_violations(panda, sine_run) -> No
     assert summary.violations == dict.fromkeys(summary.violations, 0), summary.first_violations
 
 
+def test_sine_sweeps_keep_going_without_an_infeasible_stop(panda) -> None:
+    """Regression: the sweeps used to end in an "infeasible" stop after 4.7 s (a pair parked at its
+    clearance while the arm slid along it: the hull's closest feature switched, its approach speed
+    jumped, and meeting the planned collision row cost the joints' velocity rows). The least-miss
+    QP now keeps the full-braking bounds hard and misses only planned headroom: 12 s of sweeps,
+    constraints active throughout, no stop, no violation."""
+    summary = make_run(panda, SinePolicy(panda), rate=500.0).run(duration_s=12.0)
+    assert summary.stops == [], summary.stops
+    assert summary.interventions["total"] > 3000
+    assert summary.violations == dict.fromkeys(summary.violations, 0), summary.first_violations
+
+
 def test_recording_verifies_and_has_one_row_per_tick(panda, sine_run) -> None:
     summary, path = sine_run
     ok, message = verify_rrd(path)

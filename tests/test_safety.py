@@ -474,10 +474,11 @@ def test_fuzz_campaign_has_zero_violations(name, rate, robot_factory):
 def test_a_stop_that_starts_holding_while_its_torque_still_ramps_keeps_the_limit(robot_factory):
     """Regression: a category-2 stop next to UR5's wrist_1 limit passed through rest while the
     rate-limited torque was still ramping; the hold's PD law let the joint swing 1.1 mrad past the
-    limit. The hold now keeps the position and velocity barriers."""
+    limit. The hold now keeps the position and velocity barriers. (The stop was an infeasible one at
+    tick 1190 of this campaign; the least-miss QP now gets through that state, so it is injected.)"""
     robot = robot_factory("ur5")
-    res = run_campaign(robot, "limits", ticks=1300, rate_hz=1000.0, seed=1)
-    assert res.stops_by_cause.get("infeasible", 0) > 0  # the stop (and so the hold) did happen
+    res = run_campaign(robot, "limits", ticks=1300, rate_hz=1000.0, seed=1, stops_at={1190: 2})
+    assert res.stops_by_cause.get("user", 0) == 1  # the stop (and so the hold) did happen
     assert res.total_violations == 0, res.first_violations
 
 
