@@ -284,15 +284,11 @@ class SelfCollisionBarrier:
         """Closest points and unit normals (from a to b) of pairs ``near``, from the last distances;
         also computes the Jacobians' time variation into ``data`` (data.dJ)."""
         pin.computeJointJacobiansTimeVariation(self.model, data, s.q, s.dq)
-        m = len(near)
-        Pa = np.empty((m, 3))
-        Pb = np.empty((m, 3))
-        N = np.empty((m, 3))
-        for k, i in enumerate(near):
-            res = self._results[i]
-            Pa[k] = res.getNearestPoint1()
-            Pb[k] = res.getNearestPoint2()
-            N[k] = res.normal
+        results = [self._results[i] for i in near.tolist()]
+        # one array per kind from a list (row-by-row assignment costs ~1 us a row)
+        Pa = np.array([r.getNearestPoint1() for r in results], dtype=float).reshape(-1, 3)
+        Pb = np.array([r.getNearestPoint2() for r in results], dtype=float).reshape(-1, 3)
+        N = np.array([r.normal for r in results], dtype=float).reshape(-1, 3)
         kernels.unit_normals(Pa, Pb, N)
         return Pa, Pb, N
 
