@@ -9,9 +9,10 @@ without / with logging, then simulated time without / with logging.
 - ``overrun_fraction``: ticks that finished after their deadline / ticks.
 - ``realtime_factor``: simulated seconds / wall seconds (real time: ~1, less after skipped periods).
 - ``logging_overhead_fraction``: the wall time per simulated tick that logging adds (1 - factor_on /
-  factor_off in simulated time): every cost, the recorder's encoder thread competing for the cores
-  included. ``logging_us_per_tick`` is the direct cost in real time: the mean append (in the tick)
-  plus sends (in the slack, where they only matter if they make a tick late: compare the overruns).
+  factor_off in simulated time, medians over ``--sim-repeats`` alternating runs): every cost, the
+  recorder's encoder thread competing for the cores included. ``logging_us_per_tick`` is the
+  direct cost in real time: the mean append (in the tick) plus sends (in the slack, where they
+  only matter if they make a tick late: compare the overruns).
 
 Goals (reported, not asserted; the issue's, for Panda on the 2-core dev machine): tick p99 <= 300 us
 and overruns <= 0.1 % in real time at 1 kHz, simulated >= 20x real time at 500 Hz, logging <= 10 %.
@@ -39,6 +40,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=30.0, help="length of each run: wall s in real time, "
                                                                "simulated s in simulated time (default 30)")
     p.add_argument("--policy", default="sine")
+    p.add_argument("--sim-repeats", type=int, default=3, help="simulated-time runs with and without logging, "
+                                                              "alternating; medians are reported (default 3)")
 
 
 def _one(robot: Any, policy: str, rate: float, seconds: float, realtime: bool, logging: bool,
@@ -77,18 +80,27 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         tmp = Path(d)
         rt_off = _one(robot, args.policy, args.rate, args.seconds, True, False, tmp)
         rt_on = _one(robot, args.policy, args.rate, args.seconds, True, True, tmp)
-        sim_off = _one(robot, args.policy, args.sim_rate, args.seconds, False, False, tmp)
-        sim_on = _one(robot, args.policy, args.sim_rate, args.seconds, False, True, tmp)
+        # a simulated run takes a few wall seconds: machine noise moves one run by +-10 %, so the
+        # runs alternate and the medians are compared
+        offs, ons = [], []
+        for _ in range(max(1, args.sim_repeats)):
+            offs.append(_one(robot, args.policy, args.sim_rate, args.seconds, False, False, tmp))
+            ons.append(_one(robot, args.policy, args.sim_rate, args.seconds, False, True, tmp))
     m_on, m_off = rt_on.pop("_mean"), rt_off.pop("_mean")
-    sim_on.pop("_mean")
-    sim_off.pop("_mean")
+    for x in offs + ons:
+        x.pop("_mean")
+    sim_off = sorted(offs, key=lambda x: x["realtime_factor"])[len(offs) // 2]
+    sim_on = sorted(ons, key=lambda x: x["realtime_factor"])[len(ons) // 2]
+    sim_on["realtime_factor_runs"] = [x["realtime_factor"] for x in ons]
+    sim_off["realtime_factor_runs"] = [x["realtime_factor"] for x in offs]
     throughput = 1.0 - sim_on["realtime_factor"] / sim_off["realtime_factor"]
     direct = {"append": m_on.get("record", 0.0), "sends_in_slack": m_on.get("service", 0.0),
               "tick_without_logging": m_off["tick"]}
     realtime = {**rt_on, "without_logging": {k: rt_off[k] for k in ("tick_us", "overrun_fraction",
                                                                        "realtime_factor", "stops")}}
     simulated = {**sim_on, "without_logging": {k: sim_off[k] for k in ("tick_us", "overrun_fraction",
-                                                                         "realtime_factor", "stops")}}
+                                                                         "realtime_factor", "realtime_factor_runs",
+                                                                         "stops")}}
     goals = {
         "tick_p99_us": {"goal": f"<= {GOALS['tick_p99_us']:g}", "value": rt_on["tick_us"]["p99"],
                         "met": rt_on["tick_us"]["p99"] <= GOALS["tick_p99_us"]},
