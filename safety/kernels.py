@@ -627,26 +627,29 @@ def stale_below(distances, moved, out):  # noqa: ANN001,ANN201
 
 
 @njit(cache=True)
-def assemble_qp(Minv, qdd_free, qlo, qhi, lo, hi, G, h_rows):  # noqa: ANN001,ANN201
-    """daqp's arrays: simple bounds (the box) first, then rows Minv tau in [qlo, qhi] - qdd_free and
-    G tau <= h. Bounds are clipped to +-1e30 (daqp's infinity)."""
+def assemble_qp(Minv, qdd_free, qlo, qhi, lo, hi, G, h_rows, joints):  # noqa: ANN001,ANN201
+    """daqp's arrays: simple bounds (the box) first, then the rows Minv tau in [qlo, qhi] - qdd_free
+    of ``joints`` (indices, in order) and G tau <= h. Bounds are clipped to +-1e30 (daqp's infinity)."""
     n = Minv.shape[0]
+    kept = joints.shape[0]
     m = h_rows.shape[0]
-    A = np.empty((n + m, n))
-    bu = np.empty(2 * n + m)
-    bl = np.empty(2 * n + m)
+    A = np.empty((kept + m, n))
+    bu = np.empty(n + kept + m)
+    bl = np.empty(n + kept + m)
     for i in range(n):
         bu[i] = hi[i]
         bl[i] = lo[i]
+    for r in range(kept):
+        i = joints[r]
         for k in range(n):
-            A[i, k] = Minv[i, k]
-        bu[n + i] = min(qhi[i] - qdd_free[i], 1e30)
-        bl[n + i] = max(qlo[i] - qdd_free[i], -1e30)
+            A[r, k] = Minv[i, k]
+        bu[n + r] = min(qhi[i] - qdd_free[i], 1e30)
+        bl[n + r] = max(qlo[i] - qdd_free[i], -1e30)
     for r in range(m):
         for k in range(n):
-            A[n + r, k] = G[r, k]
-        bu[2 * n + r] = min(h_rows[r], 1e30)
-        bl[2 * n + r] = -1e30
+            A[kept + r, k] = G[r, k]
+        bu[n + kept + r] = min(h_rows[r], 1e30)
+        bl[n + kept + r] = -1e30
     return A, bu, bl
 
 
@@ -777,7 +780,6 @@ def pass_or_qp(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight):  # noq
         return True, np.empty((0, 0)), np.empty(0), np.empty((0, 0)), np.empty(0), np.empty(0)
     H, f = motion_cost(Minv, weight, tau)
     n = Minv.shape[0]
-    m = h_rows.shape[0]
     keep = np.empty(n, dtype=np.int64)
     kept = 0
     for i in range(n):
@@ -790,23 +792,7 @@ def pass_or_qp(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight):  # noq
         if not (r_lo >= qlo[i] - qdd_free[i] and r_hi <= qhi[i] - qdd_free[i]):
             keep[kept] = i
             kept += 1
-    A = np.empty((kept + m, n))
-    bu = np.empty(n + kept + m)
-    bl = np.empty(n + kept + m)
-    for i in range(n):
-        bu[i] = hi[i]
-        bl[i] = lo[i]
-    for r in range(kept):
-        i = keep[r]
-        for k in range(n):
-            A[r, k] = Minv[i, k]
-        bu[n + r] = min(qhi[i] - qdd_free[i], 1e30)
-        bl[n + r] = max(qlo[i] - qdd_free[i], -1e30)
-    for r in range(m):
-        for k in range(n):
-            A[kept + r, k] = G[r, k]
-        bu[n + kept + r] = min(h_rows[r], 1e30)
-        bl[n + kept + r] = -1e30
+    A, bu, bl = assemble_qp(Minv, qdd_free, qlo, qhi, lo, hi, G, h_rows, keep[:kept])
     return False, H, f, A, bu, bl
 
 

@@ -154,6 +154,7 @@ class SafetyLayer:
         self._a_cap = float(cap) if cap is not None else 0.0
         self._sense_hard = np.zeros(2 * nv + 64, dtype=np.int32)
         self._qp_models: dict[int, daqp.Model] = {}
+        self._all_joints = np.arange(nv, dtype=np.int64)
         names = robot.joint_names
         self._names = {
             (kind, side): tuple(f"{kind}:{n}:{side}" for n in names)
@@ -443,7 +444,7 @@ class SafetyLayer:
         Grows, hrows = (rows.G, rows.h) if has_rows else (self._no_rows_G, self._no_rows_h)  # type: ignore[union-attr]
         # distance in the motion each torque causes: sum_i w_i ((qdd_i - qdd_target_i) / v_max_i)^2,
         # qdd = Minv tau + qdd_free; for a command, qdd_target is the motion it asked for
-        G, bu_all, bl_all = kernels.assemble_qp(A, s.qdd_free, qlo, qhi, lo, hi, Grows, hrows)
+        G, bu_all, bl_all = kernels.assemble_qp(A, s.qdd_free, qlo, qhi, lo, hi, Grows, hrows, self._all_joints)
         weight = self._inv_v2 if qdd_weight is None else self._inv_v2 * qdd_weight
         if qdd_target is None:  # a command: qdd_target is the motion it asked for
             H, f = kernels.motion_cost(A, weight, target)
