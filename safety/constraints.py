@@ -179,7 +179,7 @@ class SelfCollisionBarrier:
         self._prev_positions: np.ndarray | None = None
         self._calls = 0  # round robin: one pair computed afresh every REFRESH_EVERY calls, whatever the bound says
         self._moved = np.zeros(len(self.pairs))  # bound on how far each pair approached since computed
-        self._active_idx = np.arange(len(self.pairs))
+        self.pairs_computed = 0  # pairs the last update_distances computed for the coherence bound
         self._idx_buf = np.empty(len(self.pairs), dtype=np.int64)
         self.nearest_index, self.nearest_distance = 0, np.inf
         link_pairs = {name: k for k, name in enumerate(dict.fromkeys(p.name for p in self.pairs))}
@@ -250,7 +250,8 @@ class SelfCollisionBarrier:
             pin.computeDistances(self.gm, self.gd)
             dist[:] = [r.min_distance for r in results]
             self._moved[:] = 0.0
-            self._active_idx = np.arange(len(results))
+            self.pairs_computed = len(results)
+            k = int(dist.argmin())
         else:
             self._calls += 1
             refresh = (self._calls // REFRESH_EVERY) % len(results) if self._calls % REFRESH_EVERY == 0 else -1
@@ -262,7 +263,7 @@ class SelfCollisionBarrier:
             for i in idx.tolist():
                 compute(gm, gd, i)
                 dist[i] = results[i].min_distance
-            self._active_idx = idx.copy()
+            self.pairs_computed = n
             # the reported nearest pair and distance are exact: pairs that may be nearer than the
             # nearest one (their bound dist - moved below it) are computed too (usually none)
             while True:
@@ -272,11 +273,7 @@ class SelfCollisionBarrier:
                 for i in self._idx_buf[:n].tolist():
                     compute(gm, gd, i)
                     dist[i] = results[i].min_distance
-            self._prev_positions[:] = positions
-            self.nearest_index, self.nearest_distance = k, float(dist[k])
-            return dist
         self._prev_positions = None if positions is None else positions.copy()
-        k = int(dist.argmin())
         self.nearest_index, self.nearest_distance = k, float(dist[k])
         return dist
 

@@ -812,20 +812,12 @@ def solution_terms(x, tau_cmd, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, pos_lo
             v += A[r, k] * tau[k]
         if v > bu[n + r] + 1e-6 * (1.0 + abs(bu[n + r])) or v < bl[n + r] - 1e-6 * (1.0 + abs(bl[n + r])):
             return False, tau, np.empty(0, dtype=np.int64), 0.0
-    codes, change = active_codes_and_change(tau, tau_cmd, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, pos_lo,
-                                            pos_hi, G, h_rows)
-    return True, tau, codes, change
-
-
-@njit(cache=True)
-def active_codes_and_change(tau, tau_cmd, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, pos_lo, pos_hi, G,
-                            h_rows):  # noqa: ANN001,ANN201
-    """:func:`active_codes` (``pos_lo``/``pos_hi`` as 0/1 floats) and the 2-norm of tau - tau_cmd."""
     change = 0.0
-    for i in range(tau.shape[0]):
+    for i in range(n):
         change += (tau[i] - tau_cmd[i]) ** 2
-    return active_codes(tau, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, pos_lo > 0.5, pos_hi > 0.5, G,
-                        h_rows), math.sqrt(change)
+    # pos_lo / pos_hi: the work buffer's 0/1 rows
+    codes = active_codes(tau, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, pos_lo > 0.5, pos_hi > 0.5, G, h_rows)
+    return True, tau, codes, math.sqrt(change)
 
 
 @njit(cache=True)

@@ -153,7 +153,6 @@ class SafetyLayer:
         cap = cfg.braking_deceleration_max
         self._a_cap = float(cap) if cap is not None else 0.0
         self._sense_hard = np.zeros(2 * nv + 64, dtype=np.int32)
-        self._qp_models: dict[int, daqp.Model] = {}
         self._all_joints = np.arange(nv, dtype=np.int64)
         names = robot.joint_names
         self._names = {
@@ -339,7 +338,9 @@ class SafetyLayer:
         x, exitflag = self._solve_hard_qp(H, f, A, bu, bl)
         solved = False
         if exitflag == 1:
-            # checked, not trusted: a solver's "optimal" that misses a row falls back to _solve
+            # checked, not trusted: a solver's "optimal" that misses a row falls back to _solve (daqp
+            # 0.11's reusable Model reports one for inverted bounds; daqp.solve does not, but the
+            # check costs less than a microsecond)
             solved, tau_safe, codes, change = kernels.solution_terms(x, tau, lo, hi, self.tau_max, s.Minv, s.qdd_free,
                                                                      qlo, qhi, pos_lo, pos_hi, G, hrows, A, bu, bl)
         if not solved:  # no torque meets every row: the least miss, or a stop
@@ -360,20 +361,9 @@ class SafetyLayer:
 
     # ------------------------------------------------------------------ pieces
     def _solve_hard_qp(self, H: np.ndarray, f: np.ndarray, A: np.ndarray, bu: np.ndarray,
-                          bl: np.ndarray) -> tuple[np.ndarray, int]:
-        """daqp on a QP with every row hard (box first), in a workspace kept per problem size: no
-        allocation per tick, and the last active set of that size as the starting guess. daqp 0.11's
-        ``update`` does not notice inverted bounds (lower > upper) and then reports a wrong optimum:
-        the caller checks the answer against the rows (kernels.solution_terms)."""
-        model = self._qp_models.get(A.shape[0])
-        if model is None:
-            model = self._qp_models[A.shape[0]] = daqp.Model()
-            model.setup(H, f, A, bu, bl, self._sense_hard[: len(bu)])
-        elif A.shape[0]:
-            model.update(H=H, f=f, A=A, bupper=bu, blower=bl, sense=self._sense_hard[: len(bu)])
-        else:  # daqp 0.11's update indexes A even when it has no rows
-            model.update(H=H, f=f, bupper=bu, blower=bl, sense=self._sense_hard[: len(bu)])
-        x, _f, exitflag, _info = model.solve()
+                       bl: np.ndarray) -> tuple[np.ndarray, int]:
+        """daqp on a QP with every row hard (the box first, then the rows of A): (x, exitflag)."""
+        x, _f, exitflag, _info = daqp.solve(H, f, A, bu, bl, self._sense_hard[: len(bu)])
         return x, exitflag
 
     def _state_problem(self, q: object, dq: object) -> str | None:
@@ -454,7 +444,7 @@ class SafetyLayer:
             f = -(MD @ (qdd_target - s.qdd_free))
         upper, lower = bu_all[nv:], bl_all[nv:]
         # Hard rows first: when a torque meets every barrier, take the closest one exactly.
-        x, _f, exitflag, _info = daqp.solve(H, f, G, bu_all, bl_all, self._sense_hard[: len(bu_all)])
+        x, exitflag = self._solve_hard_qp(H, f, G, bu_all, bl_all)
         if exitflag == 1:
             finite, x_box = kernels.clip_if_finite(x, lo, hi)
             if finite:

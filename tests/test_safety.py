@@ -451,7 +451,7 @@ def test_coherent_distances_are_exact_where_they_matter(panda):
         assert cmd.report.nearest_distance == pytest.approx(fresh.min(), abs=1e-9)
         assert cmd.report.nearest_pair == col.pairs[int(np.argmin(fresh))].name or \
             fresh[[p.name for p in col.pairs].index(cmd.report.nearest_pair)] == pytest.approx(fresh.min(), abs=1e-9)
-        recomputed.append(len(col._active_idx))
+        recomputed.append(col.pairs_computed)
     assert np.median(recomputed) < len(col.pairs) / 2  # coherence saves work
 # ---------------------------------------------------------------------------- the guarantee
 
@@ -538,39 +538,28 @@ def test_mass_matrix_inverse_from_cholesky(robot_factory):
     assert not kernels.spd_inverse(bad, np.empty((2, 2)))
 
 
-def test_kept_qp_workspace_gives_the_cold_solution(panda):
-    """The command QP is solved in a daqp workspace kept per size, warm-started from the last
-    active set: over a sequence of changing problems it returns what a fresh solve returns."""
+def test_a_solver_answer_that_misses_a_row_is_not_taken(panda):
+    """The command QP's answer is checked against its rows before it is used: daqp 0.11's reusable
+    ``Model`` (setup, then ``update`` with inverted bounds, lower > upper) reports an optimum for a
+    problem that ``daqp.solve`` calls infeasible; such an answer is refused (kernels.solution_terms)."""
     import daqp
 
-    layer = SafetyLayer(panda, dt=0.001)
-    rng = np.random.default_rng(4)
-    n = 7
-    for k in range(300):
-        m = int(rng.integers(0, 4))
-        B = rng.normal(size=(n, n))
-        H = B @ B.T + 0.1 * np.eye(n)
-        f = rng.normal(size=n) * 10
-        A = rng.normal(size=(m, n))
-        bu = np.concatenate([rng.uniform(0.5, 3, n), rng.uniform(0, 2, m)])
-        bl = np.concatenate([-rng.uniform(0.5, 3, n), rng.uniform(-4, -2, m)])
-        x, flag = layer._solve_hard_qp(H, f, A, bu, bl)
-        x0, _, flag0, _ = daqp.solve(H, f, A, bu, bl, np.zeros(n + m, dtype=np.int32))
-        assert flag == flag0 == 1, k
-        assert np.allclose(x, x0, atol=1e-8), (k, np.abs(x - x0).max())
-    assert len(layer._qp_models) == 4
-    # daqp 0.11's update misses inverted bounds (lower > upper) and reports an optimum: the answer
-    # is checked against the rows, so such an answer is never taken
     from tether.safety import kernels
 
+    n = 7
     A = np.eye(n)[:2]
     H, f = np.eye(n), np.zeros(n)
     bu, bl = np.concatenate([np.ones(n), [1.0, 1.0]]), np.concatenate([-np.ones(n), [-1.0, -1.0]])
-    assert layer._solve_hard_qp(H, f, A, bu, bl)[1] == 1
+    sense = np.zeros(n + 2, dtype=np.int32)
+    model = daqp.Model()
+    model.setup(H, f, A, bu, bl, sense)
+    assert model.solve()[2] == 1
     bl_bad = bl.copy()
     bl_bad[n] = 2.0  # row 0: 2 <= tau_0 <= 1
-    x, flag = layer._solve_hard_qp(H, f, A, bu, bl_bad)
-    assert daqp.solve(H, f, A, bu, bl_bad, np.zeros(n + 2, dtype=np.int32))[2] != 1
+    model.update(H=H, f=f, A=A, bupper=bu, blower=bl_bad, sense=sense)
+    x, _, flag, _ = model.solve()
+    assert daqp.solve(H, f, A, bu, bl_bad, sense)[2] != 1
+    assert SafetyLayer(panda, dt=0.001)._solve_hard_qp(H, f, A, bu, bl_bad)[1] != 1
     zeros = np.zeros(n)
     valid = kernels.solution_terms(x, zeros, -np.ones(n), np.ones(n), np.ones(n), np.eye(n), zeros, zeros - 9,
                                    zeros + 9, zeros, zeros, np.zeros((0, n)), np.zeros(0), A, bu, bl_bad)[0]
