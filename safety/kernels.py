@@ -654,6 +654,58 @@ def assemble_qp(Minv, qdd_free, qlo, qhi, lo, hi, G, h_rows, joints):  # noqa: A
 
 
 @njit(cache=True)
+def least_miss_qp(H, f, G, bu_rows, bl_rows, lo, hi, full_lo, full_hi, v_max, slack_weight):  # noqa: ANN001,ANN201
+    """daqp's arrays of the least-miss QP over ``x = (tau, e)``, one slack ``e_r >= 0`` per row of
+    ``G`` (joint rows first, then pair rows)::
+
+        min 0.5 tau' (H / s) tau + (f / s)' tau + 0.5 w sum_r (k_r e_r)^2      s = max diag H
+        lo <= tau <= hi,  e >= 0                                               (simple bounds)
+        G tau - e <= bu_rows,  G tau + e >= bl_rows                            (planned rows, missed by e)
+        full_lo <= G tau <= full_hi                                            (full bounds, hard)
+
+    ``k_r`` puts each miss on its row's scale: 1 / v_max for joints (rad/s^2 per v_max), 2 for
+    pairs (per 0.5 m/s^2). Bounds are clipped to +-1e30 (daqp's infinity)."""
+    r, n = G.shape
+    nj = v_max.shape[0]
+    m = n + r
+    s = 0.0
+    for i in range(n):
+        s = max(s, H[i, i])
+    Hs = np.zeros((m, m))
+    fs = np.zeros(m)
+    for i in range(n):
+        for k in range(n):
+            Hs[i, k] = H[i, k] / s
+        fs[i] = f[i] / s
+    for j in range(r):
+        kj = 1.0 / v_max[j] if j < nj else 2.0
+        Hs[n + j, n + j] = slack_weight * kj * kj
+    A = np.zeros((3 * r, m))
+    bu = np.empty(m + 3 * r)
+    bl = np.empty(m + 3 * r)
+    for i in range(n):
+        bu[i] = hi[i]
+        bl[i] = lo[i]
+    for j in range(r):
+        bu[n + j] = 1e30
+        bl[n + j] = 0.0
+        for k in range(n):
+            g = G[j, k]
+            A[j, k] = g
+            A[r + j, k] = g
+            A[2 * r + j, k] = g
+        A[j, n + j] = -1.0
+        A[r + j, n + j] = 1.0
+        bu[m + j] = bu_rows[j]
+        bl[m + j] = -1e30
+        bu[m + r + j] = 1e30
+        bl[m + r + j] = bl_rows[j]
+        bu[m + 2 * r + j] = min(full_hi[j], 1e30)
+        bl[m + 2 * r + j] = max(full_lo[j], -1e30)
+    return Hs, fs, A, bu, bl
+
+
+@njit(cache=True)
 def motion_cost(Minv, weight, target):  # noqa: ANN001,ANN201
     """The QP's cost in the motion a torque causes: ``H = Minv^T diag(weight) Minv`` and
     ``f = -H target`` (``0.5 tau' H tau + f' tau`` is sum_i weight_i (qdd_i - qdd_target_i)^2 / 2

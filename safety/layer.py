@@ -152,7 +152,8 @@ class SafetyLayer:
         self._inv_v2 = 1.0 / self.v_max**2
         cap = cfg.braking_deceleration_max
         self._a_cap = float(cap) if cap is not None else 0.0
-        self._sense_hard = np.zeros(2 * nv + 64, dtype=np.int32)
+        # daqp's sense flags, all 0 (hard); long enough for the least-miss QP: nv + 4 (nv + pairs) entries
+        self._sense_hard = np.zeros(5 * nv + 4 * cfg.collision_max_pairs, dtype=np.int32)
         self._all_joints = np.arange(nv, dtype=np.int64)
         names = robot.joint_names
         self._names = {
@@ -344,7 +345,7 @@ class SafetyLayer:
             solved, tau_safe, codes, change = kernels.solution_terms(x, tau, lo, hi, self.tau_max, s.Minv, s.qdd_free,
                                                                      qlo, qhi, pos_lo, pos_hi, G, hrows, A, bu, bl)
         if not solved:  # no torque meets every row: the least miss, or a stop
-            ok, tau_safe, violation = self._solve(s, tau, lo, hi, qlo, qhi, rows)
+            ok, tau_safe, violation = self._solve(s, tau, lo, hi, qlo, qhi, rows, hard_infeasible=exitflag == -1)
             if not ok or violation > self.config.infeasible_tolerance:
                 reason = ("infeasible: no torque keeps every barrier at this state "
                           f"(missed by {violation:.2f} x the planned braking)")
@@ -414,7 +415,7 @@ class SafetyLayer:
 
     def _solve(self, s: TickState, target: np.ndarray, lo: np.ndarray, hi: np.ndarray, qlo: np.ndarray,
                qhi: np.ndarray, rows: CollisionRows | None, qdd_target: np.ndarray | None = None,
-               qdd_weight: np.ndarray | None = None) -> tuple[bool, np.ndarray, float]:
+               qdd_weight: np.ndarray | None = None, hard_infeasible: bool = False) -> tuple[bool, np.ndarray, float]:
         """The torque whose motion is closest to the target's, s.t. the box (hard) and the barrier
         rows (hard if they can all be met, else missed as little as possible).
 
@@ -442,44 +443,38 @@ class SafetyLayer:
             MD = A.T * weight  # Minv^T diag(w / v_max^2)
             H = MD @ A
             f = -(MD @ (qdd_target - s.qdd_free))
-        upper, lower = bu_all[nv:], bl_all[nv:]
-        # Hard rows first: when a torque meets every barrier, take the closest one exactly.
-        x, exitflag = self._solve_hard_qp(H, f, G, bu_all, bl_all)
-        if exitflag == 1:
-            finite, x_box = kernels.clip_if_finite(x, lo, hi)
-            if finite:
-                return True, x_box, 0.0
+        # Hard rows first: when a torque meets every barrier, take the closest one exactly (the
+        # caller may know already that none does: the same rows were infeasible in its own QP).
+        if not hard_infeasible:
+            x, exitflag = self._solve_hard_qp(H, f, G, bu_all, bl_all)
+            if exitflag == 1:
+                finite, x_box = kernels.clip_if_finite(x, lo, hi)
+                if finite:
+                    return True, x_box, 0.0
         # No torque meets every planned row. The planned rows brake at a fraction of what the limits
         # give (headroom); the full bounds (all the braking, and for pairs half their clearance, see
         # SelfCollisionBarrier.inequalities) are what must hold. Miss the planned rows as little as
-        # possible, in least squares, each miss measured on its row's own scale (joints per v_max,
-        # rad/s^2; pairs per 0.5 m/s^2), with an explicit slack e >= 0 per row:
-        # lower - e <= G tau <= upper + e; the box and the full bounds stay hard.
+        # possible, in least squares, each miss measured on its row's own scale, with an explicit
+        # slack e >= 0 per row (kernels.least_miss_qp); the box and the full bounds stay hard.
         a_full, j_full = s.a_brake / s.frac, s.jerk / s.frac
         _, _, flo, fhi, _, _, _, _ = kernels.tick_bounds(s.positions, s.dq, s.qdd_prev, self.q_min, self.q_max,
                                                          self._v_plan, self.v_max, a_full, j_full, s.jump, s.dt,
                                                          s.tau_prev, self.rate_max, self.tau_max, 1.0, 1.0)
         h_full = rows.full() if has_rows else np.zeros(0)  # type: ignore[union-attr]
-        r = len(upper)
-        scale = float(np.max(np.diag(H)))
-        k = np.concatenate([1.0 / self.v_max, np.full(r - nv, 2.0)])
-        Hs = np.zeros((nv + r, nv + r))
-        Hs[:nv, :nv] = H / scale
-        Hs[nv:, nv:] = np.diag(_SLACK_WEIGHT * k * k)
-        fs = np.concatenate([f / scale, np.zeros(r)])
-        I = np.eye(r)
-        full_hi = np.minimum(np.concatenate([fhi - s.qdd_free, h_full]), 1e30)
-        full_lo = np.concatenate([np.maximum(flo - s.qdd_free, -1e30), np.full(r - nv, -1e30)])
-        As = np.block([[G, -I], [G, I], [G, np.zeros((r, r))]])
-        bu = np.concatenate([hi, np.full(r, 1e30), upper, np.full(r, 1e30), full_hi])
-        bl = np.concatenate([lo, np.zeros(r), np.full(r, -1e30), lower, full_lo])
-        xs, _f, exitflag, _info = daqp.solve(Hs, fs, As, bu, bl, np.zeros(nv + 4 * r, dtype=np.int32))
+        n_pairs = len(h_full)
+        full_hi = np.concatenate([fhi - s.qdd_free, h_full])
+        full_lo = np.concatenate([flo - s.qdd_free, np.full(n_pairs, -1e30)])
+        Hs, fs, As, bu, bl = kernels.least_miss_qp(H, f, G, bu_all[nv:], bl_all[nv:], lo, hi, full_lo, full_hi,
+                                                   self.v_max, _SLACK_WEIGHT)
+        r = nv + n_pairs
+        xs, _f, exitflag, _info = daqp.solve(Hs, fs, As, bu, bl, self._sense_hard[: nv + 4 * r])
         if exitflag == 1 and np.isfinite(xs).all():
             return True, np.clip(xs[:nv], lo, hi), 0.0
-        # Not even the full bounds hold: the least miss of the planned rows, and by how much it
-        # misses the full bounds, as a fraction of that braking (at least 1 rad/s^2 or 1 m/s^2).
-        xs, _f, exitflag, _info = daqp.solve(Hs, fs, As[: 2 * r], bu[: nv + 2 * r], bl[: nv + 2 * r],
-                                             np.zeros(nv + 3 * r, dtype=np.int32))
+        # Not even the full bounds hold: the least miss of the planned rows (the full-bound rows,
+        # the last r, dropped), and by how much it misses the full bounds, as a fraction of that
+        # braking (at least 1 rad/s^2 or 1 m/s^2).
+        xs, _f, exitflag, _info = daqp.solve(Hs, fs, As[: 2 * r], bu[: nv + 3 * r], bl[: nv + 3 * r],
+                                             self._sense_hard[: nv + 3 * r])
         if exitflag < 1 or not np.isfinite(xs).all():
             return False, target, math.inf
         x = np.clip(xs[:nv], lo, hi)
@@ -583,10 +578,13 @@ class SafetyLayer:
             # The hold starts when the joints pass through rest, possibly while the rate-limited
             # torque is still ramping: a joint near a limit can swing back toward it. The position
             # and velocity barriers (bounds on qdd) still apply: where the PD law would break them,
-            # take the torque closest to it that keeps them.
+            # take the torque closest to the PD law's acceleration that keeps them. (Closest to the
+            # motion of its *clipped* torque it must not be: while the torque ramps, the clipping
+            # and the arm's coupling make that motion an acceleration away from rest, and holding
+            # it swung a Panda's shoulder up to v_max for a second after a stop.)
             qdd = s.Minv @ tau + s.qdd_free
             if np.any(qdd < qlo) or np.any(qdd > qhi):
-                ok, tau_b, _ = self._solve(s, tau, lo, hi, qlo, qhi, None)
+                ok, tau_b, _ = self._solve(s, tau, lo, hi, qlo, qhi, None, qdd_target=qdd_des)
                 if ok:
                     tau = tau_b
         self.tau_prev = tau

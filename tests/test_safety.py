@@ -593,3 +593,81 @@ def test_warm_up_loads_every_kernel_a_run_uses():
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().splitlines()[-1] == "{'panda': [], 'double_pendulum': []}", out.stdout
+
+
+def test_least_miss_when_even_the_full_bounds_fail_is_the_least_miss(panda):
+    """Joint 4 at v_max, 2 mrad from its limit: no torque in the box meets even the full braking
+    bound, so the layer takes the torque that misses the planned rows least (box hard, one slack
+    per row, each on its row's scale) and reports by how much. That torque must be the minimiser of
+    that problem: checked against an independent solve (L-BFGS-B on the same convex objective with
+    the slack eliminated). Regression: the fallback QP was handed one bound vector of the wrong
+    length, so daqp read the slacks as unbounded and the rows shifted by one block -- a different
+    problem, whose answer swung joint 1 across its whole torque range."""
+    from scipy.optimize import minimize
+
+    from tether.safety import kernels
+
+    layer = SafetyLayer(panda, dt=0.001)
+    i = 3
+    q = panda.home.copy()
+    q[i] = layer.q_max[i] - 0.002
+    dq = np.zeros(panda.nv)
+    dq[i] = 0.98 * layer.v_max[i]
+    layer.start(q, now=0.0)
+    s = layer._tick_state(q, dq)
+    lo, hi, qlo, qhi = layer._bounds[:4]
+    tau_cmd = panda.gravity(q) + 0.5 * layer.tau_max
+    ok, tau, violation = layer._solve(s, tau_cmd, lo, hi, qlo, qhi, None)
+    assert ok and violation > 1.0  # the full bound is missed: this is the last fallback
+    assert np.all(tau >= lo) and np.all(tau <= hi)
+    H, f = kernels.motion_cost(s.Minv, layer._inv_v2, tau_cmd)
+    scale = float(np.max(np.diag(H)))
+    upper, lower = qhi - s.qdd_free, qlo - s.qdd_free
+    k = 1.0 / layer.v_max
+
+    def objective(t: np.ndarray) -> float:
+        g = s.Minv @ t
+        miss = np.maximum(0.0, np.maximum(g - upper, lower - g))
+        return float(0.5 * t @ H @ t / scale + f @ t / scale + 0.5 * 1e4 * np.sum((k * miss) ** 2))
+
+    best = min((minimize(objective, x0, bounds=list(zip(lo, hi, strict=True)), method="L-BFGS-B",
+                         options={"maxiter": 5000, "ftol": 1e-15, "gtol": 1e-12})
+                for x0 in (tau, np.clip(tau_cmd, lo, hi), 0.5 * (lo + hi))), key=lambda r: r.fun)
+    assert objective(tau) <= best.fun * (1.0 + 1e-7), (objective(tau), best.fun)
+
+
+@pytest.mark.parametrize("rate", [1000.0, 500.0])
+def test_a_category_2_hold_stays_at_rest(rate, panda):
+    """Category-2 stops every second of a Panda's limit-reaching sweeps (reset after 0.4 s, the
+    sweeps go on): from 50 ms into each hold, no joint moves faster than 10 % of its v_max.
+    Regression: the hold's barrier QP tracked the motion of the *clipped* PD torque; while the
+    torque still ramped from braking, that motion was an acceleration away from rest, and holding
+    it swung the shoulder up to 0.99 v_max for a second (and, in a 30 s 1 kHz run, into a
+    self-collision: the stop controller has no collision rows)."""
+    from tether.runtime.mujoco_backend import MujocoTwin
+    from tether.runtime.policies import Observation, SinePolicy
+
+    twin = MujocoTwin(panda, control_dt=1.0 / rate)
+    twin.start()
+    layer = SafetyLayer(panda, dt=1.0 / rate)
+    policy = SinePolicy(panda)
+    policy.reset()
+    per_s = int(rate)
+    held, fastest, holding_ticks = 0, 0.0, 0
+    for k in range(12 * per_s):
+        state = twin.read()
+        tau = policy.act(Observation(state.q, state.dq, state.tau_measured, k / rate, k, panda))
+        if k % per_s == per_s - 1:
+            layer.stop(2, "operator stop", now=k / rate)
+        cmd = layer.filter(state.q, state.dq, tau, now=k / rate)
+        if cmd.report.mode == "stopped":
+            held += 1
+            if held > 0.05 * rate:
+                holding_ticks += 1
+                fastest = max(fastest, float(np.max(np.abs(state.dq) / layer.v_max)))
+            if held > 0.4 * rate:
+                layer.reset()
+                held = 0
+        twin.write(cmd.tau, brake=cmd.report.brake)
+    assert holding_ticks > 9 * 0.3 * rate  # every stop reached its hold
+    assert fastest <= 0.1, f"a joint reached {fastest:.2f} x v_max while holding"
