@@ -8,9 +8,10 @@ Timing (as ros2_control does it):
   logged, and the loop skips ahead to the next whole period boundary: no burst of catch-up ticks.
   A simulated plant is told (``backend.advance(periods)``, timed in the next tick's read): it runs
   the skipped periods with the last torque held, as real actuators would.
-- :class:`RealTimeClock` sleeps until ~250 us before the deadline and spins for the rest (Linux
-  wakes a sleeper 50-100 us late); :class:`SimulatedClock` releases the next tick at once and its
-  time advances by exactly one period per tick (sim runs, tests).
+- :class:`RealTimeClock` sleeps until ``spin_s`` (default 250 us) before the deadline and spins for
+  the rest (Linux wakes a sleeper 50-100 us late; ``spin_s`` = the period never sleeps);
+  :class:`SimulatedClock` releases the next tick at once and its time advances by exactly one
+  period per tick (sim runs, tests).
 - Stage times (read, policy, safety, write, record, and monitor when a violation monitor is attached)
   and the tick total go into preallocated arrays; the summary gives p50/p99/max in us. The tick
   total is the compute time of the tick; the recorder's batch sending (``service``) runs afterwards
