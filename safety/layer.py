@@ -554,9 +554,11 @@ class SafetyLayer:
             return self._stop_command(tau, tau_cmd, "stopped", reason)
         # Braking (both categories): a path-preserving stop, joints close to a limit braking harder
         # (see kernels.stop_acceleration); while the box cannot give it yet, the torque in the box
-        # closest to it in acceleration. No barrier rows here: braking is what they ask for, and a
-        # QP switching between meeting and missing them chatters against the rate limit. Holding
-        # (category 2): gravity compensation plus a PD law on the stop posture, within the box.
+        # closest to it in acceleration. Where that torque would break a position or velocity
+        # barrier (a stop issued while a joint runs into its limit: the path-preserving braking is
+        # shared by every joint and can be too gentle for that one), the torque closest to the
+        # braking that keeps them (or misses them least). Holding (category 2): gravity
+        # compensation plus a PD law on the stop posture, within the box, barriers kept alike.
         friction = self.robot.friction
         if st.phase == "braking":
             qdd_des, weight, inside = kernels.stop_acceleration(s.M, s.h_rigid, s.dq, lo, hi, s.positions, self.q_min,
@@ -570,6 +572,11 @@ class SafetyLayer:
                                             qdd_target=qdd_des, qdd_weight=weight)
                 if ok:
                     tau = tau_ls
+            qdd = s.Minv @ tau + s.qdd_free
+            if np.any(qdd < qlo) or np.any(qdd > qhi):
+                ok, tau_b, _ = self._solve(s, tau, lo, hi, qlo, qhi, None, qdd_target=qdd_des, qdd_weight=weight)
+                if ok:
+                    tau = tau_b
         else:
             err = s.positions - st.hold_positions  # type: ignore[operator]
             qdd_des = -self.config.hold_stiffness * err - self.config.hold_damping * s.dq

@@ -671,3 +671,17 @@ def test_a_category_2_hold_stays_at_rest(rate, panda):
         twin.write(cmd.tau, brake=cmd.report.brake)
     assert holding_ticks > 9 * 0.3 * rate  # every stop reached its hold
     assert fastest <= 0.1, f"a joint reached {fastest:.2f} x v_max while holding"
+
+
+@pytest.mark.parametrize("category", [1, 2])
+@pytest.mark.parametrize("attack", ["limits", "bang-bang"])
+def test_operator_stops_while_a_joint_runs_at_its_limit_keep_the_limit(attack, category, robot_factory):
+    """An operator stop every 173 ticks while the attack drives the double pendulum's joints into
+    their limits at 250 Hz: the stop's braking keeps the position and velocity barriers (the
+    torque closest to the path-preserving braking that meets them). Regression: the braking had
+    no barrier rows, and a stop issued while a joint ran into its limit let it 1.1 mrad past."""
+    robot = robot_factory("double_pendulum")
+    stops = dict.fromkeys(range(150, 2000, 173), category)
+    res = run_campaign(robot, attack, ticks=2000, rate_hz=250.0, seed=7, stops_at=stops)
+    assert res.stops_by_cause.get("user", 0) >= 5
+    assert res.total_violations == 0, res.first_violations
