@@ -177,3 +177,16 @@ def test_inspect_web_serves_on_loopback_only(tmp_path, capsys) -> None:
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=30)
     assert f"open http://127.0.0.1:{web}/?url=" in err
+
+
+def test_fuzz_with_operator_stops(capsys) -> None:
+    """`tether fuzz --stop-every N`: operator stops (categories 1 and 2 in turn) while the attack
+    drives the arm, each reset once it ended; the guarantee holds through them (exit 0)."""
+    rc = tether("fuzz", "--robot", "double_pendulum", "--attack", "limits", "--ticks", "900", "--rate", "250",
+                "--seed", "7", "--stop-every", "173", "--json")
+    d = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rc == 0, d["first_violations"]
+    assert d["stops_by_cause"].get("user", 0) == 5
+    assert sum(d["violations"].values()) == 0
+    assert tether("fuzz", "--robot", "panda", "--ticks", "10", "--stop-every", "-1") == 2
+    assert "--stop-every must be >= 0" in capsys.readouterr().err

@@ -18,6 +18,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--physics-dt", type=float, default=0.001, help="physics step in s, 1 ms or finer")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--safety-config", help="SafetyConfig TOML")
+    p.add_argument("--stop-every", type=int, default=0, metavar="TICKS",
+                   help="also an operator stop every TICKS ticks while the attack drives the arm, categories "
+                        "1 and 2 in turn (reset once it has ended, and the attack goes on); default: none")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
 
@@ -33,6 +36,8 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError("--ticks must be >= 1")
     if not 250.0 <= args.rate <= 1000.0:
         raise CommandError(f"--rate {args.rate:g} Hz is outside 250-1000 Hz")
+    if args.stop_every < 0:
+        raise CommandError("--stop-every must be >= 0 (0: no operator stops)")
     if not 0 < args.physics_dt <= 0.001:
         raise CommandError("--physics-dt must be in (0, 0.001] s")
     steps = round(1.0 / args.rate / args.physics_dt)
@@ -42,8 +47,12 @@ def run(args: argparse.Namespace) -> int:
     config = SafetyConfig.from_toml(args.safety_config) if args.safety_config else None
     if not args.json:
         info(f"fuzzing {robot.name} with '{args.attack}' for {args.ticks} ticks at {args.rate:g} Hz ...")
+    stops = None
+    if args.stop_every:
+        ticks = range(args.stop_every, args.ticks, args.stop_every)
+        stops = {t: 1 + (n % 2) for n, t in enumerate(ticks)}
     res = run_campaign(robot, args.attack, ticks=args.ticks, rate_hz=args.rate, seed=args.seed,
-                       physics_dt=args.physics_dt, config=config)
+                       physics_dt=args.physics_dt, config=config, stops_at=stops)
     d = res.as_dict()
     if args.json:
         emit_json(d)
