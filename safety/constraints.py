@@ -117,12 +117,15 @@ class CollisionRows:
     h: np.ndarray  # (m,)
     pairs: np.ndarray  # (m,) pair indices into robot.collision.pairs
     scale: np.ndarray  # (m,) planned braking deceleration of each row (m/s^2), to measure a miss
-    full: object = None  # () -> h of the same rows planned with all the braking the limits give (lazy)
+    full: object = None  # () -> (h, t_stop, room) of the same rows with all the braking the limits give (lazy)
 
 
 #: a missed collision row is infeasible only if full braking cannot keep the pair this fraction of
 #: its clearance apart (see SelfCollisionBarrier.inequalities)
 FULL_CLEARANCE_FRACTION = 0.5
+#: ... and only if what the miss can cost in distance exceeds this fraction of the room the pair
+#: has left to that distance (see SafetyLayer._solve)
+NEGLIGIBLE_MISS_FRACTION = 1e-2
 #: the temporal coherence computes one stale pair afresh every this many calls (round robin)
 REFRESH_EVERY = 4
 #: Pinocchio's one-DOF joint models (shortname) by kind, for the coherence levers
@@ -308,28 +311,30 @@ class SelfCollisionBarrier:
         near = self._idx_buf[:n_near].copy()
         Pa, Pb, N = self.closest_points(near, data, s)
         sa, sb, dmin = self._support_a[near], self._support_b[near], self.d_min[near]
-        G, h, scale = kernels.collision_rows(data.J, data.dJ, s.dq, sa, sb, Pa, Pb, N, dist[near], dmin,
+        G, h, scale, _ = kernels.collision_rows(data.J, data.dJ, s.dq, sa, sb, Pa, Pb, N, dist[near], dmin,
                                              self._tau_max, self._rate_max, s.jump, s.qdd_prev, s.Minv, s.qdd_free,
                                              self.braking_fraction, s.dt)
         # data changes by the time full() may run; copies in Pinocchio's (Fortran) order, so that
         # collision_rows is called with one array type (each type is one more compiled version)
         J, dJ = data.J.copy(order="F"), data.dJ.copy(order="F")
 
-        def full(keep: np.ndarray) -> np.ndarray:
+        def full(keep: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             """The same rows with all the braking the limits give (no planning headroom), keeping
             the pairs FULL_CLEARANCE_FRACTION x their clearance apart: what the layer checks before
-            calling a miss infeasible; computed only when a row is missed.
+            calling a miss infeasible; computed only when a row is missed. Returns (h, how long
+            that braking takes to end each pair's approach (s), the room each pair has left to
+            that distance (m)).
 
             The clearance is a margin, not the limit (the hulls must not touch): a pair parked at
             its clearance while the arm slides along it sees its closest features switch (a hull is
             a polytope: the normal jumps), so its approach speed can jump from 0 to some cm/s with
             no distance left, which no torque undoes in one tick. Braking that eats a few um of
             the margin is no reason to stop the robot; eating half of it is."""
-            _, h_full, _ = kernels.collision_rows(J, dJ, s.dq, sa[keep], sb[keep], Pa[keep], Pb[keep], N[keep],
-                                                  dist[near][keep], FULL_CLEARANCE_FRACTION * dmin[keep],
-                                                  self._tau_max, self._rate_max, s.jump, s.qdd_prev, s.Minv,
-                                                  s.qdd_free, 1.0, s.dt)
-            return h_full
+            d_keep, d_full = dist[near][keep], FULL_CLEARANCE_FRACTION * dmin[keep]
+            _, h_full, _, t_full = kernels.collision_rows(J, dJ, s.dq, sa[keep], sb[keep], Pa[keep], Pb[keep],
+                                                          N[keep], d_keep, d_full, self._tau_max, self._rate_max,
+                                                          s.jump, s.qdd_prev, s.Minv, s.qdd_free, 1.0, s.dt)
+            return h_full, t_full, d_keep - d_full
         # A pair whose distance no joint can change at this configuration (|Jd| ~ 0, e.g. two links
         # on either side of a joint whose axis passes through both closest points) gives a row
         # 0 tau <= h that no torque can help: drop it; it comes back as soon as Jd grows. Rows that

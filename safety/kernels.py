@@ -394,6 +394,11 @@ def collision_rows(J, dJ, dq, support_a, support_b, Pa, Pb, N, dist, d_min, tau_
     direction, w = Jd M^-1: a = frac (sum_k |w_k| tau_max_k - |Jd qdd_free|) (the whole torque
     budget turned to pulling the pair apart, less what holding the arm takes), jerk frac
     sum_k |w_k| rate_max_k; frac leaves the rest for the joints' own barriers.
+
+    Also returns, per row, how long that braking takes to end the pair's approach (s): reversing
+    the approach acceleration at the jerk bound, then braking the approach speed,
+    ``(max(u_now, 0) + a) / j + max(v, 0) / a`` (what a miss of the row can cost, see
+    SafetyLayer._solve).
     """
     m = dist.shape[0]
     n = dq.shape[0]
@@ -401,6 +406,7 @@ def collision_rows(J, dJ, dq, support_a, support_b, Pa, Pb, N, dist, d_min, tau_
     G = np.empty((m, n))
     h = np.empty(m)
     scale = np.empty(m)
+    t_stop = np.empty(m)
     for r in range(m):
         c = c_all[r]
         v_app = 0.0
@@ -427,7 +433,8 @@ def collision_rows(J, dJ, dq, support_a, support_b, Pa, Pb, N, dist, d_min, tau_
         # -(Jd (Minv tau + qdd_free) + c) <= u  <=>  (-Jd Minv) tau <= u + Jd qdd_free + c
         h[r] = u + c + hold
         scale[r] = a_d
-    return G, h, scale
+        t_stop[r] = (max(u_now, 0.0) + a_d) / j_d + max(v_app, 0.0) / a_d
+    return G, h, scale, t_stop
 
 
 # ---------------------------------------------------------------------------- the layer's fused steps

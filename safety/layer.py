@@ -38,6 +38,7 @@ from tether.robots import Robot
 from . import kernels
 from .config import SafetyConfig
 from .constraints import (
+    NEGLIGIBLE_MISS_FRACTION,
     CollisionRows,
     PositionBarrier,
     SelfCollisionBarrier,
@@ -460,7 +461,7 @@ class SafetyLayer:
         _, _, flo, fhi, _, _, _, _ = kernels.tick_bounds(s.positions, s.dq, s.qdd_prev, self.q_min, self.q_max,
                                                          self._v_plan, self.v_max, a_full, j_full, s.jump, s.dt,
                                                          s.tau_prev, self.rate_max, self.tau_max, 1.0, 1.0)
-        h_full = rows.full() if has_rows else np.zeros(0)  # type: ignore[union-attr]
+        h_full, t_full, room = rows.full() if has_rows else (np.zeros(0), np.zeros(0), np.zeros(0))  # type: ignore[union-attr]
         n_pairs = len(h_full)
         full_hi = np.concatenate([fhi - s.qdd_free, h_full])
         full_lo = np.concatenate([flo - s.qdd_free, np.full(n_pairs, -1e30)])
@@ -481,9 +482,17 @@ class SafetyLayer:
         qdd = A @ x + s.qdd_free
         viol = float(np.max(np.maximum(qdd - fhi, flo - qdd) / np.maximum(a_full, 1.0)))
         if has_rows:
-            miss = (rows.G @ x - h_full) / np.maximum(rows.scale / self.config.collision_braking_fraction,
-                                                      1.0)  # type: ignore[union-attr]
-            viol = max(viol, float(np.max(miss)))
+            short = rows.G @ x - h_full  # m/s^2 of approach deceleration short of each full row
+            miss = short / np.maximum(rows.scale / self.config.collision_braking_fraction, 1.0)  # type: ignore[union-attr]
+            # What a miss can cost in distance: the approach speed it adds this tick (short * dt),
+            # carried until full braking has ended the approach (t_full, + this tick). Below
+            # NEGLIGIBLE_MISS_FRACTION of the pair's room to its full-row distance it is no reason
+            # to stop (e.g. a pair 50 mm away whose approach acceleration, from the arm's speed,
+            # its weak torque authority cannot reverse within the jerk-limited plan): the next
+            # tick plans again from the state it leads to, with the room it leaves.
+            cost = np.maximum(short, 0.0) * s.dt * (t_full + s.dt)
+            negligible = cost <= NEGLIGIBLE_MISS_FRACTION * np.maximum(room, 0.0)
+            viol = max(viol, float(np.max(np.where(negligible, 0.0, miss))))
         return True, x, max(viol, 0.0)
 
     def _names_of(self, codes: np.ndarray, rows: CollisionRows | None) -> tuple[str, ...]:

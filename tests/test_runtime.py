@@ -109,6 +109,18 @@ def test_sine_sweeps_keep_going_without_an_infeasible_stop(panda) -> None:
     assert summary.violations == dict.fromkeys(summary.violations, 0), summary.first_violations
 
 
+def test_ur5_sweeps_go_on_past_a_far_pair_whose_approach_they_cannot_reverse_at_once(robot_factory) -> None:
+    """Regression: UR5 sweeps at 1 kHz stopped ("infeasible") after 1.27 s. The missed row was the
+    full-braking row of forearm~ee_link, 48 mm apart (10 mm clearance), barely approaching (4 mm/s),
+    whose torque authority (0.35 m/s^2) cannot reverse the approach acceleration that the arm's own
+    speed gives it within the jerk-limited plan: short by 0.2 m/s^2 for a tick, which can cost at
+    most 23 um of its 43 mm of room. Such a miss (under 1 % of the room) is no reason to stop now."""
+    ur5 = robot_factory("ur5")
+    summary = make_run(ur5, SinePolicy(ur5), rate=1000.0).run(duration_s=4.0)
+    assert summary.stops == [], summary.stops
+    assert summary.violations == dict.fromkeys(summary.violations, 0), summary.first_violations
+
+
 def test_recording_verifies_and_has_one_row_per_tick(panda, sine_run) -> None:
     summary, path = sine_run
     ok, message = verify_rrd(path)
