@@ -428,7 +428,8 @@ class SafetyLayer:
         ``target`` (a torque) would cause.
 
         Returns (solved, tau, violation): violation is the largest amount by which a barrier row is
-        missed, as a fraction of that row's planned braking deceleration (0 when all hold).
+        missed, as a fraction of that row's planned braking deceleration (0 when all hold; a pair
+        row's miss counts only if what it can cost in distance is not negligible, see below).
         """
         A = s.Minv
         nv = self.nv
