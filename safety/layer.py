@@ -582,28 +582,22 @@ class SafetyLayer:
                                             qdd_target=qdd_des, qdd_weight=weight)
                 if ok:
                     tau = tau_ls
-            qdd = s.Minv @ tau + s.qdd_free
-            if np.any(qdd < qlo) or np.any(qdd > qhi):
-                ok, tau_b, _ = self._solve(s, tau, lo, hi, qlo, qhi, None, qdd_target=qdd_des, qdd_weight=weight)
-                if ok:
-                    tau = tau_b
         else:
             err = s.positions - st.hold_positions  # type: ignore[operator]
             qdd_des = -self.config.hold_stiffness * err - self.config.hold_damping * s.dq
+            weight = None
             # friction would hold a joint a little off its hold posture: push through it when off by > 1 mrad
             tau = np.clip(s.M @ qdd_des + s.h_rigid - friction * np.tanh(err / 1e-3), lo, hi)
-            # The hold starts when the joints pass through rest, possibly while the rate-limited
-            # torque is still ramping: a joint near a limit can swing back toward it. The position
-            # and velocity barriers (bounds on qdd) still apply: where the PD law would break them,
-            # take the torque closest to the PD law's acceleration that keeps them. (Closest to the
-            # motion of its *clipped* torque it must not be: while the torque ramps, the clipping
-            # and the arm's coupling make that motion an acceleration away from rest, and holding
-            # it swung a Panda's shoulder up to v_max for a second after a stop.)
-            qdd = s.Minv @ tau + s.qdd_free
-            if np.any(qdd < qlo) or np.any(qdd > qhi):
-                ok, tau_b, _ = self._solve(s, tau, lo, hi, qlo, qhi, None, qdd_target=qdd_des)
-                if ok:
-                    tau = tau_b
+        # Both phases: the position and velocity barriers (bounds on qdd) still apply. Where the
+        # torque would break them, take the torque closest to the law's *acceleration* that keeps
+        # them. (Closest to the motion of the clipped torque it must not be: while the torque still
+        # ramps from braking, the clipping and the arm's coupling make that motion an acceleration
+        # away from rest, and holding it swung a Panda's shoulder up to v_max for a second.)
+        qdd = s.Minv @ tau + s.qdd_free
+        if np.any(qdd < qlo) or np.any(qdd > qhi):
+            ok, tau_b, _ = self._solve(s, tau, lo, hi, qlo, qhi, None, qdd_target=qdd_des, qdd_weight=weight)
+            if ok:
+                tau = tau_b
         self.tau_prev = tau
         mode = "stopping" if st.phase == "braking" else "stopped"
         return self._stop_command(tau, tau_cmd, mode, reason)
