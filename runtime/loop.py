@@ -48,6 +48,7 @@ import numpy as np
 from tether.robots.errors import TetherError
 
 from .backend import Backend, BackendFault, PeriodicBackend
+from .cpu_latency import CpuLatencyRequest
 from .policies import Observation, Policy
 from .recorder import OVERRUN_PREFIX, STAGES
 
@@ -124,6 +125,9 @@ class Clock(abc.ABC):
     def start(self) -> None:
         self.index = self.overruns = self.skipped = 0
 
+    def stop(self) -> None:  # noqa: B027 - optional hook, most clocks hold nothing
+        """The run is over (the loop calls it however the run ended): release what ``start`` took."""
+
     @abc.abstractmethod
     def now(self) -> float:
         """Seconds since start on this clock's timeline."""
@@ -156,18 +160,31 @@ class SimulatedClock(Clock):
 
 
 class RealTimeClock(Clock):
-    """Wall-clock deadlines from ``time.perf_counter_ns``: sleep, then spin the last ``spin_s``."""
+    """Wall-clock deadlines from ``time.perf_counter_ns``: sleep, then spin the last ``spin_s``.
+
+    From ``start`` to ``stop`` it holds a PM QoS request that keeps every CPU's wake-up latency
+    within ``cpu_latency_us`` (default 0: idle CPUs poll instead of halting; None: no request), see
+    :mod:`tether.runtime.cpu_latency`. Where it cannot be held (no permission), ``cpu_latency.status``
+    says why and nothing else changes.
+    """
 
     realtime = True
 
-    def __init__(self, rate_hz: float, spin_s: float = 250e-6) -> None:
+    def __init__(self, rate_hz: float, spin_s: float = 250e-6, cpu_latency_us: int | None = 0) -> None:
         super().__init__(rate_hz)
         self.spin_ns = int(spin_s * 1e9)
         self.t0_ns = 0
+        self.cpu_latency = CpuLatencyRequest(cpu_latency_us) if cpu_latency_us is not None else None
 
     def start(self) -> None:
         super().start()
+        if self.cpu_latency is not None:
+            self.cpu_latency.acquire()
         self.t0_ns = time.perf_counter_ns()
+
+    def stop(self) -> None:
+        if self.cpu_latency is not None:
+            self.cpu_latency.release()
 
     def now(self) -> float:
         return (time.perf_counter_ns() - self.t0_ns) * 1e-9
@@ -236,6 +253,7 @@ class RunSummary:
     service_us: dict[str, float] | None = None
     mean_us: dict[str, float] = field(default_factory=dict)  # per stage, "service" and "tick" (us)
     stop_times_s: list[float] = field(default_factory=list)  # clock time of each stop in ``stops`` (s)
+    cpu_latency: str | None = None  # real time: the PM QoS request's status during the run (RealTimeClock)
 
     @property
     def realtime_factor(self) -> float | None:
@@ -374,6 +392,7 @@ class ControlLoop:
             try:
                 return self._run(n_target, by_ticks)
             finally:
+                self.clock.stop()
                 try:
                     self.backend.stop()  # first: its shutdown (zero torque, exit motor mode) goes in the log
                 finally:
@@ -471,6 +490,8 @@ class ControlLoop:
         later: list[tuple[str, str, str, int, float]] = []
         overshoot_s = 0.0  # how far recorder sends ran past their budget, decaying (s)
         clock.start()
+        latency_request = getattr(clock, "cpu_latency", None)
+        cpu_latency = latency_request.status if latency_request is not None else None
         k = 0
         while k < cap:
             # ---------------------------------------------------------- end conditions, signals
@@ -670,7 +691,7 @@ class ControlLoop:
             stop_reached_rest=reached_rest, policy_errors=policy_errors, policy_late=policy_late, faults=faults,
             margins=mon.margins.as_dict() if mon is not None else None,
             first_violations=dict(mon.first) if mon is not None else {}, service_us=service, mean_us=mean_us,
-            stop_times_s=stop_times,
+            stop_times_s=stop_times, cpu_latency=cpu_latency,
         )
 
 

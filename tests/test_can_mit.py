@@ -21,7 +21,9 @@ from tether.runtime.can import (
     PositionUnwrapper,
     ReplyError,
     SpecialFrame,
+    TorqueCommandEncoder,
     classify_special,
+    command_values,
     custom_model,
     decode_command,
     decode_reply,
@@ -197,6 +199,28 @@ def test_command_round_trip_every_model(model: MotorModel, data: st.DataObject) 
     kd_tol_steps = 2 if frame[:6] == b"\xff" * 6 and frame[6] == 0xEF else 1
     assert cmd.kd <= min(max(kd, 0.0), model.kd_max) + 1e-9
     assert cmd.kd >= min(max(kd, 0.0), model.kd_max) - kd_tol_steps * model.step("kd") - 1e-9
+
+
+@pytest.mark.parametrize("model", MODELS, ids=MODEL_IDS)
+@settings(max_examples=100, deadline=None)
+@given(data=st.data())
+def test_torque_encoder_and_command_values_match_the_full_codec(model: MotorModel, data: st.DataObject) -> None:
+    """The controller's torque-mode encoder and the simulated motor's unchecked decode are the full
+    codec's results byte for byte / bit for bit (they only skip work that cannot change them)."""
+    span = 2.0 * model.t_max
+    t = data.draw(st.floats(-model.t_max - 0.2 * span, model.t_max + 0.2 * span, allow_nan=False))
+    frame = encode_command(model, 0.0, 0.0, 0.0, 0.0, t)
+    assert TorqueCommandEncoder(model)(t) == frame
+    def f(hi: float, lo: float | None = None) -> float:
+        lo = -hi if lo is None else lo
+        return data.draw(st.floats(lo - 0.2 * (hi - lo), hi + 0.2 * (hi - lo), allow_nan=False))
+
+    any_frame = encode_command(model, f(model.p_max), f(model.v_max), f(model.kp_max, 0.0), f(model.kd_max, 0.0),
+                               f(model.t_max))
+    c = decode_command(model, any_frame)
+    assert command_values(model, any_frame) == (c.position, c.velocity, c.kp, c.kd, c.torque)
+    with pytest.raises(ValueError, match="t is NaN"):
+        TorqueCommandEncoder(model)(math.nan)
 
 
 def test_command_rejects_nan_and_bad_frames() -> None:

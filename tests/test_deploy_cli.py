@@ -44,6 +44,8 @@ def tether(*argv: str) -> int:
     (["--latency", "1.5"], "--latency must be an integer"),
     (["--mass-scale", "-2"], "--mass-scale must be >= 0"),
     (["--safety-config", "missing.toml"], "no such file"),
+    (["--cpu-latency-us", "-5"], "--cpu-latency-us must be >= 0"),
+    (["--cpu-latency-us", "fast"], "--cpu-latency-us 'fast' is not a number"),
 ])
 def test_bad_arguments_exit_2_with_one_line_before_anything_moves(argv, message, tmp_path, monkeypatch,
                                                                   capsys) -> None:
@@ -190,3 +192,15 @@ def test_fuzz_with_operator_stops(capsys) -> None:
     assert sum(d["violations"].values()) == 0
     assert tether("fuzz", "--robot", "panda", "--ticks", "10", "--stop-every", "-1") == 2
     assert "--stop-every must be >= 0" in capsys.readouterr().err
+
+
+def test_realtime_deploy_says_whether_it_holds_the_cpu_latency_request(tmp_path, monkeypatch, capsys) -> None:
+    monkeypatch.chdir(tmp_path)
+    base = ["deploy", "--robot", "double_pendulum", "--policy", "hold", "--rate", "250", "--duration", "0.2",
+            "--realtime", "--no-log"]
+    assert tether(*base) == 0
+    out = capsys.readouterr().out
+    assert "CPU wake-up latency request: held: CPU wake-up latency <= 0 us" in out or \
+        "CPU wake-up latency request: not held: cannot open /dev/cpu_dma_latency" in out, out
+    assert tether(*base, "--cpu-latency-us", "off") == 0
+    assert "CPU wake-up latency request" not in capsys.readouterr().out

@@ -6,6 +6,7 @@ Fault injection uses real subclasses of the real backend and policies, not stand
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -14,6 +15,7 @@ import pytest
 
 from tether.robots import SUPPORTED
 from tether.runtime.backend import BackendFault, JointState
+from tether.runtime.cpu_latency import DEVICE, CpuLatencyRequest, current_latency_us
 from tether.runtime.loop import (
     ControlLoop,
     LoopConfigError,
@@ -273,6 +275,46 @@ def test_realtime_clock_keeps_absolute_deadlines_and_skips_whole_periods() -> No
     assert np.median(late) < 500  # on time, typically ~5-60 us
     # no drift: the last release is still t0 + index * P (lateness does not grow along the run)
     assert np.median(late[-50:]) < np.median(late[:50]) + 500
+    clock.stop()
+
+
+def test_cpu_latency_request_is_refused_cleanly_and_validated(tmp_path: Path) -> None:
+    missing = CpuLatencyRequest(0, path=str(tmp_path / "no-such-device"))
+    assert missing.acquire() is False and not missing.held
+    assert "no-such-device" in missing.status and missing.status.startswith("not held")
+    missing.release()  # nothing held: a no-op
+    for bad in (-1, 1.5, True, "0"):
+        with pytest.raises(ValueError, match="latency"):
+            CpuLatencyRequest(bad)  # type: ignore[arg-type]
+
+
+def test_a_realtime_run_holds_the_cpu_latency_request_only_while_it_runs(robot_factory) -> None:
+    """RealTimeClock keeps idle CPUs polling (PM QoS 0 us) from the first tick to the end of the run,
+    where the device lets this process write it, and says why not where it does not."""
+    from tether.tools.deploy_cmd import make_loop
+
+    robot = robot_factory("double_pendulum")
+    before = current_latency_us()
+    loop, _ = make_loop(robot, "hold", 250.0, realtime=True, log_path=None, monitor=False)
+    inner, seen = loop.policy, []
+
+    class Probe:
+        def reset(self) -> None:
+            inner.reset()
+
+        def act(self, obs: object) -> np.ndarray:
+            seen.append(current_latency_us())
+            return inner.act(obs)
+
+    loop.policy = Probe()  # type: ignore[assignment]
+    s = loop.run(duration_s=0.2)
+    assert s.realtime and s.ticks >= 40
+    if os.access(DEVICE, os.W_OK):
+        assert s.cpu_latency == "held: CPU wake-up latency <= 0 us"
+        assert seen[-20:] == [0] * 20  # during the run (the first call is the warm-up, before it)
+        assert current_latency_us() == before  # released at the end
+    else:
+        assert s.cpu_latency is not None and s.cpu_latency.startswith("not held") and DEVICE in s.cpu_latency
 
 
 # --------------------------------------------------------------------------- backend and perturbations

@@ -49,6 +49,7 @@ def _can_run(robot: Any, rate: float, seconds: float, policy: str) -> dict[str, 
     mm = override_buses(mm, channels={n: f"bench-{n}-{run}" for n in mm.buses})
     sim = HilSimulator(robot, mm, rate)
     sim.start()
+    sim_latency = sim.cpu_latency.status if sim.cpu_latency is not None else None
     try:
         backend = CanBackend(robot, mm, rate, startup_timeout_s=0.2)
         layer = SafetyLayer(backend.safety_robot, dt=1.0 / rate)
@@ -75,6 +76,7 @@ def _can_run(robot: Any, rate: float, seconds: float, policy: str) -> dict[str, 
         "faults": st["faults"],
         "stops": s.stops,
         "simulator_lag_events": sim.lag_events,
+        "cpu_latency": {"controller": s.cpu_latency, "simulated_motors": sim_latency},
         "bus_load": st["bus_load"],
     }
 

@@ -65,6 +65,7 @@ def _one(robot: Any, policy: str, rate: float, seconds: float, realtime: bool, l
         "stops": s.stops,
         "interventions_total": s.interventions["total"],
         "_mean": s.mean_us,
+        "cpu_latency": s.cpu_latency,
         "log_bytes": log.stat().st_size if log is not None and log.exists() else None,
     }
 

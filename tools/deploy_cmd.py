@@ -58,6 +58,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--realtime", action="store_true", help="run on the wall clock (default: simulated time, "
                                                              "as fast as possible)")
     p.add_argument("--log", metavar="PATH.rrd", help="recording path (default runs/<robot>-<policy>-<time>.rrd)")
+    p.add_argument("--cpu-latency-us", default="0", metavar="US|off", help=CPU_LATENCY_HELP)
     p.add_argument("--no-log", action="store_true", help="do not record")
     p.add_argument("--spawn", action="store_true", help="also stream to a Rerun viewer started on 127.0.0.1")
     p.add_argument("--connect", metavar="URL", help="also stream to a viewer at rerun+http://127.0.0.1:PORT/proxy")
@@ -84,6 +85,18 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 # ------------------------------------------------------------------------ argument checks
+
+
+CPU_LATENCY_HELP = ("real time: while the run lasts, hold a Linux PM QoS request that keeps every CPU's wake-up "
+                    "latency within US microseconds (default 0: idle CPUs poll instead of halting; off: no "
+                    "request); needs write access to /dev/cpu_dma_latency, else the summary says it is not held")
+
+
+def cpu_latency_arg(value: str | None) -> int | None:
+    """``--cpu-latency-us``: microseconds (an integer >= 0) or ``off`` (None)."""
+    if value is None or value.strip().lower() == "off":
+        return None
+    return number(value, "--cpu-latency-us", nonneg=True, integer=True)  # type: ignore[return-value]
 
 
 def number(value: str | None, flag: str, *, positive: bool = False, nonneg: bool = False,
@@ -171,7 +184,7 @@ def make_loop(robot: Robot, policy_spec: str, rate_hz: float, *, realtime: bool 
               log_path: Path | None = None, safety_config: Any = None, seed: int = 0, physics_dt: float = 0.001,
               perturbations: Perturbations | None = None, monitor: bool = True, spawn: bool = False,
               connect_url: str | None = None, policy_budget_s: float | None = None, stop_timeout_s: float = 5.0,
-              progress: Any = None, run_info: dict[str, Any] | None = None,
+              progress: Any = None, run_info: dict[str, Any] | None = None, cpu_latency_us: int | None = 0,
               log_robot: bool = True) -> tuple[ControlLoop, Recorder | None]:
     """The loop of one deploy on the MuJoCo twin (also used by `tether bench loop`)."""
     from tether.runtime.loop import ControlLoop, RealTimeClock, SimulatedClock, constraint_names, make_recorder_stages
@@ -202,7 +215,8 @@ def make_loop(robot: Robot, policy_spec: str, rate_hz: float, *, realtime: bool 
     # wait; Rerun's encoder is native), and a core that never sleeps keeps its caches and clock up:
     # `tether bench loop`-style A/B, 1 kHz sine, 6 s runs alternating: tick p50 -13 %, overruns
     # about half. The CAN backend keeps the short spin: its simulated motors are threads here.
-    clock = RealTimeClock(rate_hz, spin_s=period) if realtime else SimulatedClock(rate_hz)
+    clock = (RealTimeClock(rate_hz, spin_s=period, cpu_latency_us=cpu_latency_us) if realtime
+             else SimulatedClock(rate_hz))
     loop = ControlLoop(backend, policy, layer, rate_hz, recorder=rec, monitor=mon, clock=clock,
                        policy_budget_s=policy_budget_s, stop_timeout_s=stop_timeout_s, progress=progress)
     return loop, rec
@@ -232,6 +246,7 @@ def run_deploy(args: argparse.Namespace) -> int:
     seed = number(args.seed, "--seed", nonneg=True, integer=True)
     budget = number(args.policy_budget, "--policy-budget", positive=True)
     stop_timeout = number(args.stop_timeout, "--stop-timeout", nonneg=True)
+    cpu_latency = cpu_latency_arg(args.cpu_latency_us)
     perturbations = perturbations_from_args(args)
     if args.no_log and args.log:
         raise CommandError("--log and --no-log contradict each other")
@@ -262,7 +277,8 @@ def run_deploy(args: argparse.Namespace) -> int:
         loop, rec = make_loop(robot, args.policy, rate, realtime=args.realtime, log_path=log_path,
                               safety_config=safety_config, seed=seed, physics_dt=physics_dt,
                               perturbations=perturbations, spawn=args.spawn, connect_url=args.connect,
-                              policy_budget_s=budget, stop_timeout_s=stop_timeout, progress=progress)
+                              policy_budget_s=budget, stop_timeout_s=stop_timeout, progress=progress,
+                              cpu_latency_us=cpu_latency)
         if not args.json:
             where = f" -> {log_path}" if log_path else ""
             info(f"deploy: {robot.name}, policy {args.policy}, {rate:g} Hz, {duration:g} s on the MuJoCo twin "
@@ -341,7 +357,8 @@ def run_deploy_can(args: argparse.Namespace) -> int:
     progress = None if args.json else _progress_printer(duration)
     loop, backend, rec = hil_cmd.build_can_loop(
         robot, mm, rate, args.policy, realtime=True, log_path=log_path, can_log=can_log, safety_config=safety_config,
-        seed=seed, stale_ticks=stale, policy_budget_s=budget, stop_timeout_s=stop_timeout, progress=progress)
+        seed=seed, stale_ticks=stale, policy_budget_s=budget, stop_timeout_s=stop_timeout, progress=progress,
+        cpu_latency_us=cpu_latency_arg(args.cpu_latency_us))
     try:
         if not args.json:
             buses = ", ".join(f"{b.name} ({b.interface} {b.channel}, {backend.bus_loads[b.name] * 100:.0f} %)"
@@ -390,6 +407,8 @@ def print_summary(s: RunSummary, realtime: bool) -> None:
         print(f"interrupted by {s.interrupted}: controlled stop, {rest}")
     print(f"tick compute: {_fmt_us(s.tick_us)}; overruns {s.overruns}"
           + (f" ({s.skipped_periods} periods skipped)" if s.skipped_periods else ""))
+    if s.cpu_latency is not None:
+        print(f"CPU wake-up latency request: {s.cpu_latency}")
     print("stages: " + "; ".join(f"{k} p50 {v['p50']:.0f} / p99 {v['p99']:.0f} us" for k, v in s.stage_us.items()))
     inter = {k: v for k, v in s.interventions.items() if k != "total"}
     top = sorted(inter.items(), key=lambda kv: -kv[1])[:6]

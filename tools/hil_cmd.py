@@ -191,7 +191,8 @@ def build_can_loop(robot: Robot, mm: MotorMap, rate_hz: float, policy_spec: str,
                    safety_config: Any = None, seed: int = 0, stale_ticks: int = 20,
                    policy_budget_s: float | None = None, stop_timeout_s: float = 5.0, stop_at_end: bool = True,
                    progress: Callable[[Any], None] | None = None, monitor: bool = True,
-                   run_info: dict[str, Any] | None = None) -> tuple[ControlLoop, CanBackend, Recorder | None]:
+                   run_info: dict[str, Any] | None = None,
+                   cpu_latency_us: int | None = 0) -> tuple[ControlLoop, CanBackend, Recorder | None]:
     """Start a CanBackend (start-up refusal -> CommandError, nothing enabled or recorded), then the
     safety layer with the motors' torque limits, the monitor (on the simulator's twin when there is
     one), the recorder and the loop. The caller runs the loop (which stops the backend at the end)."""
@@ -235,7 +236,7 @@ def build_can_loop(robot: Robot, mm: MotorMap, rate_hz: float, policy_spec: str,
             if progress is not None:
                 progress(p)
 
-        clock = RealTimeClock(rate_hz) if realtime else SimulatedClock(rate_hz)
+        clock = RealTimeClock(rate_hz, cpu_latency_us=cpu_latency_us) if realtime else SimulatedClock(rate_hz)
         loop = ControlLoop(backend, policy, layer, rate_hz, recorder=rec, monitor=mon, clock=clock,
                            policy_budget_s=policy_budget_s, stop_timeout_s=stop_timeout_s, stop_at_end=stop_at_end,
                            progress=on_progress)
@@ -275,6 +276,8 @@ def print_can(can_stats: dict[str, Any]) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from tether.tools.deploy_cmd import CPU_LATENCY_HELP
+
     p = sub.add_parser("hil", help="rehearse a CAN deploy: the controller and simulated MIT actuators on one bus",
                        description="Hardware in the loop: the CAN backend, control loop and safety layer drive "
                                    "simulated MIT actuators that answer on the bus from the MuJoCo twin, with "
@@ -303,6 +306,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                                         "in a row stop the robot (default: half the period)")
     p.add_argument("--stop-timeout", default="5", metavar="S", help="tick at most this long for a stop to reach "
                                                                     "rest (default 5)")
+    p.add_argument("--cpu-latency-us", default="0", metavar="US|off", help=CPU_LATENCY_HELP)
     p.set_defaults(func=run_hil)
 
     q = sub.add_parser("can-sim", help="simulated MIT actuators alone, answering on a CAN bus (until Ctrl-C)",
@@ -315,6 +319,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--seed", default="0", help="seed of the faults (default 0)")
     q.add_argument("--duration", metavar="S", help="stop after S seconds (default: until Ctrl-C)")
     q.add_argument("--json", action="store_true", help="print one JSON object at the end")
+    q.add_argument("--cpu-latency-us", default="0", metavar="US|off", help=CPU_LATENCY_HELP)
     q.set_defaults(func=run_can_sim)
 
 
@@ -339,13 +344,14 @@ def _common(args: argparse.Namespace, *, unique_virtual: bool) -> tuple[Robot, M
 
 
 def run_hil(args: argparse.Namespace) -> int:
-    from tether.tools.deploy_cmd import _progress_printer, check_log_path, number, print_summary
+    from tether.tools.deploy_cmd import _progress_printer, check_log_path, cpu_latency_arg, number, print_summary
 
     duration = number(args.duration, "--duration", positive=True)
     seed = number(args.seed, "--seed", nonneg=True, integer=True)
     stale = number(args.stale_ticks, "--stale-ticks", positive=True, integer=True)
     budget = number(args.policy_budget, "--policy-budget", positive=True)
     stop_timeout = number(args.stop_timeout, "--stop-timeout", nonneg=True)
+    cpu_latency = cpu_latency_arg(args.cpu_latency_us)
     log_path = check_log_path(args.log) if args.log else None
     can_log = check_can_log(args.can_log)
     if args.safety_config and not Path(args.safety_config).is_file():
@@ -358,7 +364,7 @@ def run_hil(args: argparse.Namespace) -> int:
 
     safety_config = SafetyConfig.from_toml(args.safety_config) if args.safety_config else None
     make_policy(args.policy, robot, rate, seed)  # checks the spec before anything is built
-    sim = HilSimulator(robot, mm, rate, lockstep=args.lockstep, faults=faults, seed=seed)
+    sim = HilSimulator(robot, mm, rate, lockstep=args.lockstep, faults=faults, seed=seed, cpu_latency_us=cpu_latency)
     realtime = not args.lockstep
     sim.start()
     try:
@@ -366,7 +372,7 @@ def run_hil(args: argparse.Namespace) -> int:
         loop, backend, rec = build_can_loop(
             robot, mm, rate, args.policy, realtime=realtime, sim=sim, log_path=log_path, can_log=can_log,
             safety_config=safety_config, seed=seed, stale_ticks=stale, policy_budget_s=budget,
-            stop_timeout_s=stop_timeout, progress=progress,
+            stop_timeout_s=stop_timeout, progress=progress, cpu_latency_us=cpu_latency,
             run_info={"hil": True, "faults": faults.as_dict(), "lockstep": args.lockstep})
         if not args.json:
             buses = ", ".join(f"{b.name} ({b.interface} {b.channel}, {backend.bus_loads[b.name] * 100:.0f} %)"
@@ -402,13 +408,14 @@ def run_hil(args: argparse.Namespace) -> int:
 
 def run_can_sim(args: argparse.Namespace) -> int:
     from tether.runtime.can.hil import HilSimulator
-    from tether.tools.deploy_cmd import number
+    from tether.tools.deploy_cmd import cpu_latency_arg, number
 
     seed = number(args.seed, "--seed", nonneg=True, integer=True)
     duration = number(args.duration, "--duration", positive=True)
+    cpu_latency = cpu_latency_arg(args.cpu_latency_us)
     robot, mm, rate = _common(args, unique_virtual=False)
     faults = parse_faults(args.faults, mm)
-    sim = HilSimulator(robot, mm, rate, faults=faults, seed=seed)
+    sim = HilSimulator(robot, mm, rate, faults=faults, seed=seed, cpu_latency_us=cpu_latency)
     done = threading.Event()
     previous: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():

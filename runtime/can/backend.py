@@ -81,6 +81,7 @@ from .mit import (
     PositionUnwrapper,
     ReplyError,
     SpecialFrame,
+    TorqueCommandEncoder,
     decode_reply,
     encode_command,
     special_frame,
@@ -156,6 +157,7 @@ class _Motor:
     v_sat: float  # |v_motor| at or above this reads as saturated (rad/s, motor side)
     unwrapper: PositionUnwrapper
     half: tuple[float, float, float, float, float]  # half a quantisation step of p, v, kp, kd, t (motor side)
+    encode_torque: TorqueCommandEncoder  # torque-mode command frames (p = v = kp = kd = 0)
     stats: MotorStats = field(default_factory=MotorStats)
     q: float = math.nan  # rad
     dq: float = 0.0  # rad/s
@@ -298,7 +300,8 @@ class CanBackend(Backend):
                 q_min=float(lim.q_min[i]), q_max=float(lim.q_max[i]),
                 t_per_tau=jm.direction / jm.gear_ratio, v_sat=m.v_max - 1.5 * m.step("v"),
                 unwrapper=PositionUnwrapper(m.p_max),
-                half=tuple(0.5 * m.step(f) for f in ("p", "v", "kp", "kd", "t"))))  # type: ignore[arg-type]
+                half=tuple(0.5 * m.step(f) for f in ("p", "v", "kp", "kd", "t")),  # type: ignore[arg-type]
+                encode_torque=TorqueCommandEncoder(m)))
         self._buses: list[_Bus] = []
         for i, b in enumerate(buses):
             ms = [m for m in self._motors if m.bus == i]
@@ -565,7 +568,7 @@ class CanBackend(Backend):
                     data = encode_command(jm.model, _wrap(p, jm.model.p_max) + hp, dirn * m.dq * g + hv,
                                           self.stiffness[m.index] / g**2 + hkp, self.damping[m.index] / g**2 + hkd, t)
                 else:
-                    data = encode_command(jm.model, 0.0, 0.0, 0.0, 0.0, t)
+                    data = m.encode_torque(t)
                 msg = can.Message(arbitration_id=jm.command_id, data=data, is_extended_id=False, is_fd=b.fd,
                                   bitrate_switch=b.fd, timestamp=stamp, channel=b.index, is_rx=False)
                 self._send(b, msg, m)
@@ -643,11 +646,16 @@ class CanBackend(Backend):
     def _collect_until(self, deadline: float, motors: Sequence[_Motor]) -> None:
         """Receive on every bus until each of ``motors`` has answered or ``deadline`` (perf_counter s)."""
         waiting = {m.index for m in motors if not m.fresh}
-        buses = self._buses
         pc = time.perf_counter
         while waiting:
             got = False
-            for b in buses:
+            # only the buses that still owe replies: an empty poll costs python-can a queue.Empty
+            # exception (~5 us under the GIL the simulated motors also need); frames on the others
+            # are taken at the next read()
+            owing = {self._motors[i].bus for i in waiting}
+            for b in self._buses:
+                if b.index not in owing:
+                    continue
                 h = b.handle
                 while True:
                     try:
@@ -669,8 +677,8 @@ class CanBackend(Backend):
             if got:
                 continue
             # block on the first bus that still owes replies, until a frame or the deadline: every frame
-            # wakes us and the loop above drains all buses, so the others wait at most one frame
-            b = buses[min(self._motors[i].bus for i in waiting)]
+            # wakes us and the loop above drains the owing buses, so the others wait at most one frame
+            b = self._buses[min(owing)]
             try:
                 msg = b.handle.recv(remaining)  # type: ignore[union-attr]
             except can.CanError as exc:

@@ -70,14 +70,15 @@ import numpy as np
 
 from tether.robots.errors import TetherError
 
+from ..cpu_latency import CpuLatencyRequest
 from .mit import (
+    _SPECIAL_PREFIX,
     MIT_FRAME_BYTES,
     CubeMarsError,
     DamiaoStatus,
-    FrameError,
     SpecialFrame,
     classify_special,
-    decode_command,
+    command_values,
     encode_reply,
 )
 from .motor_map import BusConfig, JointMotor, MotorMap
@@ -273,13 +274,17 @@ class HilSimulator:
         perturbations: MuJoCo twin perturbations (mass, friction, ...; see ``MujocoTwin``).
         seed: seeds every fault draw and the twin's noise.
         reply_deadline_fraction: the controller's deadline (fraction of the period), for lock-step delays.
+        cpu_latency_us: real time: from start to stop, hold a PM QoS request keeping CPU wake-up latency
+            within this (us; None: no request), as the real-time control loop does (every frame wakes
+            a thread: :mod:`tether.runtime.cpu_latency`); ``cpu_latency.status`` says if it is held.
         bus_factory: BusConfig -> can.BusABC (default ``can.Bus(**bus.bus_kwargs())``).
     """
 
     def __init__(self, robot: Robot, motor_map: MotorMap, rate_hz: float, *, lockstep: bool = False,
                  physics_dt: float = 0.001, faults: Faults | str | None = None, q0: np.ndarray | None = None,
                  dq0: np.ndarray | None = None, perturbations: Perturbations | None = None, seed: int = 0,
-                 reply_deadline_fraction: float = 0.6, bus_factory: BusFactory | None = None) -> None:
+                 reply_deadline_fraction: float = 0.6, bus_factory: BusFactory | None = None,
+                 cpu_latency_us: int | None = 0) -> None:
         from tether.runtime.mujoco_backend import MujocoTwin, check_physics_dt
 
         if not (isinstance(rate_hz, int | float) and math.isfinite(rate_hz) and rate_hz > 0):
@@ -344,6 +349,8 @@ class HilSimulator:
         self._wall0: float | None = None  # real time: perf_counter at simulated time 0 (the first enable)
         p = self.twin.perturbations
         self._fast_step = not (p.tau_noise_std or p.latency_ticks)
+        self.cpu_latency = (CpuLatencyRequest(cpu_latency_us) if cpu_latency_us is not None and not self.lockstep
+                            else None)
         self._state = "created"
 
     # ------------------------------------------------------------------ lifecycle
@@ -374,6 +381,8 @@ class HilSimulator:
             self._state = "stopped"
             raise
         self._state = "started"
+        if self.cpu_latency is not None:
+            self.cpu_latency.acquire()
         for b in self._buses:
             t = threading.Thread(target=self._serve, args=(b,), name=f"hil-{b.config.name}", daemon=True)
             self._threads.append(t)
@@ -389,6 +398,8 @@ class HilSimulator:
         for t in self._threads:
             t.join(timeout=2.0)
         self._close_buses()
+        if self.cpu_latency is not None:
+            self.cpu_latency.release()
         with contextlib.suppress(Exception):
             self.twin.stop()
 
@@ -416,16 +427,16 @@ class HilSimulator:
     def _torques(self) -> np.ndarray:
         """Each motor's MIT law at the published state -> joint torques (Nm)."""
         t_now = self._t
-        tau = self._tau
+        torques = []  # joint side, in motor order (= joint order); one numpy write at the end
         for m in self._motors:
-            m.update_faults(t_now)
-            jm = m.jm
-            if not m.enabled or m.error or m.dead(t_now):
+            if m.error_at is not None:
+                m.update_faults(t_now)
+            if not m.enabled or m.error or (m.dead_at is not None and t_now >= m.dead_at):
                 m.t_applied = 0.0
-                tau[m.index] = 0.0
+                torques.append(0.0)
                 continue
-            p_cmd, v_cmd, kp, kd, t_ff = m.cmd
-            t = t_ff
+            jm = m.jm
+            p_cmd, v_cmd, kp, kd, t = m.cmd
             if kp or kd:
                 g, d = jm.gear_ratio, jm.direction
                 p_meas = _wrap(d * (self._q[m.index] - jm.zero_offset) * g - m.zero, jm.model.p_max)
@@ -434,7 +445,9 @@ class HilSimulator:
             t_max = jm.model.t_max
             t = min(max(t, -t_max), t_max)
             m.t_applied = t
-            tau[m.index] = jm.direction * jm.gear_ratio * t
+            torques.append(jm.direction * jm.gear_ratio * t)
+        tau = self._tau
+        tau[:] = torques
         return tau
 
     def _step(self) -> None:
@@ -537,12 +550,13 @@ class HilSimulator:
                 self._advance()
             t_now = self._t
             m.update_faults(t_now)
-            for tb in list(b.error_at):
-                if t_now >= tb:
-                    b.error_at.remove(tb)
-                    self._send(b, can.Message(arbitration_id=0x040, is_error_frame=True, is_extended_id=True,
-                                              data=bytes(8)))  # socketcan CAN_ERR_BUSOFF class
-            kind = classify_special(data)
+            if b.error_at:
+                for tb in list(b.error_at):
+                    if t_now >= tb:
+                        b.error_at.remove(tb)
+                        self._send(b, can.Message(arbitration_id=0x040, is_error_frame=True, is_extended_id=True,
+                                                  data=bytes(8)))  # socketcan CAN_ERR_BUSOFF class
+            kind = classify_special(data) if data[:7] == _SPECIAL_PREFIX else None
             if kind is not None:
                 m.stats.specials += 1
                 if m.dead(t_now):
@@ -562,11 +576,7 @@ class HilSimulator:
                 elif m.error:
                     answers = True  # a motor in error answers with its status, torque stays off
                 elif m.enabled:
-                    try:
-                        c = decode_command(m.jm.model, data)
-                    except FrameError:
-                        return
-                    m.cmd = (c.position, c.velocity, c.kp, c.kd, c.torque)
+                    m.cmd = command_values(m.jm.model, data)  # 8 bytes, not special: checked above
                     answers = True
                 else:
                     m.stats.ignored += 1
@@ -687,6 +697,7 @@ class HilSimulator:
             "lockstep": self.lockstep,
             "faults": self.faults.as_dict(),
             "errors": list(self.errors),
+            "cpu_latency": self.cpu_latency.status if self.cpu_latency is not None else None,
         }
 
     def joint_positions(self) -> np.ndarray:

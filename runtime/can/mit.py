@@ -334,8 +334,19 @@ _CUBEMARS_TEXT = {
 }
 
 
+_STATUS_CACHE: dict[tuple[str, int], tuple[str, bool, bool]] = {}
+
+
 def _status_text(maker: str, status: int) -> tuple[str, bool, bool]:
-    """(text, is_error, known) for a status value of ``maker``."""
+    """(text, is_error, known) for a status value of ``maker`` (memoised: every reply needs it)."""
+    key = (maker, status)
+    out = _STATUS_CACHE.get(key)
+    if out is None:
+        out = _STATUS_CACHE[key] = _status_text_uncached(maker, status)
+    return out
+
+
+def _status_text_uncached(maker: str, status: int) -> tuple[str, bool, bool]:
     if maker == "damiao":
         try:
             s = DamiaoStatus(status)
@@ -446,18 +457,39 @@ def decode_command(model: MotorModel, data: bytes | bytearray) -> MotorCommand:
     special = classify_special(data)
     if special is not None:
         raise FrameError(FrameErrorReason.SPECIAL_FRAME, f"command is the {special.name} special frame")
+    return MotorCommand(*command_values(model, data))
+
+
+def command_values(model: MotorModel, data: bytes | bytearray) -> tuple[float, float, float, float, float]:
+    """``(p, v, kp, kd, t)`` of an 8-byte command frame that is not a special frame (the caller has
+    checked both, as a simulated motor does per frame): :func:`decode_command` without the checks."""
     pu = (data[0] << 8) | data[1]
     vu = (data[2] << 4) | (data[3] >> 4)
     kpu = ((data[3] & 0xF) << 8) | data[4]
     kdu = (data[5] << 4) | (data[6] >> 4)
     tu = ((data[6] & 0xF) << 8) | data[7]
-    return MotorCommand(
-        position=_u2f(pu, -model.p_max, model.p_max, 16),
-        velocity=_u2f(vu, -model.v_max, model.v_max, 12),
-        kp=_u2f(kpu, 0.0, model.kp_max, 12),
-        kd=_u2f(kdu, 0.0, model.kd_max, 12),
-        torque=_u2f(tu, -model.t_max, model.t_max, 12),
-    )
+    p_max, v_max, t_max = model.p_max, model.v_max, model.t_max
+    return (pu * (2.0 * p_max) / 0xFFFF - p_max, vu * (2.0 * v_max) / 0xFFF - v_max, kpu * model.kp_max / 0xFFF,
+            kdu * model.kd_max / 0xFFF, tu * (2.0 * t_max) / 0xFFF - t_max)
+
+
+class TorqueCommandEncoder:
+    """``encode_command(model, 0, 0, 0, 0, t)`` for a stream of torques ``t`` (Nm, motor side).
+
+    In torque mode (p = v = kp = kd = 0) the first six bytes never change, so they are encoded once
+    and each call packs only the 12-bit torque (the controller sends one per motor per tick).
+    """
+
+    def __init__(self, model: MotorModel) -> None:
+        self._prefix = encode_command(model, 0.0, 0.0, 0.0, 0.0, 0.0)[:6]  # kd = 0: byte 6 holds only t
+        self._lo, self._hi = -model.t_max, model.t_max
+
+    def __call__(self, t: float) -> bytes:
+        t = float(t)
+        if t != t:
+            raise ValueError("encode: t is NaN")
+        tu = _f2u(t, self._lo, self._hi, 12)
+        return self._prefix + bytes((tu >> 8, tu & 0xFF))
 
 
 def encode_reply(
@@ -517,9 +549,10 @@ def decode_reply(
     ``check_status``, ERROR_STATUS / UNKNOWN_STATUS (the motor reports a fault; ``.reply`` holds the
     decoded frame so the caller can still log it).
     """
-    data = bytes(data)
+    if type(data) is not bytes:
+        data = bytes(data)
     _check_len(data, "reply", ReplyError)
-    if classify_special(data) is not None:
+    if data[:7] == _SPECIAL_PREFIX and classify_special(data) is not None:
         raise ReplyError(FrameErrorReason.SPECIAL_FRAME, f"reply {data.hex(' ')} is a special frame")
     maker = model.maker
     if maker == "damiao":
