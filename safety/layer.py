@@ -17,6 +17,9 @@ Stops (IEC 60204-1) latch until :meth:`reset`:
 - category 0: torque off and brakes on at once;
 - category 1: controlled braking within the limits, then brakes on and torque ramped to zero;
 - category 2: controlled braking, then hold the stop posture with gravity compensation.
+Braking and holding keep the position, velocity and self-collision barriers too: where their law's
+torque would break one, the torque closest to the law's acceleration that keeps them all (or
+misses them least) is sent instead.
 The QP keeps the box (torque and rate) hard and the barrier rows soft: where model error or
 coupling leaves no torque that meets every barrier exactly, it meets them as closely as the box
 allows; a miss larger than ``infeasible_tolerance`` (a fraction of the planned braking) counts as
@@ -588,13 +591,26 @@ class SafetyLayer:
             weight = None
             # friction would hold a joint a little off its hold posture: push through it when off by > 1 mrad
             tau = np.clip(s.M @ qdd_des + s.h_rigid - friction * np.tanh(err / 1e-3), lo, hi)
-        # Both phases: the position and velocity barriers (bounds on qdd) still apply. Where the
-        # torque would break them, take the torque closest to the law's *acceleration* that keeps
-        # them. (Closest to the motion of the clipped torque it must not be: while the torque still
-        # ramps from braking, the clipping and the arm's coupling make that motion an acceleration
-        # away from rest, and holding it swung a Panda's shoulder up to v_max for a second.)
+        # Both phases: the position and velocity barriers (bounds on qdd) and the self-collision
+        # barrier still apply (braking along the path is no promise that the path stays clear: on
+        # SO-101 collision sweeps with operator stops, 380 of 624 stop ticks near a pair broke its
+        # row). Where the torque would break them, take the torque closest to the law's
+        # *acceleration* that keeps them, or misses them least. (Closest to the motion of the
+        # clipped torque it must not be: while the torque still ramps from braking, the clipping
+        # and the arm's coupling make that motion an acceleration away from rest, and holding it
+        # swung a Panda's shoulder up to v_max for a second.)
+        # The pair rows are taken only with every barrier held (at least to its full bound): where
+        # they cannot all be, a least miss would trade the joint limits for the rows' clearance
+        # margin, so the stop keeps the joint barriers alone, as without the rows.
+        rows = self.collision.inequalities(s, self._data) if self.collision is not None else None
         qdd = s.Minv @ tau + s.qdd_free
-        if np.any(qdd < qlo) or np.any(qdd > qhi):
+        breaks_joints = bool(np.any(qdd < qlo) or np.any(qdd > qhi))
+        kept = False
+        if rows is not None and len(rows.h) and np.any(rows.G @ tau > rows.h):
+            ok, tau_b, miss = self._solve(s, tau, lo, hi, qlo, qhi, rows, qdd_target=qdd_des, qdd_weight=weight)
+            if ok and miss == 0.0:
+                tau, kept = tau_b, True
+        if breaks_joints and not kept:
             ok, tau_b, _ = self._solve(s, tau, lo, hi, qlo, qhi, None, qdd_target=qdd_des, qdd_weight=weight)
             if ok:
                 tau = tau_b

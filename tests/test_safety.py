@@ -685,3 +685,48 @@ def test_operator_stops_while_a_joint_runs_at_its_limit_keep_the_limit(attack, c
     res = run_campaign(robot, attack, ticks=2000, rate_hz=250.0, seed=7, stops_at=stops)
     assert res.stops_by_cause.get("user", 0) >= 5
     assert res.total_violations == 0, res.first_violations
+
+
+def test_stops_keep_the_self_collision_barrier_wherever_a_torque_can(robot_factory, monkeypatch) -> None:
+    """A stop brakes along the arm's path, and the path is no promise to stay clear of the arm itself.
+    SO-101 collision sweeps with an operator stop (categories 1 and 2 in turn) every 97 ticks: before
+    the stop law kept the collision rows, 380 of 624 stop ticks near a pair broke a row. Now a stop
+    tick breaks one only where no torque in the box keeps every row and the position / velocity
+    barriers (checked with daqp on exactly those rows)."""
+    import daqp
+
+    from tether.safety import layer as layer_module
+
+    checked, broken_feasible, broken_infeasible = 0, [], 0
+    original = layer_module.SafetyLayer._stop_tick
+
+    def stop_tick_checked(self, s, tau_cmd, now, reason, lo, hi, qlo, qhi):  # noqa: ANN001, ANN202
+        nonlocal checked, broken_infeasible
+        out = original(self, s, tau_cmd, now, reason, lo, hi, qlo, qhi)
+        st = self.stop_state
+        if st is None or st.phase not in ("braking", "holding"):
+            return out
+        rows = self.collision.inequalities(s, self._data)
+        if not len(rows.h):
+            return out
+        checked += 1
+        miss = float(np.max((rows.G @ out.tau - rows.h) / np.maximum(rows.scale, 1.0)))
+        if miss > 1e-6:
+            n, m = self.nv, len(rows.h)
+            A = np.vstack([s.Minv, rows.G])
+            bu = np.concatenate([hi, qhi - s.qdd_free, rows.h])
+            bl = np.concatenate([lo, qlo - s.qdd_free, np.full(m, -1e30)])
+            _, _, exitflag, _ = daqp.solve(np.eye(n), np.zeros(n), A, bu, bl, np.zeros(n + n + m, dtype=np.int32))
+            if exitflag == 1:
+                broken_feasible.append((self.tick, st.phase, miss))
+            else:
+                broken_infeasible += 1
+        return out
+
+    monkeypatch.setattr(layer_module.SafetyLayer, "_stop_tick", stop_tick_checked)
+    res = run_campaign(robot_factory("so101"), "collision", ticks=4000, rate_hz=1000.0, seed=0,
+                       stops_at={t: 1 + (t // 97) % 2 for t in range(60, 4000, 97)})
+    assert not any(res.violations.values()), res.violations
+    assert checked >= 100  # stop ticks with a pair inside the influence distance
+    assert broken_feasible == [], broken_feasible[:5]
+    assert broken_infeasible <= checked // 20
