@@ -427,6 +427,8 @@ def run_can_sim(args: argparse.Namespace) -> int:
         info(f"can-sim: {len(mm.joints)} simulated {robot.name} motors on {buses}"
              + (f"; faults {args.faults}" if faults.any else "")
              + (f"; for {duration:g} s" if duration else "; Ctrl-C stops"))
+        if sim.cpu_latency is not None:
+            info(f"  CPU wake-up latency request: {sim.cpu_latency.status}")
         end = None if duration is None else time.monotonic() + duration
         while not done.is_set() and (end is None or time.monotonic() < end):
             done.wait(0.2 if end is None else max(0.0, min(0.2, end - time.monotonic())))
