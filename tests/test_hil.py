@@ -354,3 +354,24 @@ def test_deploy_drives_can_sim(tmp_path) -> None:
     run = json.loads(out)
     assert set(run) == DEPLOY_KEYS | {"can"} and run["ticks"] > 20
     assert run["can"]["shutdown"]["confirmed"] == 2 and result["sim"][0] == 0
+
+
+def test_real_time_simulated_motors_hold_the_cpu_latency_request_while_started(robot_factory) -> None:
+    """Every frame wakes a simulator thread: in real time the simulator keeps idle CPUs polling from
+    start to stop (as the control loop's clock does), where the device lets it; lock-step needs none."""
+    import os
+
+    from tether.runtime.cpu_latency import DEVICE, current_latency_us
+
+    robot = robot_factory("double_pendulum")
+    before = current_latency_us()
+    sim = HilSimulator(robot, unique("double_pendulum"), 500.0)
+    with sim:
+        status, during = sim.cpu_latency.status, current_latency_us()
+    if os.access(DEVICE, os.W_OK):
+        assert status == "held: CPU wake-up latency <= 0 us" and during == 0
+        assert current_latency_us() == before and sim.cpu_latency.status.startswith("released")
+    else:
+        assert status.startswith("not held") and DEVICE in status
+    assert HilSimulator(robot, unique("double_pendulum"), 500.0, lockstep=True).cpu_latency is None
+    assert HilSimulator(robot, unique("double_pendulum"), 500.0, cpu_latency_us=None).cpu_latency is None
