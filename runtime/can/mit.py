@@ -36,6 +36,7 @@ their maximum and t at u = 0xFFC..0xFFE): :func:`encode_command` nudges kd down 
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from collections.abc import Collection
 from dataclasses import dataclass
@@ -512,26 +513,30 @@ def encode_reply(
     pu = _f2u(_finite("p", p), -model.p_max, model.p_max, 16)
     vu = _f2u(_finite("v", v), -model.v_max, model.v_max, 12)
     tu = _f2u(_finite("t", t), -model.t_max, model.t_max, 12)
-    if model.maker == "damiao":
+    b0, b6, b7 = _reply_bytes(model.maker, motor_id, status, temperature, rotor_temperature)
+    return bytes((b0, pu >> 8, pu & 0xFF, vu >> 4, ((vu & 0xF) << 4) | (tu >> 8), tu & 0xFF, b6, b7))
+
+
+@functools.lru_cache(maxsize=1024)
+def _reply_bytes(maker: str, motor_id: int, status: int | None, temperature: float,
+                 rotor_temperature: float | None) -> tuple[int, int, int]:
+    """Bytes 0, 6 and 7 of a reply (id / status, temperatures): the same for every reply of a motor
+    in one state, so memoised (a simulated motor sends one per command)."""
+    if maker == "damiao":
         st = int(DamiaoStatus.ENABLED if status is None else status)
         if not 0 <= st <= 0xF:
             raise ValueError(f"encode_reply: Damiao status must be a nibble, got {st}")
         if not 0 <= motor_id <= 0x7FF:
             raise ValueError(f"encode_reply: motor id {motor_id} outside 0..0x7FF")
-        b0 = (st << 4) | reply_id_byte("damiao", motor_id)
         rotor = temperature if rotor_temperature is None else rotor_temperature
-        b6 = _byte(_finite("temperature", temperature), 0, 255)
-        b7 = _byte(_finite("rotor_temperature", rotor), 0, 255)
-    else:
-        st = 0 if status is None else int(status)
-        if not 0 <= st <= 0xFF:
-            raise ValueError(f"encode_reply: error code must be a byte, got {st}")
-        if not 0 <= motor_id <= 0xFF:
-            raise ValueError(f"encode_reply: motor id {motor_id} outside 0..0xFF")
-        b0 = motor_id
-        b6 = _byte(_finite("temperature", temperature), -128, 127) & 0xFF  # int8
-        b7 = st
-    return bytes((b0, pu >> 8, pu & 0xFF, vu >> 4, ((vu & 0xF) << 4) | (tu >> 8), tu & 0xFF, b6, b7))
+        return ((st << 4) | reply_id_byte("damiao", motor_id), _byte(_finite("temperature", temperature), 0, 255),
+                _byte(_finite("rotor_temperature", rotor), 0, 255))
+    st = 0 if status is None else int(status)
+    if not 0 <= st <= 0xFF:
+        raise ValueError(f"encode_reply: error code must be a byte, got {st}")
+    if not 0 <= motor_id <= 0xFF:
+        raise ValueError(f"encode_reply: motor id {motor_id} outside 0..0xFF")
+    return motor_id, _byte(_finite("temperature", temperature), -128, 127) & 0xFF, st  # byte 6: int8
 
 
 def decode_reply(
@@ -688,7 +693,7 @@ class PositionUnwrapper:
         if last is None or off is None:
             o = float(self._initial_turns) * self.period
         else:
-            if np.ndim(last) != 0:
+            if isinstance(last, np.ndarray) and last.ndim != 0:
                 raise ValueError(f"PositionUnwrapper: shape changed from {np.shape(last)} to ()")
             o = float(off)
             d = w - float(last)
