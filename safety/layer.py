@@ -17,9 +17,9 @@ Stops (IEC 60204-1) latch until :meth:`reset`:
 - category 0: torque off and brakes on at once;
 - category 1: controlled braking within the limits, then brakes on and torque ramped to zero;
 - category 2: controlled braking, then hold the stop posture with gravity compensation.
-Braking and holding keep the position, velocity and self-collision barriers too: where their law's
-torque would break one, the torque closest to the law's acceleration that keeps them all (or
-misses them least) is sent instead.
+Braking and holding keep the barriers too: where their law's torque would break one, the torque
+closest to the law's acceleration that keeps the position and velocity barriers (or misses them
+least), and the self-collision rows as well wherever some torque keeps all of them, is sent instead.
 The QP keeps the box (torque and rate) hard and the barrier rows soft: where model error or
 coupling leaves no torque that meets every barrier exactly, it meets them as closely as the box
 allows; a miss larger than ``infeasible_tolerance`` (a fraction of the planned braking) counts as
