@@ -113,6 +113,7 @@ class Clock(abc.ABC):
     """Tick release times on an absolute grid ``k * period``; see the module doc."""
 
     realtime = False
+    cpu_latency: CpuLatencyRequest | None = None  # a PM QoS request the clock holds while it runs
 
     def __init__(self, rate_hz: float) -> None:
         self.rate_hz = float(rate_hz)
@@ -490,8 +491,7 @@ class ControlLoop:
         later: list[tuple[str, str, str, int, float]] = []
         overshoot_s = 0.0  # how far recorder sends ran past their budget, decaying (s)
         clock.start()
-        latency_request = getattr(clock, "cpu_latency", None)
-        cpu_latency = latency_request.status if latency_request is not None else None
+        cpu_latency = clock.cpu_latency.status if clock.cpu_latency is not None else None
         k = 0
         while k < cap:
             # ---------------------------------------------------------- end conditions, signals

@@ -217,8 +217,17 @@ def test_torque_encoder_and_command_values_match_the_full_codec(model: MotorMode
 
     any_frame = encode_command(model, f(model.p_max), f(model.v_max), f(model.kp_max, 0.0), f(model.kd_max, 0.0),
                                f(model.t_max))
+    # decode_command returns command_values: check it against the frame's bit fields decoded with the
+    # array path of uint_to_float (its own code), value for value
+    b = any_frame
+    fields = [((b[0] << 8) | b[1], -model.p_max, model.p_max, 16), ((b[2] << 4) | (b[3] >> 4), -model.v_max,
+              model.v_max, 12), (((b[3] & 0xF) << 8) | b[4], 0.0, model.kp_max, 12),
+              ((b[5] << 4) | (b[6] >> 4), 0.0, model.kd_max, 12), (((b[6] & 0xF) << 8) | b[7], -model.t_max,
+              model.t_max, 12)]
+    expected = tuple(float(uint_to_float(np.array([u]), lo, hi, bits)[0]) for u, lo, hi, bits in fields)
+    assert command_values(model, any_frame) == expected
     c = decode_command(model, any_frame)
-    assert command_values(model, any_frame) == (c.position, c.velocity, c.kp, c.kd, c.torque)
+    assert (c.position, c.velocity, c.kp, c.kd, c.torque) == expected
     with pytest.raises(ValueError, match="t is NaN"):
         TorqueCommandEncoder(model)(math.nan)
 

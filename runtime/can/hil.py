@@ -72,7 +72,6 @@ from tether.robots.errors import TetherError
 
 from ..cpu_latency import CpuLatencyRequest
 from .mit import (
-    _SPECIAL_PREFIX,
     MIT_FRAME_BYTES,
     CubeMarsError,
     DamiaoStatus,
@@ -556,7 +555,7 @@ class HilSimulator:
                         b.error_at.remove(tb)
                         self._send(b, can.Message(arbitration_id=0x040, is_error_frame=True, is_extended_id=True,
                                                   data=bytes(8)))  # socketcan CAN_ERR_BUSOFF class
-            kind = classify_special(data) if data[:7] == _SPECIAL_PREFIX else None
+            kind = classify_special(data)
             if kind is not None:
                 m.stats.specials += 1
                 if m.dead(t_now):

@@ -335,19 +335,9 @@ _CUBEMARS_TEXT = {
 }
 
 
-_STATUS_CACHE: dict[tuple[str, int], tuple[str, bool, bool]] = {}
-
-
+@functools.cache
 def _status_text(maker: str, status: int) -> tuple[str, bool, bool]:
     """(text, is_error, known) for a status value of ``maker`` (memoised: every reply needs it)."""
-    key = (maker, status)
-    out = _STATUS_CACHE.get(key)
-    if out is None:
-        out = _STATUS_CACHE[key] = _status_text_uncached(maker, status)
-    return out
-
-
-def _status_text_uncached(maker: str, status: int) -> tuple[str, bool, bool]:
     if maker == "damiao":
         try:
             s = DamiaoStatus(status)
@@ -469,9 +459,9 @@ def command_values(model: MotorModel, data: bytes | bytearray) -> tuple[float, f
     kpu = ((data[3] & 0xF) << 8) | data[4]
     kdu = (data[5] << 4) | (data[6] >> 4)
     tu = ((data[6] & 0xF) << 8) | data[7]
-    p_max, v_max, t_max = model.p_max, model.v_max, model.t_max
-    return (pu * (2.0 * p_max) / 0xFFFF - p_max, vu * (2.0 * v_max) / 0xFFF - v_max, kpu * model.kp_max / 0xFFF,
-            kdu * model.kd_max / 0xFFF, tu * (2.0 * t_max) / 0xFFF - t_max)
+    return (_u2f(pu, -model.p_max, model.p_max, 16), _u2f(vu, -model.v_max, model.v_max, 12),
+            _u2f(kpu, 0.0, model.kp_max, 12), _u2f(kdu, 0.0, model.kd_max, 12),
+            _u2f(tu, -model.t_max, model.t_max, 12))
 
 
 class TorqueCommandEncoder:
@@ -486,10 +476,7 @@ class TorqueCommandEncoder:
         self._lo, self._hi = -model.t_max, model.t_max
 
     def __call__(self, t: float) -> bytes:
-        t = float(t)
-        if t != t:
-            raise ValueError("encode: t is NaN")
-        tu = _f2u(t, self._lo, self._hi, 12)
+        tu = _f2u(_finite("t", t), self._lo, self._hi, 12)
         return self._prefix + bytes((tu >> 8, tu & 0xFF))
 
 
@@ -557,7 +544,7 @@ def decode_reply(
     if type(data) is not bytes:
         data = bytes(data)
     _check_len(data, "reply", ReplyError)
-    if data[:7] == _SPECIAL_PREFIX and classify_special(data) is not None:
+    if classify_special(data) is not None:
         raise ReplyError(FrameErrorReason.SPECIAL_FRAME, f"reply {data.hex(' ')} is a special frame")
     maker = model.maker
     if maker == "damiao":
@@ -623,7 +610,7 @@ def special_frame(kind: SpecialFrame, model: MotorModel | None = None) -> bytes:
 
 def classify_special(data: bytes | bytearray) -> SpecialFrame | None:
     """Which special frame ``data`` is, or None for anything else (including wrong lengths)."""
-    if len(data) != MIT_FRAME_BYTES or bytes(data[:7]) != _SPECIAL_PREFIX:
+    if len(data) != MIT_FRAME_BYTES or data[:7] != _SPECIAL_PREFIX:  # bytes or bytearray: no copy
         return None
     try:
         return SpecialFrame(data[7])
