@@ -152,6 +152,44 @@ def test_make_agent_validates() -> None:
         make_agent("td3", 3, 1, 1.0, -1.0)
 
 
+@pytest.mark.parametrize("member", [None, 0, 1])
+@pytest.mark.parametrize("detach_params", [False, True])
+def test_q_ensemble_equals_separate_critics_in_values_and_gradients(member: int | None, detach_params: bool) -> None:
+    """The twin critics' batched layers (the one-column Q head included, which takes its own kernel)
+    compute what per-member ``Linear`` layers compute: values, and gradients to the parameters and
+    to the action input (the actor's loss path: one member, parameters detached)."""
+    from tether.policies.agents.networks import QEnsemble
+
+    torch.manual_seed(3)
+    ens = QEnsemble(5, 2, (16, 16), n=2).double()
+    obs, act = torch.randn(7, 5, dtype=torch.float64), torch.randn(7, 2, dtype=torch.float64, requires_grad=True)
+    q = ens(obs, act, detach_params=detach_params, member=member)
+    members = [member] if member is not None else [0, 1]
+    assert q.shape == (len(members), 7)
+
+    def separate(k: int, x: torch.Tensor) -> torch.Tensor:
+        for i, layer in enumerate(ens.layers):
+            w, b = layer.weight[k], layer.bias[k, 0]
+            if detach_params:
+                w, b = w.detach(), b.detach()
+            x = torch.nn.functional.linear(x, w.T, b)
+            x = x.relu() if i < len(ens.layers) - 1 else x
+        return x.squeeze(-1)
+
+    act_ref = act.detach().clone().requires_grad_()
+    q_ref = torch.stack([separate(k, torch.cat([obs, act_ref], dim=-1)) for k in members])
+    torch.testing.assert_close(q, q_ref, rtol=1e-12, atol=1e-12)
+
+    weights = torch.randn_like(q)
+    grads = torch.autograd.grad((q * weights).sum(), [act, *([] if detach_params else ens.parameters())])
+    grads_ref = torch.autograd.grad((q_ref * weights).sum(), [act_ref, *([] if detach_params else ens.parameters())])
+    assert len(grads) == len(grads_ref)
+    for g, g_ref in zip(grads, grads_ref, strict=True):
+        torch.testing.assert_close(g, g_ref, rtol=1e-12, atol=1e-12)
+    if member is not None and not detach_params:  # the other member's parameters get exactly zero
+        assert all(float(g[1 - member].abs().max()) == 0.0 for g in grads[1:])
+
+
 def test_sac_temperature_moves_toward_target_entropy() -> None:
     ag = _agent("sac", alpha_lr=3e-2)
     rb = _filled_buffer()

@@ -220,6 +220,12 @@ class EnsembleLinear(nn.Module):
             w, b = w[member : member + 1], b[member : member + 1]
         if detach_params:  # gradient flows to the input only (actor loss through a fixed critic)
             w, b = w.detach(), b.detach()
+        if self.out_features == 1:
+            # A Q head. ATen's batched matmul is ~5x slower with a one-column right-hand side
+            # (74 vs 15 us forward for (2, 256, 256) @ (2, 256, 1) on the 2-core dev machine) than
+            # the same dot products as multiply + sum; forward and backward, this saves ~6 % of a
+            # TD3 or SAC update at 256x256 (see tether bench train).
+            return (x * w.transpose(1, 2)).sum(dim=-1, keepdim=True) + b
         return torch.baddbmm(b, x, w)
 
 
