@@ -190,6 +190,42 @@ def test_q_ensemble_equals_separate_critics_in_values_and_gradients(member: int 
         assert all(float(g[1 - member].abs().max()) == 0.0 for g in grads[1:])
 
 
+def test_fused_adam_steps_exactly_like_torch_adam_and_round_trips_its_state() -> None:
+    """FusedAdam's direct kernel call is torch.optim.Adam(fused=True), bit for bit: the weights and the
+    moments after several steps, after a state_dict round trip into a fresh optimiser, and where it
+    hands over to Adam's own step (a parameter without a gradient, a step hook)."""
+    from tether.policies.agents.optim import FusedAdam
+
+    torch.manual_seed(0)
+    shapes = [(16, 8), (16,), (1, 16)]
+    init = [torch.randn(s) for s in shapes]
+    grads = [[torch.randn(s) for s in shapes] for _ in range(8)]
+
+    def run(make: Any, steps: range, params: list[torch.Tensor], opt: Any = None) -> Any:
+        opt = opt or make(params)
+        for k in steps:
+            for p, g in zip(params, grads[k], strict=True):
+                p.grad = None if (k == 5 and p.ndim == 1) else g.clone()  # step 5: one parameter has no grad
+            opt.step()
+        return opt
+
+    ref_params = [t.clone().requires_grad_() for t in init]
+    ref = run(lambda ps: torch.optim.Adam(ps, lr=1e-2, fused=True), range(8), ref_params)
+    params = [t.clone().requires_grad_() for t in init]
+    opt = run(lambda ps: FusedAdam(ps, lr=1e-2), range(4), params)
+    assert opt._lists is not None  # the fast path ran
+    resumed = FusedAdam(params, lr=1e-2)
+    resumed.load_state_dict(opt.state_dict())
+    hook_calls: list[int] = []  # a step hook sees every step (it takes torch's own wrapper)
+    resumed.register_step_post_hook(lambda o, args, kwargs: hook_calls.append(len(o.state)))
+    run(None, range(4, 8), params, resumed)
+    assert hook_calls == [3, 3, 3, 3]
+    for p, p_ref in zip(params, ref_params, strict=True):
+        assert torch.equal(p, p_ref)
+        for key in ("exp_avg", "exp_avg_sq", "step"):
+            assert torch.equal(resumed.state[p][key], ref.state[p_ref][key])
+
+
 def test_sac_temperature_moves_toward_target_entropy() -> None:
     ag = _agent("sac", alpha_lr=3e-2)
     rb = _filled_buffer()

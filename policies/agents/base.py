@@ -31,6 +31,7 @@ from torch import nn
 from ..normalize import RunningNormalizer
 from ..replay import Batch
 from .networks import DeterministicActor, QEnsemble, polyak_update
+from .optim import make_adam
 
 __all__ = [
     "DeterministicPolicyAgent",
@@ -134,16 +135,6 @@ def load_optimizer(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor],
     sd = opt.state_dict()
     sd["state"] = state
     opt.load_state_dict(sd)
-
-
-def make_adam(params: list[nn.Parameter] | list[torch.Tensor], lr: float, fused: bool) -> torch.optim.Adam:
-    """Adam; fused (one kernel for all tensors) where torch supports it, else multi-tensor foreach."""
-    if fused:
-        try:
-            return torch.optim.Adam(params, lr=lr, fused=True)
-        except (RuntimeError, ValueError):  # old torch / unsupported device: fall back
-            pass
-    return torch.optim.Adam(params, lr=lr, foreach=True)
 
 
 class OffPolicyAgent(abc.ABC):

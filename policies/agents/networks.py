@@ -201,7 +201,8 @@ class SquashedGaussianActor(_ActionBox):
 
 
 class EnsembleLinear(nn.Module):
-    """``n`` independent linear layers evaluated with one batched matmul.
+    """``n`` independent linear layers evaluated with one batched matmul (a one-output layer, the Q
+    head, with one multiply + sum instead: see ``forward``).
 
     ``weight (n, in, out)``, ``bias (n, 1, out)``; input ``(n, B, in)`` -> ``(n, B, out)``.
     Initialised like ``nn.Linear`` (U(-1/sqrt(in), 1/sqrt(in)) for weight and bias), member by member.
@@ -223,8 +224,8 @@ class EnsembleLinear(nn.Module):
         if self.out_features == 1:
             # A Q head. ATen's batched matmul is ~5x slower with a one-column right-hand side
             # (74 vs 15 us forward for (2, 256, 256) @ (2, 256, 1) on the 2-core dev machine) than
-            # the same dot products as multiply + sum; forward and backward, this saves ~6 % of a
-            # TD3 or SAC update at 256x256 (see tether bench train).
+            # the same dot products as multiply + sum. Forward and backward, this takes ~6 % off a
+            # TD3 or SAC update at 256x256 (alternating in-process A/B, 30 pairs of 50 updates).
             return (x * w.transpose(1, 2)).sum(dim=-1, keepdim=True) + b
         return torch.baddbmm(b, x, w)
 
