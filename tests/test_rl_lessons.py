@@ -11,6 +11,7 @@ import torch
 
 from tether.policies.agents import clipped_double_q_target, ddpg_target
 from tether.policies.agents.networks import SquashedGaussianActor, tanh_log_det_jacobian
+from tether.policies.agents.td3 import smoothed_target_action
 
 
 # ------------------------------------------------------------------ 1. soft Bellman backup contracts
@@ -112,6 +113,28 @@ def test_td3_min_of_two_targets_overestimates_less_than_ddpg() -> None:
     done = torch.ones(n_states)
     assert torch.all(clipped_double_q_target(reward + 1, done, torch.stack([q1_at, q2_at]), gamma) == 1)
     assert torch.all(ddpg_target(reward + 1, done, q1_at, gamma) == 1)
+
+
+def test_td3_target_smoothing_is_clipped_gaussian_noise_inside_the_action_box() -> None:
+    """a~' = clip(mu'(s') + clip(eps, -c, c) * scale, low, high), eps ~ N(0, sigma^2), per action
+    dimension with its own half-range ``scale``: mid-box, the noise is the clipped Gaussian (its
+    moments and its clip); at a bound, the action stays in the box."""
+    g = torch.Generator().manual_seed(1)
+    low, high = torch.tensor([-2.0, 0.0]), torch.tensor([2.0, 1.0])
+    scale = (high - low) / 2
+    sigma, c, n = 0.2, 0.5, 200_000
+    mid = torch.tensor([0.0, 0.5]).expand(n, 2)
+    noise = (smoothed_target_action(mid, scale, low, high, sigma, c, g) - mid) / scale
+    assert float(noise.abs().max()) <= c + 1e-6 and float(noise.abs().max()) > 0.99 * c  # clipped at c
+    assert torch.allclose(noise.mean(dim=0), torch.zeros(2), atol=3e-3)
+    # std of N(0, 0.2^2) clipped at 0.5 (2.5 sigma): sqrt of the truncated second moment + tail mass
+    z = c / sigma
+    pdf, tail = math.exp(-z * z / 2) / math.sqrt(2 * math.pi), math.erfc(z / math.sqrt(2))
+    std_clipped = sigma * math.sqrt((1 - tail) - 2 * z * pdf + z * z * tail)
+    assert torch.allclose(noise.std(dim=0), torch.full((2,), std_clipped), rtol=1e-2)
+    at_bound = smoothed_target_action(high.expand(n, 2), scale, low, high, sigma, c, g)
+    assert torch.all(at_bound <= high) and torch.all(at_bound >= low)
+    assert 0.45 < float((at_bound == high).float().mean()) < 0.55  # the upward half is clipped onto the bound
 
 
 # ---------------------------------------------------------------- 4. tanh squashing and log-prob

@@ -61,7 +61,7 @@ def smoothed_target_action(
     """Target policy smoothing ``clip(mu'(s') + clip(eps, -c, c) * scale, low, high)``, ``eps ~ N(0, std^2)``."""
     eps = torch.randn(target_action.shape, generator=generator, device=target_action.device)
     noise = (eps * noise_std).clamp_(-noise_clip, noise_clip) * action_scale
-    return torch.maximum(torch.minimum(target_action + noise, high), low)
+    return torch.clamp(target_action + noise, low, high)
 
 
 class TD3(DeterministicPolicyAgent):
