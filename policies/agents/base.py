@@ -42,7 +42,6 @@ __all__ = [
     "flatten_optimizer",
     "frozen_copy",
     "load_optimizer",
-    "make_adam",
 ]
 
 
@@ -60,7 +59,8 @@ class OffPolicyConfig:
         learning_starts: env steps of uniformly random actions before the first update.
         normalize_obs: keep running observation statistics and feed normalised observations.
         obs_clip: clip of normalised observations.
-        fused_adam: use the fused Adam kernel (CPU and CUDA, torch >= 2.4): one kernel per step.
+        fused_adam: use the fused Adam kernel (CPU and CUDA, torch >= 2.4): one kernel per step,
+            called directly (:class:`~tether.policies.agents.optim.FusedAdam`).
     """
 
     hidden_sizes: tuple[int, ...] = (256, 256)

@@ -28,8 +28,9 @@ import torch
 from torch import nn
 
 from ..replay import Batch
-from .base import OffPolicyAgent, OffPolicyConfig, frozen_copy, make_adam
+from .base import OffPolicyAgent, OffPolicyConfig, frozen_copy
 from .networks import QEnsemble, SquashedGaussianActor
+from .optim import make_adam
 
 __all__ = ["SAC", "SACConfig", "soft_q_target"]
 
