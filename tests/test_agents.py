@@ -220,6 +220,8 @@ def test_fused_adam_steps_exactly_like_torch_adam_and_round_trips_its_state() ->
     resumed.register_step_post_hook(lambda o, args, kwargs: hook_calls.append(len(o.state)))
     run(None, range(4, 8), params, resumed)
     assert hook_calls == [3, 3, 3, 3]
+    resumed.param_groups[0]["weight_decay"] = 0.1  # a setting the kernel call does not pass: Adam's own step
+    assert resumed._fast_lists() is None
     for p, p_ref in zip(params, ref_params, strict=True):
         assert torch.equal(p, p_ref)
         for key in ("exp_avg", "exp_avg_sq", "step"):

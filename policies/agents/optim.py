@@ -4,7 +4,8 @@
 runs: torch wraps every optimiser's ``step`` in a ``record_function`` (a profiler label) and the
 hook loops, and the step rebuilds the lists of parameters, gradients and moments and groups them by
 device and dtype. For the small networks of off-policy RL that costs as much as the kernel: ~80 vs
-~57 us a step for a 256x256 twin critic on the 2-core dev machine, and more inside an update.
+~57 us a step for a 256x256 twin critic on the 2-core dev machine, and more inside an update:
+with FusedAdam a TD3 or SAC update at 256x256 is ~4.5 % faster (alternating in-process A/B).
 :class:`FusedAdam` is a ``torch.optim.Adam(fused=True)`` whose ``step`` keeps those lists between
 steps and calls the same kernel (``torch._fused_adam_``) on them, so the arithmetic, the state
 (``step``, ``exp_avg``, ``exp_avg_sq`` per parameter) and ``state_dict`` are Adam's own, bit for
@@ -44,15 +45,20 @@ class FusedAdam(torch.optim.Adam):
         super().load_state_dict(state_dict)
         self._lists = None  # the moments are new tensors now
 
+    def add_param_group(self, param_group: dict[str, Any]) -> None:
+        super().add_param_group(param_group)
+        self._lists = None
+
     def _fast_lists(self) -> tuple[list[torch.Tensor], ...] | None:
-        """(params, exp_avgs, exp_avg_sqs, steps), or None where Adam's own step must run."""
-        if self._lists is not None:
-            return self._lists
+        """(params, exp_avgs, exp_avg_sqs, steps), or None where Adam's own step must run. The
+        settings are checked every step (a user may change them); the tensor lists are kept."""
         group = self.param_groups[0]
         if (_FUSED_KERNEL is None or len(self.param_groups) != 1 or group["amsgrad"] or group["weight_decay"]
                 or group["maximize"] or group["capturable"] or group["differentiable"]
                 or isinstance(group["lr"], torch.Tensor)):
             return None
+        if self._lists is not None and len(self._lists[0]) == len(group["params"]):
+            return self._lists
         params = list(group["params"])
         states = [self.state.get(p) for p in params]
         if not params or not all(states):
