@@ -428,9 +428,8 @@ class HilSimulator:
         t_now = self._t
         torques = []  # joint side, in motor order (= joint order); one numpy write at the end
         for m in self._motors:
-            if m.error_at is not None:
-                m.update_faults(t_now)
-            if not m.enabled or m.error or (m.dead_at is not None and t_now >= m.dead_at):
+            m.update_faults(t_now)
+            if not m.enabled or m.error or m.dead(t_now):
                 m.t_applied = 0.0
                 torques.append(0.0)
                 continue
