@@ -32,13 +32,12 @@ import math
 import time
 from dataclasses import dataclass, field
 
-import daqp
 import numpy as np
 import pinocchio as pin
 
 from tether.robots import Robot
 
-from . import kernels
+from . import kernels, qp
 from .config import SafetyConfig
 from .constraints import (
     NEGLIGIBLE_MISS_FRACTION,
@@ -368,8 +367,7 @@ class SafetyLayer:
     def _solve_hard_qp(self, H: np.ndarray, f: np.ndarray, A: np.ndarray, bu: np.ndarray,
                        bl: np.ndarray) -> tuple[np.ndarray, int]:
         """daqp on a QP with every row hard (the box first, then the rows of A): (x, exitflag)."""
-        x, _f, exitflag, _info = daqp.solve(H, f, A, bu, bl, self._sense_hard[: len(bu)])
-        return x, exitflag
+        return qp.solve(H, f, A, bu, bl, self._sense_hard[: len(bu)])
 
     def _state_problem(self, q: object, dq: object) -> str | None:
         try:
@@ -472,14 +470,13 @@ class SafetyLayer:
         Hs, fs, As, bu, bl = kernels.least_miss_qp(H, f, G, bu_all[nv:], bl_all[nv:], lo, hi, full_lo, full_hi,
                                                    self.v_max, _SLACK_WEIGHT)
         r = nv + n_pairs
-        xs, _f, exitflag, _info = daqp.solve(Hs, fs, As, bu, bl, self._sense_hard[: nv + 4 * r])
+        xs, exitflag = qp.solve(Hs, fs, As, bu, bl, self._sense_hard[: nv + 4 * r])
         if exitflag == 1 and np.isfinite(xs).all():
             return True, np.clip(xs[:nv], lo, hi), 0.0
         # Not even the full bounds hold: the least miss of the planned rows (the full-bound rows,
         # the last r, dropped), and by how much it misses the full bounds, as a fraction of that
         # braking (at least 1 rad/s^2 or 1 m/s^2).
-        xs, _f, exitflag, _info = daqp.solve(Hs, fs, As[: 2 * r], bu[: nv + 3 * r], bl[: nv + 3 * r],
-                                             self._sense_hard[: nv + 3 * r])
+        xs, exitflag = qp.solve(Hs, fs, As[: 2 * r], bu[: nv + 3 * r], bl[: nv + 3 * r], self._sense_hard[: nv + 3 * r])
         if exitflag < 1 or not np.isfinite(xs).all():
             return False, target, math.inf
         x = np.clip(xs[:nv], lo, hi)

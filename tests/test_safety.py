@@ -566,6 +566,56 @@ def test_a_solver_answer_that_misses_a_row_is_not_taken(panda):
     assert flag != 1 or not valid
 
 
+def _random_qp(rng: np.random.Generator, n: int, rows: int, infeasible: bool):
+    """A QP of the layer's shape: H = Minv^T W Minv (SPD), the box first, then rows of A."""
+    B = rng.standard_normal((n, n))
+    Minv = np.linalg.inv(B @ B.T + n * np.eye(n))
+    H = Minv.T @ np.diag(rng.uniform(0.1, 10.0, n)) @ Minv
+    f = rng.standard_normal(n) * 1e-2
+    A = rng.standard_normal((rows, n))
+    box = rng.uniform(0.5, 80.0, n)
+    reach = np.abs(A) @ box  # the range of each row over the box: |A x| <= reach
+    centre = rng.uniform(-1.0, 1.0, rows) * reach
+    width = rng.uniform(0.0, 1.0, rows) * reach
+    bu = np.concatenate([box, centre + width])
+    bl = np.concatenate([-box, centre - width])
+    if infeasible:
+        k = int(rng.integers(n + rows))  # a box bound or a row: lower above upper
+        bl[k] = bu[k] + 1.0
+    return H, f, A, bu, bl, np.zeros(n + rows, dtype=np.int32)
+
+
+def test_the_compiled_daqp_call_answers_bit_for_bit_like_daqp_solve():
+    """tether.safety.qp calls daqp_quadprog from compiled code with its own copy of daqp's C
+    structs. It is live for the pinned daqp (not a silent fallback), and over 2000 random QPs of the
+    layer's shape (feasible, infeasible, with and without rows) its x and exitflag equal
+    ``daqp.solve``'s bit for bit. An array it would misread (strided, Fortran order, other dtype)
+    is refused with a TypeError instead of being handed to C as a raw pointer."""
+    import daqp
+
+    from tether.safety import qp
+
+    assert qp._daqp_version() in qp._LAYOUT_VERSIONS, "pyproject pins a daqp whose C layout qp.py knows"
+    assert qp.BINDING == "c"
+    rng = np.random.default_rng(11)
+    flags = {1: 0, -1: 0}
+    for k in range(2000):
+        n = int(rng.choice([2, 6, 7]))
+        H, f, A, bu, bl, sense = _random_qp(rng, n, int(rng.integers(0, 12)), infeasible=k % 5 == 0)
+        x_c, flag_c = qp.solve(H, f, A, bu, bl, sense)
+        x_py, _f, flag_py, _info = daqp.solve(H, f, A, bu, bl, sense)
+        assert flag_c == flag_py, k
+        flags[flag_c] = flags.get(flag_c, 0) + 1
+        if flag_c == 1:
+            assert np.array_equal(x_c, x_py), k
+    assert flags[1] > 600 and flags[-1] > 600, flags  # both outcomes exercised
+    H, f, A, bu, bl, sense = _random_qp(rng, 7, 4, infeasible=False)
+    for bad in ((np.asfortranarray(H), f, A, bu, bl, sense), (H, f, A[::2], bu[:9], bl[:9], sense[:9]),
+                (H, f, A, bu, bl, sense.astype(np.int64)), (H, f.astype(np.float32), A, bu, bl, sense)):
+        with pytest.raises(TypeError):
+            qp.solve(*bad)
+
+
 def test_warm_up_loads_every_kernel_a_run_uses():
     """After SafetyLayer.warm_up, no compiled kernel loads (or compiles) during a run: in real time a
     first use mid-run was a 25 ms stall in ``filter`` that let a sweeping Panda pass v_max. Checked
