@@ -8,10 +8,12 @@ Compiled code is cached on disk (numba ``cache=True``), so only the first run pa
 
 from __future__ import annotations
 
+import ctypes
 import math
+from ctypes import c_double, c_int, c_uint64
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 
 # ---------------------------------------------------------------------------- barrier scalars
 
@@ -933,3 +935,74 @@ def stop_acceleration(M, h, dq, lo, hi, positions, q_min, q_max, jerk, T):  # no
         if t < lo[i] or t > hi[i]:
             inside = False
     return qdd, weight, inside
+
+
+# ---------------------------------------------------------------------------- daqp's C entry point
+# (resolved and checked in tether.safety.qp; nothing below runs until it is)
+
+
+class DAQPProblem(ctypes.Structure):
+    """daqp 0.11.0's DAQPProblem (csrc/include/types.h); pointers as 64-bit addresses."""
+
+    _fields_ = [("n", c_int), ("m", c_int), ("ms", c_int),
+                ("H", c_uint64), ("f", c_uint64), ("A", c_uint64), ("bupper", c_uint64), ("blower", c_uint64),
+                ("sense", c_uint64), ("break_points", c_uint64), ("nh", c_int), ("problem_type", c_int)]
+
+
+class DAQPSettings(ctypes.Structure):
+    """daqp 0.11.0's DAQPSettings (types.h), filled by its daqp_default_settings."""
+
+    _fields_ = ([(k, c_double) for k in ("primal_tol", "dual_tol", "zero_tol", "pivot_tol", "progress_tol")]
+                + [("cycle_tol", c_int), ("iter_limit", c_int)]
+                + [(k, c_double) for k in ("fval_bound", "eps_prox", "eta_prox", "rho_soft", "rel_subopt",
+                                           "abs_subopt", "sing_tol", "refactor_tol", "time_limit", "w_soft")]
+                + [("eq_reduction", c_int), ("presolve", c_int)])
+
+
+class DAQPResult(ctypes.Structure):
+    """daqp 0.11.0's DAQPResult (csrc/include/api.h)."""
+
+    _fields_ = [("x", c_uint64), ("lam", c_uint64), ("fval", c_double), ("soft_slack", c_double),
+                ("exitflag", c_int), ("iter", c_int), ("nodes", c_int), ("solve_time", c_double),
+                ("setup_time", c_double)]
+
+
+_PROBLEM = np.dtype(DAQPProblem)
+_RESULT = np.dtype(DAQPResult)
+# void daqp_quadprog(DAQPResult*, DAQPProblem*, DAQPSettings*), linked by name (so that numba's disk
+# cache stays valid from one process to the next)
+_daqp_quadprog = types.ExternalFunction("daqp_quadprog", types.void(types.uintp, types.uintp, types.uintp))
+
+
+@njit(cache=True)
+def daqp_solve(H, f, A, bupper, blower, sense, settings):  # noqa: ANN001,ANN201
+    """daqp_quadprog on C-contiguous arrays, as daqp.solve calls it (``settings``: the bytes of a
+    DAQPSettings): (x, exitflag). Only through tether.safety.qp, which admits no other array type."""
+    n, m = H.shape[0], bupper.shape[0]
+    x, lam = np.empty(n), np.empty(max(m, 1))
+    problem, result = np.zeros(1, dtype=_PROBLEM), np.zeros(1, dtype=_RESULT)
+    p, r = problem[0], result[0]
+    p.n, p.m, p.ms = n, m, m - A.shape[0]
+    p.H, p.f, p.A = H.ctypes.data, f.ctypes.data, A.ctypes.data
+    p.bupper, p.blower, p.sense = bupper.ctypes.data, blower.ctypes.data, sense.ctypes.data
+    r.x, r.lam = x.ctypes.data, lam.ctypes.data
+    _daqp_quadprog(result.ctypes.data, problem.ctypes.data, settings.ctypes.data)
+    return x, result[0].exitflag
+
+
+@njit(cache=True)
+def command_qp(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight, tau_max, pos_lo, pos_hi, sense,
+               settings):  # noqa: ANN001,ANN201
+    """A command's whole check in one call: :func:`pass_or_qp`, its QP (:func:`daqp_solve`, every
+    row hard) and :func:`solution_terms`. Returns (passes, solved, tau, codes, change, exitflag):
+    passes: ``tau`` meets every constraint as it is; solved: the QP's answer, checked, is ``tau``."""
+    no_codes = np.empty(0, dtype=np.int64)
+    passes, H, f, A, bu, bl = pass_or_qp(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight)
+    if passes:
+        return True, False, tau, no_codes, 0.0, 1
+    x, exitflag = daqp_solve(H, f, A, bu, bl, sense[: bu.shape[0]], settings)
+    if exitflag != 1:
+        return False, False, x, no_codes, 0.0, exitflag
+    solved, tau_safe, codes, change = solution_terms(x, tau, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, pos_lo,
+                                                     pos_hi, G, h_rows, A, bu, bl)
+    return False, solved, tau_safe, codes, change, exitflag

@@ -238,9 +238,14 @@ class SafetyLayer:
                 q = q_near
         # the least-miss QP: contradictory bounds on every joint's acceleration
         s = spare._tick_state(q, moving)
-        lo, hi = spare._bounds[0], spare._bounds[1]
+        lo, hi, qlo, qhi, pos_lo, pos_hi = spare._bounds[:6]
         rows = spare.collision.inequalities(s, spare._data) if spare.collision is not None else None
-        spare._solve(s, g, lo, hi, np.full(self.nv, 1e3), np.full(self.nv, -1e3), rows)
+        _, x, _ = spare._solve(s, g, lo, hi, np.full(self.nv, 1e3), np.full(self.nv, -1e3), rows)
+        # and the report terms of a least-miss answer, as filter takes them (outside the command's
+        # compiled call, qp.command, which loads its own copy of solution_terms)
+        G, h = (rows.G, rows.h) if rows is not None else (self._no_rows_G, self._no_rows_h)
+        kernels.solution_terms(x, g, lo, hi, self.tau_max, s.Minv, s.qdd_free, qlo, qhi, pos_lo, pos_hi, G, h,
+                               self._no_rows_G, self._no_rows_h, self._no_rows_h)
 
     def _warm_up_configuration(self) -> tuple[np.ndarray, np.ndarray] | None:
         """A configuration with a pair inside the influence distance (and outside d_min), and a joint
@@ -330,23 +335,19 @@ class SafetyLayer:
             return self._stop_tick(s, tau, now, reason, lo, hi, qlo, qhi)
         rows = self.collision.inequalities(s, self._data) if self.collision is not None else None
         G, hrows = (rows.G, rows.h) if rows is not None else (self._no_rows_G, self._no_rows_h)
-        # fast path: the command already satisfies everything (else the QP for it, in the same call)
-        passes, H, f, A, bu, bl = kernels.pass_or_qp(tau, lo, hi, s.Minv, s.qdd_free, qlo, qhi, G, hrows,
-                                                     self._inv_v2)
+        # fast path: the command already satisfies everything; else the torque whose motion is
+        # closest to the command's, every row hard (see _solve), in the same compiled call. The QP's
+        # answer is checked, not trusted: one that misses a row falls back to _solve (daqp 0.11's
+        # reusable Model reports "optimal" for inverted bounds; daqp_quadprog does not, but the
+        # check costs less than a microsecond)
+        passes, solved, tau_safe, codes, change, exitflag = qp.command(
+            tau, lo, hi, s.Minv, s.qdd_free, qlo, qhi, G, hrows, self._inv_v2, self.tau_max, pos_lo, pos_hi,
+            self._sense_hard)
         if passes:
             self.tau_prev = tau
             if self.brake_engaged:
                 self.brake_engaged = False  # after a reset: the command is tracked, the brakes may open
             return SafeCommand(tau, self._report(_EMPTY, 0.0, "pass"))
-        # the torque whose motion is closest to the command's, every row hard (see _solve)
-        x, exitflag = self._solve_hard_qp(H, f, A, bu, bl)
-        solved = False
-        if exitflag == 1:
-            # checked, not trusted: a solver's "optimal" that misses a row falls back to _solve (daqp
-            # 0.11's reusable Model reports one for inverted bounds; daqp.solve does not, but the
-            # check costs less than a microsecond)
-            solved, tau_safe, codes, change = kernels.solution_terms(x, tau, lo, hi, self.tau_max, s.Minv, s.qdd_free,
-                                                                     qlo, qhi, pos_lo, pos_hi, G, hrows, A, bu, bl)
         if not solved:  # no torque meets every row: the least miss, or a stop
             ok, tau_safe, violation = self._solve(s, tau, lo, hi, qlo, qhi, rows, hard_infeasible=exitflag == -1)
             if not ok or violation > self.config.infeasible_tolerance:
@@ -356,7 +357,8 @@ class SafetyLayer:
                 return self._stop_tick(s, tau, now, reason, lo, hi, qlo, qhi)
             _, tau_safe, codes, change = kernels.solution_terms(tau_safe, tau, lo, hi, self.tau_max, s.Minv,
                                                                 s.qdd_free, qlo, qhi, pos_lo, pos_hi, G, hrows,
-                                                                self._no_rows_G, bu, bl)  # no rows to check
+                                                                self._no_rows_G, self._no_rows_h,
+                                                                self._no_rows_h)  # no rows to check
         active = self._names_of(codes, rows)
         if self.brake_engaged and not any(a.startswith("torque_rate:") for a in active):
             self.brake_engaged = False  # after a reset: torque no longer ramping, the brakes may open

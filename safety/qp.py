@@ -2,49 +2,31 @@
 
 ``daqp.solve`` (daqp's Cython wrapper) costs about 6 us a call here for the safety layer's 7-joint
 QPs, of which the solver itself is ~2.5 us; the rest is the wrapper's per-call work (19 settings
-converted, 8 buffer views, a result dict). In a 1 kHz tick that is a tenth of the filter. So
-:func:`solve` calls ``daqp_quadprog`` (the same function the wrapper calls, with the same default
-settings: results are bit for bit the same) from a numba kernel, in 4 us, and 5-6 us less per
-filtered tick in the fuzz campaigns of ``tether bench safety``, where caches are cold.
+converted, 8 buffer views, a result dict). In a 1 kHz tick that is a tenth of the filter. So the
+layer calls ``daqp_quadprog`` (the function the wrapper calls, with the same default settings:
+results are bit for bit the same) from its compiled kernels (:func:`kernels.daqp_solve`), and a
+command's pass test, QP and check run in one compiled call (:func:`command`).
 
-The C structs are daqp's ABI, not its API: their layouts below are copied from daqp 0.11.0's
-``csrc/include/types.h`` and ``api.h`` (the sdist). The binding is used only for a daqp release
-whose layout is listed in ``_LAYOUT_VERSIONS``; any other falls back to ``daqp.solve`` (same
-answers, slower), and ``BINDING`` says which path is live.
+The C structs are daqp's ABI, not its API: their layouts (``kernels.DAQPProblem`` and the others)
+are copied from daqp 0.11.0's ``csrc/include/types.h`` and ``api.h`` (its sdist), and pyproject
+pins that release. Any other release takes ``daqp.solve`` (same answers, slower); ``BINDING`` says
+which path is live.
 """
 
 from __future__ import annotations
 
 import ctypes
 import importlib.metadata
-from ctypes import c_double, c_int, c_uint64
 
 import daqp
 import numpy as np
-from numba import njit, types
+from numba import types
 
-#: daqp releases whose DAQPProblem / DAQPSettings / DAQPResult layouts are the ones below
+from . import kernels
+
+#: daqp releases whose DAQPProblem / DAQPSettings / DAQPResult layouts are those in kernels
 _LAYOUT_VERSIONS = ("0.11.0",)
-
-
-class _Problem(ctypes.Structure):  # DAQPProblem (types.h); pointers as 64-bit addresses
-    _fields_ = [("n", c_int), ("m", c_int), ("ms", c_int),
-                ("H", c_uint64), ("f", c_uint64), ("A", c_uint64), ("bupper", c_uint64), ("blower", c_uint64),
-                ("sense", c_uint64), ("break_points", c_uint64), ("nh", c_int), ("problem_type", c_int)]
-
-
-class _Settings(ctypes.Structure):  # DAQPSettings (types.h), filled by daqp_default_settings
-    _fields_ = ([(k, c_double) for k in ("primal_tol", "dual_tol", "zero_tol", "pivot_tol", "progress_tol")]
-                + [("cycle_tol", c_int), ("iter_limit", c_int)]
-                + [(k, c_double) for k in ("fval_bound", "eps_prox", "eta_prox", "rho_soft", "rel_subopt",
-                                           "abs_subopt", "sing_tol", "refactor_tol", "time_limit", "w_soft")]
-                + [("eq_reduction", c_int), ("presolve", c_int)])
-
-
-class _Result(ctypes.Structure):  # DAQPResult (api.h)
-    _fields_ = [("x", c_uint64), ("lam", c_uint64), ("fval", c_double), ("soft_slack", c_double),
-                ("exitflag", c_int), ("iter", c_int), ("nodes", c_int), ("solve_time", c_double),
-                ("setup_time", c_double)]
+_NO_CODES = np.empty(0, dtype=np.int64)
 
 
 def _daqp_version() -> str:
@@ -54,30 +36,10 @@ def _daqp_version() -> str:
         return "unknown"
 
 
-_PROBLEM = np.dtype(_Problem)
-_RESULT = np.dtype(_Result)
-# void daqp_quadprog(DAQPResult*, DAQPProblem*, DAQPSettings*), resolved by name at link time
-_quadprog = types.ExternalFunction("daqp_quadprog", types.void(types.uintp, types.uintp, types.uintp))
-
-
-@njit(cache=True)
-def _solve_c(H, f, A, bupper, blower, sense, settings):  # noqa: ANN001,ANN202
-    """daqp_quadprog on the arrays (C-contiguous), as daqp.solve calls it: (x, exitflag)."""
-    n, m = H.shape[0], bupper.shape[0]
-    x, lam = np.empty(n), np.empty(max(m, 1))
-    problem, result = np.zeros(1, dtype=_PROBLEM), np.zeros(1, dtype=_RESULT)
-    p, r = problem[0], result[0]
-    p.n, p.m, p.ms = n, m, m - A.shape[0]
-    p.H, p.f, p.A = H.ctypes.data, f.ctypes.data, A.ctypes.data
-    p.bupper, p.blower, p.sense = bupper.ctypes.data, blower.ctypes.data, sense.ctypes.data
-    r.x, r.lam = x.ctypes.data, lam.ctypes.data
-    _quadprog(result.ctypes.data, problem.ctypes.data, settings.ctypes.data)
-    return x, result[0].exitflag
-
-
 def _load_binding() -> np.ndarray | None:
-    """daqp's default settings (the DAQPSettings bytes) once daqp_quadprog is resolved, or None
-    where this daqp's layout is not known or its library does not export the entry points."""
+    """daqp's default settings (the DAQPSettings bytes) once daqp_quadprog is resolved for the
+    compiled kernels, or None where this daqp's layout is not known or its library does not export
+    the entry points."""
     if _daqp_version() not in _LAYOUT_VERSIONS or ctypes.sizeof(ctypes.c_void_p) != 8:
         return None
     try:
@@ -87,30 +49,48 @@ def _load_binding() -> np.ndarray | None:
         return None
     import llvmlite.binding as llvm
 
-    # compiled code refers to the function by name (so numba's disk cache stays valid): resolve it here
     llvm.add_symbol("daqp_quadprog", ctypes.cast(quadprog, ctypes.c_void_p).value)
-    settings = _Settings()
+    settings = kernels.DAQPSettings()
     defaults(ctypes.byref(settings))
-    # one signature and no other: C-contiguous float64 arrays, int32 sense (the kernel passes raw
-    # pointers, so a strided view or another dtype must be refused, not read as if it were one)
+    # daqp_solve hands raw pointers to C: one signature and no other (C-contiguous float64, int32
+    # sense), so that a strided view or another dtype is refused, not read as if it were one
     vec, mat = types.float64[::1], types.float64[:, ::1]
-    _solve_c.compile((mat, vec, mat, vec, vec, types.int32[::1], types.uint8[::1]))
-    _solve_c.disable_compile()
+    kernels.daqp_solve.compile((mat, vec, mat, vec, vec, types.int32[::1], types.uint8[::1]))
+    kernels.daqp_solve.disable_compile()
     return np.frombuffer(bytes(settings), np.uint8).copy()
 
 
 _settings = _load_binding()
-#: which path :func:`solve` takes: "c" (daqp_quadprog from compiled code) or "python" (daqp.solve)
+#: which path the layer's QPs take: "c" (daqp_quadprog from compiled code) or "python" (daqp.solve)
 BINDING = "c" if _settings is not None else "python"
 
 
 def solve(H: np.ndarray, f: np.ndarray, A: np.ndarray, bupper: np.ndarray, blower: np.ndarray,
-          sense: np.ndarray, use_binding: bool = True) -> tuple[np.ndarray, int]:
+          sense: np.ndarray) -> tuple[np.ndarray, int]:
     """min 0.5 x'Hx + f'x s.t. blower <= [x[:ms]; A x] <= bupper (ms = len(bupper) - rows of A):
     daqp's problem and conventions (``sense`` int32, 0 = hard inequality). Returns (x, exitflag);
-    exitflag 1 is optimal, -1 infeasible. Arrays must be float64 (sense int32) and C-contiguous;
-    ``use_binding=False`` takes daqp.solve."""
-    if _settings is None or not use_binding:
+    exitflag 1 is optimal, -1 infeasible. Arrays must be float64 (sense int32) and C-contiguous."""
+    if _settings is None:
         x, _fval, exitflag, _info = daqp.solve(H, f, A, bupper, blower, sense)
         return x, int(exitflag)
-    return _solve_c(H, f, A, bupper, blower, sense, _settings)
+    return kernels.daqp_solve(H, f, A, bupper, blower, sense, _settings)
+
+
+def command(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray, Minv: np.ndarray, qdd_free: np.ndarray,
+            qlo: np.ndarray, qhi: np.ndarray, G: np.ndarray, h_rows: np.ndarray, weight: np.ndarray,
+            tau_max: np.ndarray, pos_lo: np.ndarray, pos_hi: np.ndarray,
+            sense: np.ndarray) -> tuple[bool, bool, np.ndarray, np.ndarray, float, int]:
+    """A command's check (:func:`kernels.command_qp`, in one compiled call where the binding is
+    live): (passes, solved, tau, active codes, |tau - tau_cmd|, exitflag)."""
+    if _settings is not None:
+        return kernels.command_qp(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight, tau_max, pos_lo, pos_hi,
+                                  sense, _settings)
+    passes, H, f, A, bu, bl = kernels.pass_or_qp(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight)
+    if passes:
+        return True, False, tau, _NO_CODES, 0.0, 1
+    x, exitflag = solve(H, f, A, bu, bl, sense[: len(bu)])
+    if exitflag != 1:
+        return False, False, x, _NO_CODES, 0.0, exitflag
+    solved, tau_safe, codes, change = kernels.solution_terms(x, tau, lo, hi, tau_max, Minv, qdd_free, qlo, qhi,
+                                                             pos_lo, pos_hi, G, h_rows, A, bu, bl)
+    return False, solved, tau_safe, codes, change, exitflag

@@ -616,6 +616,27 @@ def test_the_compiled_daqp_call_answers_bit_for_bit_like_daqp_solve():
             qp.solve(*bad)
 
 
+@pytest.mark.parametrize("name", ["panda", "double_pendulum"])
+def test_fuzz_campaigns_are_the_same_with_daqp_solve_as_with_the_compiled_call(name, monkeypatch):
+    """The layer's two QP paths (tether.safety.qp: one compiled call through daqp_quadprog, or
+    daqp.solve between compiled steps where that binding is not live) filter alike: a seeded fuzz
+    campaign (every attack: QPs, least misses, stops) ends in the same interventions, stops and
+    smallest margins to every limit, which a single differing torque would change."""
+    from tether.robots import load
+    from tether.safety import qp
+
+    robot = load(name)
+
+    def outcome() -> dict:
+        res = run_campaign(robot, "all", ticks=1500, rate_hz=1000.0, seed=5).as_dict()
+        return {k: v for k, v in res.items() if k not in ("ticks_per_s", "filter_us")}
+
+    compiled = outcome()
+    monkeypatch.setattr(qp, "_settings", None)
+    assert outcome() == compiled
+    assert compiled["interventions"] > 300, compiled
+
+
 def test_warm_up_loads_every_kernel_a_run_uses():
     """After SafetyLayer.warm_up, no compiled kernel loads (or compiles) during a run: in real time a
     first use mid-run was a 25 ms stall in ``filter`` that let a sweeping Panda pass v_max. Checked
