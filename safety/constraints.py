@@ -187,6 +187,7 @@ class SelfCollisionBarrier:
         self.nearest_index, self.nearest_distance = 0, np.inf
         link_pairs = {name: k for k, name in enumerate(dict.fromkeys(p.name for p in self.pairs))}
         self._link_pair_id = np.array([link_pairs[p.name] for p in self.pairs], dtype=np.int64)
+        self._link_level = np.empty(len(link_pairs))  # per link pair: its nearest kept distance (scratch)
         self.distances = np.full(len(self.pairs), np.inf)
         self._empty = CollisionRows(np.zeros((0, nv)), np.zeros(0), np.zeros(0, dtype=np.int64), np.ones(0))
 
@@ -240,10 +241,14 @@ class SelfCollisionBarrier:
         Temporal coherence: between two calls a pair approaches by at most
         ``lever @ |positions - previous|`` (see :meth:`_levers`), whatever the time between them. A
         pair last computed at distance d, having approached by at most B since, is at least d - B
-        apart: only pairs whose bound falls below the influence distance are computed again; the
-        others keep their (larger, stale) distance. One pair every ``REFRESH_EVERY`` calls is computed
-        afresh anyway (round robin: a check on the bound that never costs a burst). The nearest pair
-        is always exact. Without ``positions`` every pair is computed.
+        apart. A pair is computed again only where that bound could make it matter: below the
+        nearest distance of all pairs, or below the influence distance and the nearest distance of
+        its own link pair (the one geometry pair per link pair that gets a row, see
+        :meth:`inequalities`); the others keep their (larger, stale) distance. So the nearest pair,
+        and the nearest geometry pair of every link pair within the influence distance, are always
+        exact (a Panda finger's 4 geometry pairs with a link cost one computation, not four). One
+        pair every ``REFRESH_EVERY`` calls is computed afresh anyway (round robin: a check on the
+        bound that never costs a burst). Without ``positions`` every pair is computed.
         """
         pin.updateGeometryPlacements(self.model, data, self.gm, self.gd)
         if not self._results:
@@ -258,24 +263,18 @@ class SelfCollisionBarrier:
         else:
             self._calls += 1
             refresh = (self._calls // REFRESH_EVERY) % len(results) if self._calls % REFRESH_EVERY == 0 else -1
-            n = kernels.coherence_select(self.lever, positions, self._prev_positions, self._moved, dist,
-                                         self.d_influence, refresh, self._idx_buf)
-            idx = self._idx_buf[:n]
+            lp, level = self._link_pair_id, self._link_level
+            n, k = kernels.coherence_select(self.lever, positions, self._prev_positions, self._moved, dist,
+                                            self.d_influence, refresh, lp, level, self._idx_buf)
             # pair by pair: ~0.6 us a call, cheaper than re-masking the GeometryData (~10 us)
             gm, gd, compute = self.gm, self.gd, pin.computeDistance
-            for i in idx.tolist():
-                compute(gm, gd, i)
-                dist[i] = results[i].min_distance
-            self.pairs_computed = n
-            # the reported nearest pair and distance are exact: pairs that may be nearer than the
-            # nearest one (their bound dist - moved below it) are computed too (usually none)
-            while True:
-                n, k = kernels.stale_below(dist, self._moved, self._idx_buf)
-                if not n:
-                    break
+            self.pairs_computed = 0
+            while n:  # until no stale pair can be nearer than an exact one it competes with
                 for i in self._idx_buf[:n].tolist():
                     compute(gm, gd, i)
                     dist[i] = results[i].min_distance
+                self.pairs_computed += n
+                n, k = kernels.stale_pairs(dist, self._moved, lp, self.d_influence, level, self._idx_buf)
         self._prev_positions = None if positions is None else positions.copy()
         self.nearest_index, self.nearest_distance = k, float(dist[k])
         return dist

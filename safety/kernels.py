@@ -595,44 +595,58 @@ def tick_terms(Mu, h, g, tau_prev, positions, dq, limits, params, M, Minv, work)
 
 
 @njit(cache=True)
-def coherence_select(lever, positions, previous, moved, distances, threshold, refresh, out):  # noqa: ANN001,ANN201
-    """Temporal coherence step: ``moved += lever @ |positions - previous|``; the pairs whose lower
-    bound ``distance - moved`` falls below ``threshold``, and pair ``refresh``, go to ``out``
-    (count returned) and their ``moved`` restarts at 0 (the caller computes them now)."""
+def _select_stale(distances, moved, link_pair_id, threshold, level, out, count):  # noqa: ANN001,ANN202
+    """Append to ``out`` (from ``count``; returns the new count and the index of the nearest kept
+    distance) the stale pairs (``moved > 0``) whose lower bound ``distance - moved`` is below the
+    nearest kept distance of all pairs, or below both ``threshold`` and the nearest kept distance
+    of its own link pair (``level``: a buffer, one entry per link pair); their ``moved`` restarts
+    at 0 (the caller computes them now). Once none is left, the nearest pair and, for every link
+    pair within ``threshold``, its nearest geometry pair are exact: no other pair can be nearer."""
+    m = distances.shape[0]
+    level[:] = np.inf
+    nearest = 0
+    for p in range(m):
+        d, lp = distances[p], link_pair_id[p]
+        if d < level[lp]:
+            level[lp] = d
+        if d < distances[nearest]:
+            nearest = p
+    overall = distances[nearest]
+    for p in range(m):
+        if moved[p] > 0.0:
+            b = distances[p] - moved[p]
+            if b < overall or (b < threshold and b < level[link_pair_id[p]]):
+                out[count] = p
+                count += 1
+                moved[p] = 0.0
+    return count, nearest
+
+
+@njit(cache=True)
+def coherence_select(lever, positions, previous, moved, distances, threshold, refresh, link_pair_id, level,
+                     out):  # noqa: ANN001,ANN201
+    """Temporal coherence step: ``moved += lever @ |positions - previous|``; pair ``refresh`` and
+    the pairs :func:`_select_stale` picks go to ``out``, ``moved`` restarting at 0. Returns (count,
+    the index of the nearest kept distance)."""
     m, n = lever.shape
     count = 0
     for p in range(m):
         b = moved[p]
         for k in range(n):
             b += lever[p, k] * abs(positions[k] - previous[k])
-        if distances[p] - b < threshold or p == refresh:
-            out[count] = p
-            count += 1
-            b = 0.0
         moved[p] = b
-    return count
-
-
-@njit(cache=True)
-def stale_below(distances, moved, out):  # noqa: ANN001,ANN201
-    """Stale pairs (``moved > 0``) that may be nearer than the nearest distance (their bound
-    ``distance - moved`` below it) go to ``out`` with ``moved`` reset (count returned): computing
-    them makes the nearest pair exact. Also returns the index of the nearest distance (exact when
-    the count is 0)."""
-    m = distances.shape[0]
-    level = np.inf
-    nearest = 0
-    for p in range(m):
-        if distances[p] < level:
-            level = distances[p]
-            nearest = p
-    count = 0
-    for p in range(m):
-        if moved[p] > 0.0 and distances[p] - moved[p] < level:
+        if p == refresh:
             out[count] = p
             count += 1
             moved[p] = 0.0
-    return count, nearest
+    return _select_stale(distances, moved, link_pair_id, threshold, level, out, count)
+
+
+@njit(cache=True)
+def stale_pairs(distances, moved, link_pair_id, threshold, level, out):  # noqa: ANN001,ANN201
+    """After the computed pairs' distances are in: the pairs still to compute (:func:`_select_stale`),
+    their count and the index of the nearest kept distance (exact when the count is 0)."""
+    return _select_stale(distances, moved, link_pair_id, threshold, level, out, 0)
 
 
 @njit(cache=True)

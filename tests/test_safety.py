@@ -430,9 +430,11 @@ def test_coherence_lever_bounds_every_pair_motion(name, robot_factory):
 
 
 def test_coherent_distances_are_exact_where_they_matter(panda):
-    """Along a fast sweep the layer's distances, computed only for the pairs that may have come
-    within the influence distance, equal fresh ones for every pair inside it, and the reported
-    nearest pair and distance are exact; no pair is ever nearer than its kept value allows."""
+    """Along a fast sweep the layer's distances, computed only for the pairs that may matter, are
+    exact where the rows and the report read them: for every link pair within the influence
+    distance, its nearest geometry pair (the one that gets a row) has the fresh distance and is the
+    nearest in fact; the reported nearest pair and distance are exact; and no pair is ever nearer
+    than its kept value less its motion bound allows."""
     layer = SafetyLayer(panda, dt=0.001)
     col = layer.collision
     lo, hi = layer.q_min + 0.1, layer.q_max - 0.1
@@ -446,8 +448,15 @@ def test_coherent_distances_are_exact_where_they_matter(panda):
         cmd = layer.filter(q, np.zeros(7), panda.gravity(q), now=k * 0.001)
         assert np.isfinite(cmd.tau).all()
         fresh = panda.collision.compute(q)
-        inside = fresh < col.d_influence
-        assert np.allclose(col.distances[inside], fresh[inside], atol=1e-9)
+        kept, link = col.distances, col._link_pair_id
+        for lp in np.unique(link[fresh < col.d_influence]):
+            members = np.flatnonzero(link == lp)
+            chosen = members[np.argmin(kept[members])]  # what kernels.nearest_per_link_pair takes
+            assert kept[chosen] == pytest.approx(fresh[chosen], abs=1e-9)
+            assert fresh[chosen] == pytest.approx(fresh[members].min(), abs=1e-9)
+        # (1e-6: GJK's tolerance; coal warm-starts each pair from its GeometryData's last answer)
+        bad = np.flatnonzero(fresh < kept - col._moved - 1e-6)
+        assert not len(bad), (k, bad, fresh[bad], kept[bad], col._moved[bad])
         assert cmd.report.nearest_distance == pytest.approx(fresh.min(), abs=1e-9)
         assert cmd.report.nearest_pair == col.pairs[int(np.argmin(fresh))].name or \
             fresh[[p.name for p in col.pairs].index(cmd.report.nearest_pair)] == pytest.approx(fresh.min(), abs=1e-9)
