@@ -988,7 +988,7 @@ _RESULT = np.dtype(DAQPResult)
 _daqp_quadprog = types.ExternalFunction("daqp_quadprog", types.void(types.uintp, types.uintp, types.uintp))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def daqp_solve(H, f, A, bupper, blower, sense, settings):  # noqa: ANN001,ANN201
     """daqp_quadprog on C-contiguous arrays, as daqp.solve calls it (``settings``: the bytes of a
     DAQPSettings): (x, exitflag). Only through tether.safety.qp, which admits no other array type."""
@@ -1004,7 +1004,7 @@ def daqp_solve(H, f, A, bupper, blower, sense, settings):  # noqa: ANN001,ANN201
     return x, result[0].exitflag
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def command_qp(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight, tau_max, pos_lo, pos_hi, sense,
                settings):  # noqa: ANN001,ANN201
     """A command's whole check in one call: :func:`pass_or_qp`, its QP (:func:`daqp_solve`, every
