@@ -165,6 +165,7 @@ class SafetyLayer:
         }
         self._pair_names = tuple(f"collision:{p.name}" for p in self._pairs)
         # kernels.active_codes numbering: kind * 2n + side * n + joint
+        self._names_cache: dict[bytes, tuple[str, ...]] = {}  # see _names_of
         self._code_names = tuple(self._names[(kind, side)][i]
                                  for kind in ("torque", "torque_rate", "position", "velocity")
                                  for side in ("lower", "upper") for i in range(nv))
@@ -499,7 +500,13 @@ class SafetyLayer:
         return True, x, max(viol, 0.0)
 
     def _names_of(self, codes: np.ndarray, rows: CollisionRows | None) -> tuple[str, ...]:
-        """Constraint names of kernels.active_codes' codes."""
+        """Constraint names of kernels.active_codes' codes. The same limits tend to stay active
+        tick after tick: the names of a set of joint codes are kept (a pair code's name depends on
+        the tick's rows, so sets with one are not)."""
+        key = codes.tobytes()
+        names = self._names_cache.get(key)
+        if names is not None:
+            return names
         n = self.nv
         out = []
         for c in codes.tolist():
@@ -507,7 +514,12 @@ class SafetyLayer:
                 out.append(self._pair_names[int(rows.pairs[c - 8 * n])])  # type: ignore[union-attr]
             else:
                 out.append(self._code_names[c])
-        return tuple(out)
+        names = tuple(out)
+        if len(codes) == 0 or codes.max() < 8 * n:
+            if len(self._names_cache) >= 4096:  # bounded: at most 4096 sets (~1 MB)
+                self._names_cache.clear()
+            self._names_cache[key] = names
+        return names
 
     def _report(self, active: tuple[str, ...], intervention: float, mode: str,
                 reason: str | None = None) -> SafetyReport:
