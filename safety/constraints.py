@@ -309,15 +309,20 @@ class SelfCollisionBarrier:
             return self._empty
         near = self._idx_buf[:n_near].copy()
         Pa, Pb, N = self.closest_points(near, data, s)
-        sa, sb, dmin = self._support_a[near], self._support_b[near], self.d_min[near]
-        G, h, scale, _ = kernels.collision_rows(data.J, data.dJ, s.dq, sa, sb, Pa, Pb, N, dist[near], dmin,
-                                             self._tau_max, self._rate_max, s.jump, s.qdd_prev, s.Minv, s.qdd_free,
-                                             self.braking_fraction, s.dt)
+        # A pair whose distance no joint can change at this configuration (|Jd| ~ 0, e.g. two links
+        # on either side of a joint whose axis passes through both closest points) gives a row
+        # 0 tau <= h that no torque can help: drop it; it comes back as soon as Jd grows. Rows that
+        # the previous torque meets with room to spare cannot bind this tick either (the rate box
+        # changes G tau by less than the room): leave them out of the QP (kernels.binding_rows).
+        G, h, scale, pairs, keep = kernels.near_pair_rows(
+            data.J, data.dJ, s.dq, self._support_a, self._support_b, near, Pa, Pb, N, dist, self.d_min,
+            self._tau_max, self._rate_max, s.jump, s.qdd_prev, s.Minv, s.qdd_free, self.braking_fraction, s.dt,
+            s.tau_prev, self.min_row_deceleration, self.max_pairs)
         # data changes by the time full() may run; copies in Pinocchio's (Fortran) order, so that
         # collision_rows is called with one array type (each type is one more compiled version)
         J, dJ = data.J.copy(order="F"), data.dJ.copy(order="F")
 
-        def full(keep: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        def full() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             """The same rows with all the braking the limits give (no planning headroom), keeping
             the pairs FULL_CLEARANCE_FRACTION x their clearance apart: what the layer checks before
             calling a miss infeasible; computed only when a row is missed. Returns (h, how long
@@ -329,17 +334,10 @@ class SelfCollisionBarrier:
             a polytope: the normal jumps), so its approach speed can jump from 0 to some cm/s with
             no distance left, which no torque undoes in one tick. Braking that eats a few um of
             the margin is no reason to stop the robot; eating half of it is."""
-            d_keep, d_full = dist[near][keep], FULL_CLEARANCE_FRACTION * dmin[keep]
-            _, h_full, _, t_full = kernels.collision_rows(J, dJ, s.dq, sa[keep], sb[keep], Pa[keep], Pb[keep],
-                                                          N[keep], d_keep, d_full, self._tau_max, self._rate_max,
-                                                          s.jump, s.qdd_prev, s.Minv, s.qdd_free, 1.0, s.dt)
+            d_keep, d_full = dist[pairs], FULL_CLEARANCE_FRACTION * self.d_min[pairs]
+            _, h_full, _, t_full = kernels.collision_rows(J, dJ, s.dq, self._support_a[pairs], self._support_b[pairs],
+                                                          Pa[keep], Pb[keep], N[keep], d_keep, d_full, self._tau_max,
+                                                          self._rate_max, s.jump, s.qdd_prev, s.Minv, s.qdd_free, 1.0,
+                                                          s.dt)
             return h_full, t_full, d_keep - d_full
-        # A pair whose distance no joint can change at this configuration (|Jd| ~ 0, e.g. two links
-        # on either side of a joint whose axis passes through both closest points) gives a row
-        # 0 tau <= h that no torque can help: drop it; it comes back as soon as Jd grows. Rows that
-        # the previous torque meets with room to spare cannot bind this tick either (the rate box
-        # changes G tau by less than the room): leave them out of the QP.
-        n_rows = kernels.binding_rows(G, h, scale, s.tau_prev, self._rate_max * s.dt, self.min_row_deceleration,
-                                      self.max_pairs, self._idx_buf)
-        idx = self._idx_buf[:n_rows].copy()
-        return CollisionRows(G[idx], h[idx], near[idx], scale[idx], lambda: full(idx))
+        return CollisionRows(G, h, pairs, scale, full)

@@ -845,6 +845,21 @@ def binding_rows(G, h, scale, tau_prev, rate_step, min_scale, max_rows, out):  #
 
 
 @njit(cache=True)
+def near_pair_rows(J, dJ, dq, support_a, support_b, near, Pa, Pb, N, distances, d_min, tau_max, rate_max, jump,
+                   qdd_prev, Minv, qdd_free, frac, T, tau_prev, min_scale, max_rows):  # noqa: ANN001,ANN201
+    """:func:`collision_rows` of pairs ``near`` (indices into the per-pair arrays ``support_*``,
+    ``distances``, ``d_min``; ``Pa``, ``Pb``, ``N`` per entry of ``near``), then
+    :func:`binding_rows` (the torque-rate step ``rate_max T``), in one call. Returns the rows that
+    can bind this tick, most urgent first: (G, h, scale, their pairs, their entries in ``near``)."""
+    G, h, scale, _ = collision_rows(J, dJ, dq, support_a[near], support_b[near], Pa, Pb, N, distances[near],
+                                    d_min[near], tau_max, rate_max, jump, qdd_prev, Minv, qdd_free, frac, T)
+    keep = np.empty(near.shape[0], dtype=np.int64)
+    kept = binding_rows(G, h, scale, tau_prev, rate_max * T, min_scale, max_rows, keep)
+    keep = keep[:kept].copy()
+    return G[keep], h[keep], scale[keep], near[keep], keep
+
+
+@njit(cache=True)
 def pass_or_qp(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight):  # noqa: ANN001,ANN201
     """One call for a command: (True, empty arrays) when ``tau`` meets every constraint
     (:func:`command_satisfies`), else (False, H, f, A, bu, bl): the QP of :func:`motion_cost` and
