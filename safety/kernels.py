@@ -1008,6 +1008,10 @@ def daqp_solve(H, f, A, bupper, blower, sense, settings):  # noqa: ANN001,ANN201
     """daqp_quadprog on C-contiguous arrays, as daqp.solve calls it (``settings``: the bytes of a
     DAQPSettings): (x, exitflag). Only through tether.safety.qp, which admits no other array type."""
     n, m = H.shape[0], bupper.shape[0]
+    # C reads n x n, n, (m - ms) x n and m entries through the pointers: sizes checked here
+    if H.shape[1] != n or f.shape[0] != n or A.shape[1] != n or A.shape[0] > m or blower.shape[0] != m \
+            or sense.shape[0] != m:
+        raise ValueError("daqp_solve: array sizes do not match (H n x n, f n, A rows <= m, bounds and sense m)")
     x, lam = np.empty(n), np.empty(max(m, 1))
     problem, result = np.zeros(1, dtype=_PROBLEM), np.zeros(1, dtype=_RESULT)
     p, r = problem[0], result[0]

@@ -69,7 +69,8 @@ def solve(H: np.ndarray, f: np.ndarray, A: np.ndarray, bupper: np.ndarray, blowe
           sense: np.ndarray) -> tuple[np.ndarray, int]:
     """min 0.5 x'Hx + f'x s.t. blower <= [x[:ms]; A x] <= bupper (ms = len(bupper) - rows of A):
     daqp's problem and conventions (``sense`` int32, 0 = hard inequality). Returns (x, exitflag);
-    exitflag 1 is optimal, -1 infeasible. Arrays must be float64 (sense int32) and C-contiguous."""
+    exitflag 1 is optimal, -1 infeasible. Arrays must be float64 (sense int32) and C-contiguous
+    (else TypeError), and of matching sizes (else ValueError): nothing is handed to C otherwise."""
     if _settings is None:
         x, _fval, exitflag, _info = daqp.solve(H, f, A, bupper, blower, sense)
         return x, int(exitflag)

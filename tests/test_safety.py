@@ -623,6 +623,10 @@ def test_the_compiled_daqp_call_answers_bit_for_bit_like_daqp_solve():
                 (H, f, A, bu, bl, sense.astype(np.int64)), (H, f.astype(np.float32), A, bu, bl, sense)):
         with pytest.raises(TypeError):
             qp.solve(*bad)
+    for bad in ((H, f[:6], A, bu, bl, sense), (H, f, A, bu, bl[:-1], sense), (H, f, A, bu, bl, sense[:-1]),
+                (H[:6], f, A, bu, bl, sense), (H, f, np.zeros((12, 7)), bu, bl, sense)):
+        with pytest.raises(ValueError, match="sizes"):  # never a read past an array's end in C
+            qp.solve(*bad)
 
 
 @pytest.mark.parametrize("name", ["panda", "double_pendulum"])
