@@ -55,8 +55,9 @@ def _load_binding() -> np.ndarray | None:
     # daqp_solve hands raw pointers to C: one signature and no other (C-contiguous float64, int32
     # sense), so that a strided view or another dtype is refused, not read as if it were one
     vec, mat = types.float64[::1], types.float64[:, ::1]
-    kernels.daqp_solve.compile((mat, vec, mat, vec, vec, types.int32[::1], types.uint8[::1]))
-    kernels.daqp_solve.disable_compile()
+    if not kernels.daqp_solve.signatures:  # once per process (a reload of this module finds it done)
+        kernels.daqp_solve.compile((mat, vec, mat, vec, vec, types.int32[::1], types.uint8[::1]))
+        kernels.daqp_solve.disable_compile()
     return np.frombuffer(bytes(settings), np.uint8).copy()
 
 
