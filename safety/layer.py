@@ -239,14 +239,12 @@ class SafetyLayer:
                 q = q_near
         # the least-miss QP: contradictory bounds on every joint's acceleration
         s = spare._tick_state(q, moving)
-        lo, hi, qlo, qhi, pos_lo, pos_hi = spare._bounds[:6]
+        lo, hi = spare._bounds[0], spare._bounds[1]
         rows = spare.collision.inequalities(s, spare._data) if spare.collision is not None else None
         _, x, _ = spare._solve(s, g, lo, hi, np.full(self.nv, 1e3), np.full(self.nv, -1e3), rows)
-        # and the report terms of a least-miss answer, as filter takes them (outside the command's
-        # compiled call, qp.command, which loads its own copy of solution_terms)
-        G, h = (rows.G, rows.h) if rows is not None else (self._no_rows_G, self._no_rows_h)
-        kernels.solution_terms(x, g, lo, hi, self.tau_max, s.Minv, s.qdd_free, qlo, qhi, pos_lo, pos_hi, G, h,
-                               self._no_rows_G, self._no_rows_h, self._no_rows_h)
+        # and the report terms of a least-miss answer (outside the command's compiled call,
+        # qp.command, which has its own copy of solution_terms)
+        spare._least_miss_terms(x, g, s, rows)
 
     def _warm_up_configuration(self) -> tuple[np.ndarray, np.ndarray] | None:
         """A configuration with a pair inside the influence distance (and outside d_min), and a joint
@@ -356,10 +354,7 @@ class SafetyLayer:
                           f"(missed by {violation:.2f} x the planned braking)")
                 self.stop(self.config.stop_category["infeasible"], reason, "infeasible", now)
                 return self._stop_tick(s, tau, now, reason, lo, hi, qlo, qhi)
-            _, tau_safe, codes, change = kernels.solution_terms(tau_safe, tau, lo, hi, self.tau_max, s.Minv,
-                                                                s.qdd_free, qlo, qhi, pos_lo, pos_hi, G, hrows,
-                                                                self._no_rows_G, self._no_rows_h,
-                                                                self._no_rows_h)  # no rows to check
+            tau_safe, codes, change = self._least_miss_terms(tau_safe, tau, s, rows)
         active = self._names_of(codes, rows)
         if self.brake_engaged and not any(a.startswith("torque_rate:") for a in active):
             self.brake_engaged = False  # after a reset: torque no longer ramping, the brakes may open
@@ -367,6 +362,17 @@ class SafetyLayer:
         return SafeCommand(tau_safe, self._report(active, change, "filtered", reason=active[0] if active else None))
 
     # ------------------------------------------------------------------ pieces
+    def _least_miss_terms(self, tau: np.ndarray, tau_cmd: np.ndarray, s: TickState,
+                          rows: CollisionRows | None) -> tuple[np.ndarray, np.ndarray, float]:
+        """kernels.solution_terms of a least-miss torque at this tick's bounds, its rows not checked
+        (it may miss them by design): (tau exact on the box, active codes, |tau - tau_cmd|)."""
+        lo, hi, qlo, qhi, pos_lo, pos_hi = self._bounds[:6]
+        G, h = (rows.G, rows.h) if rows is not None else (self._no_rows_G, self._no_rows_h)
+        _, tau, codes, change = kernels.solution_terms(tau, tau_cmd, lo, hi, self.tau_max, s.Minv, s.qdd_free, qlo,
+                                                       qhi, pos_lo, pos_hi, G, h, self._no_rows_G, self._no_rows_h,
+                                                       self._no_rows_h)
+        return tau, codes, change
+
     def _solve_hard_qp(self, H: np.ndarray, f: np.ndarray, A: np.ndarray, bu: np.ndarray,
                        bl: np.ndarray) -> tuple[np.ndarray, int]:
         """daqp on a QP with every row hard (the box first, then the rows of A): (x, exitflag)."""
