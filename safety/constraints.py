@@ -302,6 +302,8 @@ class SelfCollisionBarrier:
 
         ``data`` must hold the joint Jacobians (``data.J``) at s.q; their time variation is computed here.
         """
+        if self.nearest_distance >= self.d_influence:  # exact (update_distances): no pair is near
+            return self._empty
         dist = self.distances
         # nearest first; one row per link pair (its nearest geometry pair)
         n_near = kernels.nearest_per_link_pair(dist, self.d_influence, self._link_pair_id, self._idx_buf)

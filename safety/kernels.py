@@ -1025,17 +1025,23 @@ def daqp_solve(H, f, A, bupper, blower, sense, settings):  # noqa: ANN001,ANN201
 
 @njit(cache=True, nogil=True)
 def command_qp(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight, tau_max, pos_lo, pos_hi, sense,
-               settings):  # noqa: ANN001,ANN201
+               settings, tau_out, codes_out):  # noqa: ANN001,ANN201
     """A command's whole check in one call: :func:`pass_or_qp`, its QP (:func:`daqp_solve`, every
-    row hard) and :func:`solution_terms`. Returns (passes, solved, tau, codes, change, exitflag):
-    passes: ``tau`` meets every constraint as it is; solved: the QP's answer, checked, is ``tau``."""
-    no_codes = np.empty(0, dtype=np.int64)
+    row hard) and :func:`solution_terms`. Returns (passes, solved, number of codes, change, exitflag):
+    passes: ``tau`` meets every constraint as it is; solved: the QP's answer, checked, is in
+    ``tau_out`` and its active codes in ``codes_out[:number]`` (``codes_out``: at least 2 n + rows).
+    Results go to the caller's buffers rather than out as arrays: each array a compiled function
+    returns costs ~0.7 us of boxing (numba unpickles the array's Python type for it, every call)."""
     passes, H, f, A, bu, bl = pass_or_qp(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight)
     if passes:
-        return True, False, tau, no_codes, 0.0, 1
+        return True, False, 0, 0.0, 1
     x, exitflag = daqp_solve(H, f, A, bu, bl, sense[: bu.shape[0]], settings)
+    tau_out[:] = x
     if exitflag != 1:
-        return False, False, x, no_codes, 0.0, exitflag
+        return False, False, 0, 0.0, exitflag
     solved, tau_safe, codes, change = solution_terms(x, tau, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, pos_lo,
                                                      pos_hi, G, h_rows, A, bu, bl)
-    return False, solved, tau_safe, codes, change, exitflag
+    tau_out[:] = tau_safe
+    n_codes = codes.shape[0]
+    codes_out[:n_codes] = codes
+    return False, solved, n_codes, change, exitflag

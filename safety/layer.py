@@ -158,6 +158,8 @@ class SafetyLayer:
         # daqp's sense flags, all 0 (hard); long enough for the least-miss QP: nv + 4 (nv + pairs) entries
         self._sense_hard = np.zeros(5 * nv + 4 * cfg.collision_max_pairs, dtype=np.int32)
         self._all_joints = np.arange(nv, dtype=np.int64)
+        # qp.command's active codes: at most one per joint bound side and one per pair row
+        self._codes_buf = np.empty(2 * nv + max(len(robot.collision.pairs), cfg.collision_max_pairs), dtype=np.int64)
         names = robot.joint_names
         self._names = {
             (kind, side): tuple(f"{kind}:{n}:{side}" for n in names)
@@ -339,9 +341,10 @@ class SafetyLayer:
         # answer is checked, not trusted: one that misses a row falls back to _solve (daqp 0.11's
         # reusable Model reports "optimal" for inverted bounds; daqp_quadprog does not, but the
         # check costs less than a microsecond)
-        passes, solved, tau_safe, codes, change, exitflag = qp.command(
+        tau_safe = np.empty(self.nv)  # a fresh array each tick: the command and tau_prev keep it
+        passes, solved, n_codes, change, exitflag = qp.command(
             tau, lo, hi, s.Minv, s.qdd_free, qlo, qhi, G, hrows, self._inv_v2, self.tau_max, pos_lo, pos_hi,
-            self._sense_hard)
+            self._sense_hard, tau_safe, self._codes_buf)
         if passes:
             self.tau_prev = tau
             if self.brake_engaged:
@@ -355,6 +358,8 @@ class SafetyLayer:
                 self.stop(self.config.stop_category["infeasible"], reason, "infeasible", now)
                 return self._stop_tick(s, tau, now, reason, lo, hi, qlo, qhi)
             tau_safe, codes, change = self._least_miss_terms(tau_safe, tau, s, rows)
+        else:
+            codes = self._codes_buf[:n_codes]
         active = self._names_of(codes, rows)
         if self.brake_engaged and not any(a.startswith("torque_rate:") for a in active):
             self.brake_engaged = False  # after a reset: torque no longer ramping, the brakes may open
@@ -521,7 +526,7 @@ class SafetyLayer:
             else:
                 out.append(self._code_names[c])
         names = tuple(out)
-        if len(codes) == 0 or codes.max() < 8 * n:
+        if len(codes) == 0 or codes[-1] < 8 * n:  # pair codes come last (kernels.active_codes)
             if len(self._names_cache) >= 4096:  # bounded: at most 4096 sets (~1 MB)
                 self._names_cache.clear()
             self._names_cache[key] = names

@@ -26,7 +26,6 @@ from . import kernels
 
 #: daqp releases whose DAQPProblem / DAQPSettings / DAQPResult layouts are those in kernels
 _LAYOUT_VERSIONS = ("0.11.0",)
-_NO_CODES = np.empty(0, dtype=np.int64)
 
 
 def _daqp_version() -> str:
@@ -80,19 +79,23 @@ def solve(H: np.ndarray, f: np.ndarray, A: np.ndarray, bupper: np.ndarray, blowe
 
 def command(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray, Minv: np.ndarray, qdd_free: np.ndarray,
             qlo: np.ndarray, qhi: np.ndarray, G: np.ndarray, h_rows: np.ndarray, weight: np.ndarray,
-            tau_max: np.ndarray, pos_lo: np.ndarray, pos_hi: np.ndarray,
-            sense: np.ndarray) -> tuple[bool, bool, np.ndarray, np.ndarray, float, int]:
+            tau_max: np.ndarray, pos_lo: np.ndarray, pos_hi: np.ndarray, sense: np.ndarray, tau_out: np.ndarray,
+            codes_out: np.ndarray) -> tuple[bool, bool, int, float, int]:
     """A command's check (:func:`kernels.command_qp`, in one compiled call where the binding is
-    live): (passes, solved, tau, active codes, |tau - tau_cmd|, exitflag)."""
+    live): (passes, solved, number of active codes, |tau - tau_cmd|, exitflag); the QP's torque
+    goes to ``tau_out`` and its active codes to ``codes_out[:number]``."""
     if _settings is not None:
         return kernels.command_qp(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight, tau_max, pos_lo, pos_hi,
-                                  sense, _settings)
+                                  sense, _settings, tau_out, codes_out)
     passes, H, f, A, bu, bl = kernels.pass_or_qp(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight)
     if passes:
-        return True, False, tau, _NO_CODES, 0.0, 1
+        return True, False, 0, 0.0, 1
     x, exitflag = solve(H, f, A, bu, bl, sense[: len(bu)])
+    tau_out[:] = x
     if exitflag != 1:
-        return False, False, x, _NO_CODES, 0.0, exitflag
+        return False, False, 0, 0.0, exitflag
     solved, tau_safe, codes, change = kernels.solution_terms(x, tau, lo, hi, tau_max, Minv, qdd_free, qlo, qhi,
                                                              pos_lo, pos_hi, G, h_rows, A, bu, bl)
-    return False, solved, tau_safe, codes, change, exitflag
+    tau_out[:] = tau_safe
+    codes_out[: len(codes)] = codes
+    return False, solved, len(codes), change, exitflag
