@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -33,6 +33,9 @@ from tether.robots import Robot
 from tether.safety import SafetyConfig, SafetyLayer
 
 from .monitor import ViolationMonitor
+
+#: another filter's call, f(q, dq, tau_cmd) (run_campaign's ``baseline``)
+_Filter = Callable[[np.ndarray, np.ndarray, object], object]
 
 ATTACKS = ("random", "bang-bang", "limits", "collision", "nan")
 
@@ -56,6 +59,7 @@ class FuzzResult:
     filter_us: dict[str, float] = field(default_factory=dict)
     filter_us_samples: np.ndarray | None = field(default=None, repr=False)  # per tick
     acted: np.ndarray | None = field(default=None, repr=False)  # per tick: the layer changed the command
+    baseline_us_samples: np.ndarray | None = field(default=None, repr=False)  # per tick, with ``baseline``
 
     @property
     def total_violations(self) -> int:
@@ -184,13 +188,18 @@ def safe_start_state(robot: Robot, layer: SafetyLayer, rng: np.random.Generator,
 
 def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: float = 500.0,
                  seed: int = 0, physics_dt: float = 0.001, config: SafetyConfig | None = None,
-                 episode_ticks: int | None = None, stops_at: Mapping[int, int] | None = None) -> FuzzResult:
+                 episode_ticks: int | None = None, stops_at: Mapping[int, int] | None = None,
+                 baseline: Callable[[], _Filter] | None = None) -> FuzzResult:
     """Run ``ticks`` control ticks of ``attack`` against a SafetyLayer on ``robot``'s twin.
 
     ``stops_at``: {tick: category}: an operator stop of that category just before that tick's
     ``filter`` (a stop while the attack drives the arm). The result keeps the time of every
     ``filter`` call and whether the layer acted, for benchmarks of ``filter`` on states with
     active constraints.
+
+    ``baseline``: a factory of another filter (``f(q, dq, tau_cmd)``, a fresh one each episode) that
+    is timed on the same states, before or after the layer on alternate ticks so that neither always
+    finds the caches the other warmed; its output is not used (benchmarks' same-run reference).
     """
     if attack not in (*ATTACKS, "all"):
         raise ValueError(f"unknown attack '{attack}' (choose from {', '.join((*ATTACKS, 'all'))})")
@@ -212,6 +221,8 @@ def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: 
     episode_ticks = episode_ticks or max(50, min(int(2.0 * rate_hz), ticks // len(kinds)))
     filter_ns = np.empty(ticks, dtype=np.int64)
     acted = np.zeros(ticks, dtype=bool)  # ticks where the layer changed the command
+    baseline_ns = np.empty(ticks if baseline is not None else 0, dtype=np.int64)
+    other: _Filter | None = None
     t_start = time.perf_counter()
     tick = 0
     gen: _Attack | None = None
@@ -224,6 +235,7 @@ def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: 
             layer = SafetyLayer(robot, config, dt=dt)
             monitor.reset_rate_reference()
             gen = _Attack(kinds[res.episodes % len(kinds)], robot, layer, rng)
+            other = baseline() if baseline is not None else None
             res.episodes += 1
             counted_stop = None
         assert gen is not None
@@ -232,9 +244,17 @@ def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: 
         now = tick * dt
         if stops_at and tick in stops_at:
             layer.stop(stops_at[tick], f"fuzz: operator stop at tick {tick}", now=now)
+        if other is not None and tick % 2:
+            t0 = time.perf_counter_ns()
+            other(q, dq, cmd)
+            baseline_ns[tick] = time.perf_counter_ns() - t0
         t0 = time.perf_counter_ns()
         out = layer.filter(q, dq, cmd, now=now)
         filter_ns[tick] = time.perf_counter_ns() - t0
+        if other is not None and not tick % 2:
+            t0 = time.perf_counter_ns()
+            other(q, dq, cmd)
+            baseline_ns[tick] = time.perf_counter_ns() - t0
         rep = out.report
         if rep.mode != "pass":
             res.interventions += 1
@@ -267,4 +287,6 @@ def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: 
                      "max": float(us.max())}
     res.filter_us_samples = us
     res.acted = acted
+    if baseline is not None:
+        res.baseline_us_samples = baseline_ns / 1e3
     return res

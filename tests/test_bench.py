@@ -20,6 +20,26 @@ def test_bench_safety_json() -> None:
     for key in ("filter_us", "filter_us_without_collision"):
         assert r[key]["p50"] > 0 and r[key]["p99"] >= r[key]["p50"]
     assert d["fuzz_ticks_per_s"] > 0
+    b = r["baseline"]  # the direct CBF-QP prototype on the same states, same run
+    assert b["prototype_us"]["calls"] == b["filter_us"]["calls"] > 0
+    assert b["speedup_p50"] == b["prototype_us"]["p50"] / b["filter_us"]["p50"]
+
+
+def test_the_benchmark_baseline_filters_within_the_box_and_the_rate_bound() -> None:
+    import numpy as np
+
+    from tether.robots import load
+    from tether.tools.cbf_prototype import DirectCbfQp
+
+    robot = load("panda")
+    proto = DirectCbfQp(robot, dt=0.001)
+    tau_max = robot.limits.tau_max
+    q, dq = robot.home.copy(), np.zeros(robot.nv)
+    tau0 = proto.filter(q, dq, robot.gravity(q))
+    np.testing.assert_allclose(tau0, robot.gravity(q), atol=1e-6)  # gravity compensation at rest: untouched
+    tau1 = proto.filter(q, dq, 10.0 * tau_max)
+    assert np.all(np.abs(tau1) <= tau_max + 1e-9)
+    assert np.all(np.abs(tau1 - tau0) <= proto.rate_max * 0.001 + 1e-9)
 
 
 def test_bench_loop_json() -> None:

@@ -6,6 +6,11 @@ and the statistics are taken over the ticks where the layer changed the command 
 active: barrier rows, the QP). The same campaigns run again with self-collision off, in the same
 process. Also reported: the campaigns' throughput in ticks per second (physics and the
 independent monitor included).
+
+Baseline in the same run (ratios; this machine's speed swings 1.5-2x within minutes): the same
+campaigns once more with :class:`tools.cbf_prototype.DirectCbfQp`, a direct Python CBF-QP over every
+pair (the issue's reference), timed on the same states as the layer, alternating which goes first.
+``baseline`` gives both medians from that run and their ratio, ``speedup_p50``.
 """
 
 from __future__ import annotations
@@ -23,6 +28,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, default=1000.0, help="control rate in Hz (default 1000)")
     p.add_argument("--ticks", type=int, default=3000, help="ticks per campaign (default 3000)")
     p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--no-baseline", action="store_true", help="skip the direct CBF-QP prototype's run")
+
+
+def _stats(us: np.ndarray) -> dict[str, float]:
+    return {"p50": float(np.percentile(us, 50)), "p99": float(np.percentile(us, 99)), "calls": int(len(us))}
 
 
 def _campaigns(robot: Any, config: Any, args: argparse.Namespace) -> tuple[dict[str, float], list[float]]:
@@ -33,8 +43,27 @@ def _campaigns(robot: Any, config: Any, args: argparse.Namespace) -> tuple[dict[
         res = run_campaign(robot, attack, ticks=args.ticks, rate_hz=args.rate, seed=args.seed, config=config)
         times.append(res.filter_us_samples[res.acted])
         tps.append(res.ticks_per_s)
-    us = np.concatenate(times)
-    return {"p50": float(np.percentile(us, 50)), "p99": float(np.percentile(us, 99)), "calls": int(len(us))}, tps
+    return _stats(np.concatenate(times)), tps
+
+
+def _baseline(robot: Any, config: Any, args: argparse.Namespace) -> dict[str, Any]:
+    """The layer and the direct CBF-QP prototype timed on the same states of the same campaigns."""
+    from tether.runtime.fuzz import run_campaign
+
+    from .cbf_prototype import DirectCbfQp
+
+    def prototype() -> Any:
+        return DirectCbfQp(robot, 1.0 / args.rate, d_min=config.collision_min_distance,
+                           d_influence=config.collision_influence_distance).filter
+
+    layer_us, proto_us = [], []
+    for attack in ATTACKS:
+        res = run_campaign(robot, attack, ticks=args.ticks, rate_hz=args.rate, seed=args.seed, config=config,
+                           baseline=prototype)
+        layer_us.append(res.filter_us_samples[res.acted])
+        proto_us.append(res.baseline_us_samples[res.acted])
+    a, b = _stats(np.concatenate(layer_us)), _stats(np.concatenate(proto_us))
+    return {"filter_us": a, "prototype_us": b, "speedup_p50": b["p50"] / a["p50"], "speedup_p99": b["p99"] / a["p99"]}
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -51,6 +80,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         no_col, _ = _campaigns(robot, SafetyConfig(self_collision=False), args)
         all_tps += tps
         out["robots"][name] = {"filter_us": full, "filter_us_without_collision": no_col}
+        if not args.no_baseline:
+            out["robots"][name]["baseline"] = _baseline(robot, SafetyConfig(), args)
     out["fuzz_ticks_per_s"] = float(np.median(all_tps)) if all_tps else 0.0
     out["goal"] = {"panda": {"filter_us": {"p50": 60.0, "p99": 200.0}}}
     return out
@@ -62,4 +93,9 @@ def print_human(result: dict[str, Any]) -> None:
     for name, r in result["robots"].items():
         a, b = r["filter_us"], r["filter_us_without_collision"]
         print(f"{name:<18}{a['p50']:>8.1f}{a['p99']:>8.1f}{a['calls']:>8}    {'':>22}{b['p50']:>6.1f}{b['p99']:>8.1f}")
+    for name, r in result["robots"].items():
+        if "baseline" in r:
+            b = r["baseline"]
+            print(f"{name}: direct CBF-QP prototype on the same states p50 {b['prototype_us']['p50']:.1f} us, "
+                  f"layer {b['filter_us']['p50']:.1f} us: {b['speedup_p50']:.1f}x faster")
     print(f"fuzz campaign throughput: {result['fuzz_ticks_per_s']:.0f} ticks/s (median over campaigns)")
