@@ -500,3 +500,25 @@ def test_message_helpers_check_ids() -> None:
         make_message(0x800, bytes(8))
     padded = can.Message(arbitration_id=0x11, data=bytes(8) + bytes(4), is_fd=True, is_extended_id=False)
     assert message_payload(padded) == bytes(8)
+
+
+def test_frames_keep_their_bytes_through_the_virtual_bus_deep_copy() -> None:
+    """python-can's virtual bus deep-copies each frame per receiver; Payload makes that copy cheap
+    and must keep it exact: the same bytes, a distinct buffer, still a bytearray."""
+    import copy
+
+    from tether.runtime.can.frames import Payload, make_message
+
+    p = Payload(bytes(range(8)))
+    c = copy.deepcopy(p)
+    assert c == p and c is not p and isinstance(c, bytearray)
+    c[0] = 0xFF
+    assert p[0] == 0  # the copy does not share the sender's buffer
+    channel = f"payload-{id(p)}"
+    with can.Bus(interface="virtual", channel=channel) as tx, can.Bus(interface="virtual", channel=channel) as rx:
+        sent = make_message(0x01, bytes(range(8)), fd=True)
+        assert isinstance(sent.data, Payload)
+        tx.send(sent)
+        got = rx.recv(1.0)
+        assert got is not None and got.data is not sent.data and bytes(got.data) == bytes(range(8))
+        assert got.arbitration_id == 0x01 and got.is_fd and got.bitrate_switch

@@ -75,6 +75,7 @@ import numpy as np
 from tether.robots.errors import TetherError
 from tether.runtime.backend import Backend, BackendFault, BackendStateError, JointState
 
+from .frames import Payload
 from .mit import (
     MIT_FRAME_BYTES,
     MotorReply,
@@ -569,7 +570,7 @@ class CanBackend(Backend):
                                           self.stiffness[m.index] / g**2 + hkp, self.damping[m.index] / g**2 + hkd, t)
                 else:
                     data = m.encode_torque(t)
-                msg = can.Message(arbitration_id=jm.command_id, data=data, is_extended_id=False, is_fd=b.fd,
+                msg = can.Message(arbitration_id=jm.command_id, data=Payload(data), is_extended_id=False, is_fd=b.fd,
                                   bitrate_switch=b.fd, timestamp=stamp, channel=b.index, is_rx=False)
                 self._send(b, msg, m)
         self._batches += 1
@@ -591,7 +592,7 @@ class CanBackend(Backend):
         stamp = time.time()
         for m in motors:
             b = self._buses[m.bus]
-            msg = can.Message(arbitration_id=m.jm.command_id, data=special_frame(kind), is_extended_id=False,
+            msg = can.Message(arbitration_id=m.jm.command_id, data=Payload(special_frame(kind)), is_extended_id=False,
                               is_fd=b.fd, bitrate_switch=b.fd, timestamp=stamp, channel=b.index, is_rx=False)
             self._send(b, msg, m)
 

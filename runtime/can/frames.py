@@ -10,7 +10,23 @@ import can
 
 from .mit import MIT_FRAME_BYTES, FrameError, FrameErrorReason
 
-__all__ = ["make_message", "message_payload"]
+__all__ = ["Payload", "make_message", "message_payload"]
+
+
+class Payload(bytearray):
+    """A frame's data bytes (``can.Message`` keeps a bytearray subclass as it is) with a cheap deep copy.
+
+    python-can's ``virtual`` bus deep-copies every frame for each receiver; for a plain bytearray
+    ``copy.deepcopy`` takes the generic reduce path (~2.5 of the ~4.7 us a frame's copy costs on the
+    dev machine), here it is one ``bytearray`` copy. With 7 motors that is ~35 us less per control
+    tick in HIL, where the controller and the simulated motors share one interpreter. Real buses
+    never copy: the type is just a bytearray to them.
+    """
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo: object) -> Payload:
+        return Payload(self)
 
 
 def make_message(arbitration_id: int, data: bytes, fd: bool = False, bitrate_switch: bool | None = None) -> can.Message:
@@ -24,7 +40,7 @@ def make_message(arbitration_id: int, data: bytes, fd: bool = False, bitrate_swi
         raise ValueError(f"classic CAN carries at most 8 bytes, got {len(data)}")
     return can.Message(
         arbitration_id=arbitration_id,
-        data=data,
+        data=Payload(data),
         is_extended_id=False,
         is_fd=fd,
         bitrate_switch=fd if bitrate_switch is None else (fd and bitrate_switch),

@@ -71,6 +71,7 @@ import numpy as np
 from tether.robots.errors import TetherError
 
 from ..cpu_latency import CpuLatencyRequest
+from .frames import Payload
 from .mit import (
     MIT_FRAME_BYTES,
     CubeMarsError,
@@ -626,7 +627,8 @@ class HilSimulator:
         data = encode_reply(model, m.jm.motor_id, _wrap(p, model.p_max), v, m.t_applied,
                             temperature=TEMPERATURE_C, status=status)
         fd = self._buses[m.bus].config.fd
-        return can.Message(arbitration_id=jm.reply_id, data=data, is_extended_id=False, is_fd=fd, bitrate_switch=fd)
+        return can.Message(arbitration_id=jm.reply_id, data=Payload(data), is_extended_id=False, is_fd=fd,
+                           bitrate_switch=fd)
 
     def _delay_s(self, m: _SimMotor) -> float:
         f = self.faults
