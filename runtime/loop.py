@@ -350,6 +350,8 @@ class ControlLoop:
             if missing:
                 raise LoopConfigError(f"recorder stages {recorder.stages} lack {sorted(missing)}: build it with "
                                       f"stages={self.stages}")
+        # the recorder takes the stage times as a tuple in this order (cheaper than a dict per tick)
+        self._stages_in_order = recorder is not None and tuple(recorder.stages) == self.stages
         names = recorder.constraint_names if recorder is not None else constraint_names(robot)
         self._constraint_index = {n: i for i, n in enumerate(names)}
         self._mask = np.zeros(len(names), dtype=bool)
@@ -433,6 +435,7 @@ class ControlLoop:
         nv = robot.nv
         cap = n_target + int(math.ceil(self.stop_timeout_s * self.rate_hz)) + 2
         n_st = len(self.stages)
+        ordered = self._stages_in_order and mon is None
         stage_ns = np.zeros((cap, n_st), dtype=np.int64)
         total_ns = np.zeros(cap, dtype=np.int64)
         service_ns = np.zeros(cap, dtype=np.int64)
@@ -611,11 +614,13 @@ class ControlLoop:
                 tc = nan_v
             # ---------------------------------------------------------- record
             if rec is not None:
-                prev_record = stage_ns[k - 1, _RECORD] if k else 0
-                su = {"read": (t1 - t0) * 1e-3, "policy": (t2 - t1) * 1e-3, "safety": (t3 - t2) * 1e-3,
-                      "write": (t4 - t3) * 1e-3, "record": prev_record * 1e-3}  # a tick's record time is known after
-                if mon is not None:
-                    su["monitor"] = (t5 - t4) * 1e-3
+                prev_record = stage_ns[k - 1, _RECORD] if k else 0  # a tick's record time is known after
+                if ordered:  # the recorder's stages are STAGES, in this order
+                    su: Any = ((t1 - t0) * 1e-3, (t2 - t1) * 1e-3, (t3 - t2) * 1e-3, (t4 - t3) * 1e-3,
+                               prev_record * 1e-3)
+                else:
+                    su = {"read": (t1 - t0) * 1e-3, "policy": (t2 - t1) * 1e-3, "safety": (t3 - t2) * 1e-3,
+                          "write": (t4 - t3) * 1e-3, "record": prev_record * 1e-3, "monitor": (t5 - t4) * 1e-3}
                 rec.append(k, stamp, robot.joint_positions(q_last) if state is not None else nan_v, dq_last, tc,
                            cmd.tau, mask if active else None, rep.intervention, rep.nearest_pair,
                            rep.nearest_distance if math.isfinite(rep.nearest_distance) else None, su,
@@ -634,15 +639,16 @@ class ControlLoop:
                 break
             # ---------------------------------------------------------- slack: send logs, progress
             if rec is not None:
-                for e in later:
-                    event(*e)
-                later.clear()
+                if later:
+                    for e in later:
+                        event(*e)
+                    later.clear()
                 # a send may overrun its budget by its own length (ms on a loaded machine): keep a
                 # decaying estimate of by how much, and leave that much more of the slack alone
                 # (decayed every tick, sends or not: one slow send must not stop logging for good)
                 budget = clock.slack() - self.service_guard_s - overshoot_s
                 overshoot_s *= 0.99
-                if budget > 50e-6:
+                if budget > 50e-6 and rec.pending_sends:
                     rec.service(budget)
                     service_ns[k] = pc() - t6
                     overshoot_s = max(service_ns[k] * 1e-9 - budget, overshoot_s)

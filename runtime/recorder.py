@@ -436,6 +436,7 @@ class Recorder:
         self.inline_drains = 0  # full batches that had to send the backlog at once (no spare buffer)
         self._stage_index = {s: i for i, s in enumerate(self.stages)}
         self._stage_index["total"] = len(self.stages)
+        self._stage_lengths = (len(self.stages), len(self.stages) + 1)
         # Names that arrive as strings per tick are stored as small integer codes (cheap dict lookup).
         self.pair_names = [c.split(":", 1)[1] for c in self.constraint_names if c.startswith("collision:")]
         self._pair_codes: dict[Any, int] = {None: -1}
@@ -627,12 +628,13 @@ class Recorder:
         intervention_norm: float,
         nearest_pair: int | str | None,
         nearest_distance_m: float | None,
-        stage_us: Mapping[str, float],
+        stage_us: Mapping[str, float] | Sequence[float],
         stop_state: int | str = 0,
     ) -> None:
         """Buffer one tick. ``nearest_pair``: index into the collision constraints, their name
-        (``a~b`` or ``collision:a~b``) or None; ``stage_us`` keys: the stages, optionally ``total``
-        (default: the sum of the stages); ``stop_state``: an int code or a name."""
+        (``a~b`` or ``collision:a~b``) or None; ``stage_us``: by stage name, optionally with
+        ``total`` (default: the sum of the stages), or a tuple of every stage's time in
+        :attr:`stages` order (optionally followed by the total); ``stop_state``: an int code or a name."""
         if self._closed:
             self._dropped += 1
             if self._dropped == 1:
@@ -665,12 +667,19 @@ class Recorder:
         s[2] = pair
         s[3] = state
         row = b.stage[i]
-        row.fill(math.nan)
-        idx = self._stage_index
-        for k, v in stage_us.items():
-            j = idx.get(k)
-            if j is not None:
-                row[j] = v
+        if isinstance(stage_us, tuple):
+            if len(stage_us) not in self._stage_lengths:
+                raise ValueError(f"stage_us has {len(stage_us)} values; expected one per stage {self.stages}"
+                                 " (and optionally the total)")
+            row[: len(stage_us)] = stage_us
+            row[len(stage_us):] = math.nan
+        else:
+            row.fill(math.nan)
+            idx = self._stage_index
+            for k, v in stage_us.items():
+                j = idx.get(k)
+                if j is not None:
+                    row[j] = v
         b.n = i + 1
         self._rows_total += 1
         if b.n == self.capacity:

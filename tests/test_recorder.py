@@ -92,7 +92,8 @@ def record(rec: Recorder, run: dict[str, np.ndarray], start: int = 0, stop: int 
     pair_names = [c.split(":", 1)[1] for c in CONSTRAINTS if c.startswith("collision:")]
     stop = len(run["t"]) if stop is None else stop
     for k in range(start, stop):
-        stage = dict(zip(STAGES, run["stages"][k].tolist(), strict=True))
+        values = run["stages"][k].tolist()  # by name, or (as the control loop gives them) a tuple in order
+        stage = tuple(values) if k % 2 else dict(zip(STAGES, values, strict=True))
         pair = pair_names[run["pair"][k]] if k % 3 else int(run["pair"][k])  # names and indices both work
         t0 = time.perf_counter()
         rec.append(k, run["t"][k], run["q"][k], run["dq"][k], run["tau_cmd"][k], run["tau_safe"][k],
@@ -205,6 +206,17 @@ def test_robot_geometry_and_joint_transforms(panda_run) -> None:
     fixed_and_locked = {"panda_joint8", "panda_hand_joint", "panda_hand_tcp_joint", "panda_finger_joint1",
                         "panda_finger_joint2"}
     assert {e.rsplit("/", 1)[1] for e in data.static_transforms} == fixed_and_locked
+
+
+def test_stage_times_as_a_tuple_must_have_one_per_stage(tmp_path: Path) -> None:
+    rec = Recorder(urdf_robot("panda"), rate_hz=100, constraint_names=CONSTRAINTS, path=tmp_path / "s.rrd",
+                   log_robot=False)
+    z = np.zeros(7)
+    with pytest.raises(ValueError, match="one per stage"):
+        rec.append(0, 0.0, z, z, z, z, None, 0.0, None, None, (1.0, 2.0), 0)
+    rec.append(0, 0.0, z, z, z, z, None, 0.0, None, None, (1.0,) * (len(STAGES) + 1), 0)  # with the total
+    rec.close()
+    assert read_recording(tmp_path / "s.rrd").ticks.tick.tolist() == [0]
 
 
 def test_close_is_idempotent_and_closed_mid_batch_is_complete(tmp_path: Path) -> None:
