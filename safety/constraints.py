@@ -189,6 +189,8 @@ class SelfCollisionBarrier:
         self._link_pair_id = np.array([link_pairs[p.name] for p in self.pairs], dtype=np.int64)
         self._link_level = np.empty(len(link_pairs))  # per link pair: its nearest kept distance (scratch)
         self.distances = np.full(len(self.pairs), np.inf)
+        self._views_of: pin.Data | None = None  # the Data whose J, dJ views inequalities keeps
+        self._J = self._dJ = np.zeros((0, 0))
         self._empty = CollisionRows(np.zeros((0, nv)), np.zeros(0), np.zeros(0, dtype=np.int64), np.ones(0))
 
     def _levers(self, robot: Robot) -> np.ndarray:
@@ -311,18 +313,21 @@ class SelfCollisionBarrier:
             return self._empty
         near = self._idx_buf[:n_near].copy()
         Pa, Pb, N = self.closest_points(near, data, s)
+        if data is not self._views_of:  # numpy views of data.J, data.dJ (written in place by Pinocchio)
+            self._views_of, self._J, self._dJ = data, data.J, data.dJ
+        J, dJ = self._J, self._dJ
         # A pair whose distance no joint can change at this configuration (|Jd| ~ 0, e.g. two links
         # on either side of a joint whose axis passes through both closest points) gives a row
         # 0 tau <= h that no torque can help: drop it; it comes back as soon as Jd grows. Rows that
         # the previous torque meets with room to spare cannot bind this tick either (the rate box
         # changes G tau by less than the room): leave them out of the QP (kernels.binding_rows).
         G, h, scale, pairs, keep = kernels.near_pair_rows(
-            data.J, data.dJ, s.dq, self._support_a, self._support_b, near, Pa, Pb, N, dist, self.d_min,
+            J, dJ, s.dq, self._support_a, self._support_b, near, Pa, Pb, N, dist, self.d_min,
             self._tau_max, self._rate_max, s.jump, s.qdd_prev, s.Minv, s.qdd_free, self.braking_fraction, s.dt,
             s.tau_prev, self.min_row_deceleration, self.max_pairs)
         # data changes by the time full() may run; copies in Pinocchio's (Fortran) order, so that
         # collision_rows is called with one array type (each type is one more compiled version)
-        J, dJ = data.J.copy(order="F"), data.dJ.copy(order="F")
+        J, dJ = J.copy(order="F"), dJ.copy(order="F")
 
         def full() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             """The same rows with all the braking the limits give (no planning headroom), keeping

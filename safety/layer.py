@@ -152,6 +152,9 @@ class SafetyLayer:
         self._no_rows_G = np.zeros((0, nv))
         self._no_rows_h = np.zeros(0)
         self._data = robot.model.createData()
+        # numpy views of the Data's M (upper triangle), h = C dq + g and g: Pinocchio's algorithms
+        # write them in place, and each attribute access builds a new view (~0.2-0.4 us)
+        self._M_upper, self._h, self._g = self._data.M, self._data.nle, self._data.g
         self._inv_v2 = 1.0 / self.v_max**2
         cap = cfg.braking_deceleration_max
         self._a_cap = float(cap) if cap is not None else 0.0
@@ -405,13 +408,13 @@ class SafetyLayer:
         positions = self.robot.joint_positions(q)
         # fresh buffers each tick: a TickState (or a stop) may keep its arrays
         M, Minv, w = np.empty((self.nv, self.nv)), np.empty((self.nv, self.nv)), np.empty((12, self.nv))
-        outside, where = kernels.tick_terms(d.M, d.nle, d.g, self.tau_prev, positions, dq, self._limits,
+        outside, where = kernels.tick_terms(self._M_upper, self._h, self._g, self.tau_prev, positions, dq, self._limits,
                                             self._params, M, Minv, w)
         self._bounds = (w[kernels.W_LO], w[kernels.W_HI], w[kernels.W_QLO], w[kernels.W_QHI],
                         w[kernels.W_POS_LO], w[kernels.W_POS_HI], outside, where)  # pos_*: 1.0 = position binds
         s = TickState(q, positions, dq, self.dt, M, Minv, w[kernels.W_H], w[kernels.W_FREE], self.tau_prev,
                       w[kernels.W_PREV], w[kernels.W_A], w[kernels.W_J], w[kernels.W_JUMP],  # type: ignore[arg-type]
-                      self.config.braking_fraction, d.nle.copy())
+                      self.config.braking_fraction, self._h.copy())
         if self.collision is not None:
             self.collision.update_distances(d, positions)
         return s

@@ -832,3 +832,36 @@ def test_stops_keep_the_self_collision_barrier_wherever_a_torque_can(robot_facto
     assert checked >= 100  # stop ticks with a pair inside the influence distance
     assert broken_feasible == [], broken_feasible[:5]
     assert broken_infeasible <= checked // 20
+
+
+def test_the_layers_views_of_pinocchio_data_follow_each_tick() -> None:
+    """The layer keeps numpy views of its Data's M, h and g (and the collision barrier of J, dJ)
+    instead of building them every tick: they must show each tick's values, not the first's."""
+    from tether.robots import load
+
+    robot = load("panda")
+    layer = SafetyLayer(robot, dt=0.001)
+    rng = np.random.default_rng(3)
+    for k in range(3):
+        q = robot.random_configuration(rng, margin=0.3)
+        dq = rng.uniform(-0.5, 0.5, robot.nv)
+        layer.filter(q, dq, robot.gravity(q), now=k * 0.001)
+        np.testing.assert_allclose(layer._h, robot.nonlinear_effects(q, dq), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(layer._g, robot.gravity(q), rtol=1e-12, atol=1e-12)
+        M = np.triu(layer._M_upper)
+        np.testing.assert_allclose(M + np.triu(M, 1).T, robot.mass_matrix(q), rtol=1e-12, atol=1e-12)
+    col = layer.collision
+    assert col is not None
+    q_near = layer._warm_up_configuration()
+    assert q_near is not None
+    q, toward = q_near
+    layer.reset()
+    layer.filter(q, toward, robot.gravity(q), now=1.0)
+    assert col.nearest_distance < col.d_influence  # a pair is near: inequalities read J, dJ
+    assert col._views_of is layer._data
+    import pinocchio as pin
+
+    fresh = robot.model.createData()
+    pin.computeJointJacobiansTimeVariation(robot.model, fresh, q, toward)
+    np.testing.assert_allclose(col._J, fresh.J, atol=1e-12)
+    np.testing.assert_allclose(col._dJ, fresh.dJ, atol=1e-12)
