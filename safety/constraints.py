@@ -168,6 +168,9 @@ class SelfCollisionBarrier:
         for req in self.gd.distanceRequests:
             req.enable_signed_distance = True
         self._results = [self.gd.distanceResults[i] for i in range(len(self.pairs))]
+        # each result's normal as a numpy view of its memory (coal writes it in place; the accessor
+        # builds a new view every time, ~0.5 us; the nearest points come by value, from getters)
+        self._normals = [r.normal for r in self._results]
         nv = robot.nv
         support = np.zeros((self.model.njoints, nv), dtype=np.int8)  # DOFs that move each joint's body
         for jid in range(1, self.model.njoints):
@@ -285,11 +288,12 @@ class SelfCollisionBarrier:
         """Closest points and unit normals (from a to b) of pairs ``near``, from the last distances;
         also computes the Jacobians' time variation into ``data`` (data.dJ)."""
         pin.computeJointJacobiansTimeVariation(self.model, data, s.q, s.dq)
-        results = [self._results[i] for i in near.tolist()]
+        idx = near.tolist()
+        results = [self._results[i] for i in idx]
         # one array per kind from a list (row-by-row assignment costs ~1 us a row)
         Pa = np.array([r.getNearestPoint1() for r in results], dtype=float).reshape(-1, 3)
         Pb = np.array([r.getNearestPoint2() for r in results], dtype=float).reshape(-1, 3)
-        N = np.array([r.normal for r in results], dtype=float).reshape(-1, 3)
+        N = np.array([self._normals[i] for i in idx], dtype=float).reshape(-1, 3)  # a copy: unit_normals writes it
         kernels.unit_normals(Pa, Pb, N)
         return Pa, Pb, N
 

@@ -865,3 +865,11 @@ def test_the_layers_views_of_pinocchio_data_follow_each_tick() -> None:
     pin.computeJointJacobiansTimeVariation(robot.model, fresh, q, toward)
     np.testing.assert_allclose(col._J, fresh.J, atol=1e-12)
     np.testing.assert_allclose(col._dJ, fresh.dJ, atol=1e-12)
+    # and the kept normal views: the nearest pair's is this configuration's
+    k = col.nearest_index
+    gd = pin.GeometryData(col.gm)
+    pin.forwardKinematics(robot.model, fresh, q)
+    pin.updateGeometryPlacements(robot.model, fresh, col.gm, gd)
+    pin.computeDistance(col.gm, gd, k)
+    np.testing.assert_allclose(col._normals[k], gd.distanceResults[k].normal, atol=1e-9)
+    assert gd.distanceResults[k].min_distance == pytest.approx(col.distances[k], abs=1e-9)
