@@ -114,6 +114,14 @@ class Perturbations:
         return {k: v for k, v in asdict(self).items() if v != nominal[k]}
 
 
+def _as_slice(index: np.ndarray) -> slice | np.ndarray:
+    """``index`` as a basic slice when it is a contiguous ascending run, else itself."""
+    idx = np.asarray(index)
+    if idx.ndim == 1 and len(idx) and np.array_equal(idx, np.arange(idx[0], idx[0] + len(idx))):
+        return slice(int(idx[0]), int(idx[0]) + len(idx))
+    return idx
+
+
 class MujocoTwin(Backend):
     """The robot's MuJoCo twin behind the :class:`Backend` interface.
 
@@ -144,6 +152,12 @@ class MujocoTwin(Backend):
         self.data: mujoco.MjData = self.twin.data
         self._dof = self.twin.dof_adr
         self._qpos = self.twin.qpos_adr
+        # read() every tick: views of MjData's arrays (fixed for its lifetime; each attribute access
+        # builds a new view) and basic slices where the robot's joints are contiguous (a slice and
+        # a copy cost ~0.3 us, an index array ~0.9 us)
+        d = self.data
+        self._qpos_view, self._qvel_view, self._qfrc_view = d.qpos, d.qvel, d.qfrc_actuator
+        self._qpos_at, self._dof_at = _as_slice(self._qpos), _as_slice(self._dof)
         self._apply_dynamics_perturbations()
         m = self.model
         self._nominal = (m.dof_damping.copy(), m.dof_frictionloss.copy(), m.dof_solref.copy(), m.dof_solimp.copy())
@@ -197,20 +211,22 @@ class MujocoTwin(Backend):
     def read(self) -> JointState:
         if self._state != "started":
             raise BackendStateError(f"MujocoTwin.read: backend is {self._state}, call start() first")
-        d, p = self.data, self.perturbations
-        pos = d.qpos[self._qpos]
-        dq = d.qvel[self._dof].copy()
+        p = self.perturbations
+        pos = self._qpos_view[self._qpos_at].copy()
+        dq = self._qvel_view[self._dof_at].copy()
         if p.q_noise_std:
             pos = pos + self._rng.normal(0.0, p.q_noise_std, pos.shape)
         if p.dq_noise_std:
             dq += self._rng.normal(0.0, p.dq_noise_std, dq.shape)
-        return JointState(self._robot.configuration(pos), dq, d.qfrc_actuator[self._dof].copy(), float(d.time))
+        return JointState(self._robot.configuration(pos), dq, self._qfrc_view[self._dof_at].copy(),
+                          float(self.data.time))
 
     def write(self, tau: np.ndarray, brake: bool = False) -> None:
         if self._state != "started":
             raise BackendStateError(f"MujocoTwin.write: backend is {self._state}, call start() first")
         tau = np.asarray(tau, dtype=float)
-        if tau.shape != (self._robot.nv,) or not np.isfinite(tau).all():
+        # (all(map(isfinite, ...)) on 7 values: ~0.5 us, np.isfinite(...).all(): ~1.4 us)
+        if tau.shape != (self._robot.nv,) or not all(map(math.isfinite, tau.tolist())):
             # the safety layer never sends this; a real actuator would refuse the frame too
             raise BackendFault(f"refused torque command of shape {tau.shape} (finite: {np.isfinite(tau).all()})")
         p = self.perturbations

@@ -535,3 +535,29 @@ def test_pd_gains_scaled_by_the_mass_matrix_work_on_every_robot(robot_factory, n
         twin.write(np.clip(policy.act(Observation(s.q, s.dq, s.tau_measured, k * 0.002, k, robot)),
                            -robot.limits.tau_max, robot.limits.tau_max))
     assert np.abs(twin.twin.positions() - home).max() < 2e-3
+
+
+def test_twin_read_gives_copies_of_this_steps_state_and_write_refuses_non_finite(panda) -> None:
+    """read() takes the state through views kept from MjData (and basic slices where the joints are
+    contiguous): it must be the current state, in copies the caller may change."""
+    from tether.runtime.mujoco_backend import _as_slice
+
+    assert _as_slice(np.array([2, 3, 4])) == slice(2, 5)
+    np.testing.assert_array_equal(_as_slice(np.array([0, 2, 3])), [0, 2, 3])
+    robot = panda
+    tw = MujocoTwin(robot, control_dt=0.002)
+    tw.start()
+    for _ in range(3):
+        tw.write(np.full(robot.nv, 2.0))
+        s = tw.read()
+        d = tw.data
+        np.testing.assert_array_equal(s.q, d.qpos[tw.twin.qpos_adr])
+        np.testing.assert_array_equal(s.dq, d.qvel[tw.twin.dof_adr])
+        np.testing.assert_array_equal(s.tau_measured, d.qfrc_actuator[tw.twin.dof_adr])
+        assert s.stamp == d.time
+    s.q[:] = 99.0
+    s.dq[:] = 99.0
+    assert not np.any(tw.read().q == 99.0) and not np.any(tw.read().dq == 99.0)
+    for bad in (np.r_[np.zeros(robot.nv - 1), np.nan], np.r_[np.inf, np.zeros(robot.nv - 1)], np.zeros(3)):
+        with pytest.raises(BackendFault, match="refused torque command"):
+            tw.write(bad)
