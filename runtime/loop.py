@@ -80,6 +80,13 @@ def check_rate(rate_hz: float) -> float:
     return float(rate_hz)
 
 
+def _add_counts(counts: dict[str, int], set_counts: dict[tuple[str, ...], int]) -> None:
+    """Add ticks counted per tuple of active names to the per-name counts (a name once per tuple)."""
+    for names, c in set_counts.items():
+        for a in dict.fromkeys(names):
+            counts[a] = counts.get(a, 0) + c
+
+
 def constraint_names(robot: Robot) -> list[str]:
     """Every constraint name the safety layer can report for ``robot`` (the recorder's full list)."""
     names = [f"{kind}:{j}:{side}" for kind in ("position", "velocity", "torque", "torque_rate")
@@ -354,7 +361,6 @@ class ControlLoop:
         self._stages_in_order = recorder is not None and tuple(recorder.stages) == self.stages
         names = recorder.constraint_names if recorder is not None else constraint_names(robot)
         self._constraint_index = {n: i for i, n in enumerate(names)}
-        self._mask = np.zeros(len(names), dtype=bool)
         self._signals: list[int] = []
         self._tick = 0
 
@@ -451,7 +457,9 @@ class ControlLoop:
         user_cat = layer.config.stop_category["user"]
         budget_ns = int(self.policy_budget_s * 1e9)
         nan_v = np.full(nv, np.nan)
-        mask = self._mask
+        mask: np.ndarray | None = None  # this tick's active constraints as a mask over the names
+        set_masks: dict[tuple[str, ...], np.ndarray] = {}  # a tuple of active names -> its mask (read only)
+        set_counts: dict[tuple[str, ...], int] = {}  # ... -> ticks it was the active set
         index = self._constraint_index
         twin = getattr(backend, "twin", None) if mon is not None else None
         gc_every = max(1, round(self.rate_hz))  # ticks between young-generation collections (1 s)
@@ -599,15 +607,28 @@ class ControlLoop:
             active = rep.active
             if active:
                 any_active += 1
-                mask[:] = False
-                for a in dict.fromkeys(active):  # once per tick: two geometries of one link pair share a name
-                    counts[a] = counts.get(a, 0) + 1
-                    i = index.get(a)
-                    if i is None:
-                        unknown_names.add(a)
-                    else:
-                        mask[i] = True
-            if isinstance(tau_cmd, np.ndarray) and tau_cmd.shape == (nv,) and np.isfinite(tau_cmd).all():
+                # the layer repeats the same tuples of names tick after tick: each distinct one is
+                # turned into its mask once, and counted as a whole (per name at the end)
+                seen = set_counts.get(active)
+                if seen is None:
+                    if len(set_counts) >= 4096:  # bounded (a long run with many distinct sets)
+                        _add_counts(counts, set_counts)
+                        set_counts.clear()
+                        set_masks.clear()
+                    m = np.zeros(len(index), dtype=bool)
+                    for a in dict.fromkeys(active):  # once per tick: two geometries of one link pair share a name
+                        i = index.get(a)
+                        if i is None:
+                            unknown_names.add(a)
+                        else:
+                            m[i] = True
+                    set_masks[active] = m
+                    seen = 0
+                set_counts[active] = seen + 1
+                mask = set_masks[active]
+            # finite check of a 7-vector: ~0.5 us this way, ~1.4 us with np.isfinite(...).all()
+            if (isinstance(tau_cmd, np.ndarray) and tau_cmd.shape == (nv,)
+                    and all(map(math.isfinite, tau_cmd.tolist()))):
                 prev_cmd = tau_cmd
                 tc = tau_cmd
             else:
@@ -685,6 +706,7 @@ class ControlLoop:
         rate = None
         if n >= 2 and t_tick[n - 1] > t_tick[0]:
             rate = (n - 1) / (t_tick[n - 1] - t_tick[0])
+        _add_counts(counts, set_counts)
         interventions = dict(sorted(counts.items()))
         interventions["total"] = any_active
         return RunSummary(
