@@ -80,6 +80,11 @@ def check_rate(rate_hz: float) -> float:
     return float(rate_hz)
 
 
+#: distinct tuples of active constraint names the loop keeps a mask and a count for (then it folds
+#: the counts into the per-name ones and starts over)
+ACTIVE_SETS_MAX = 4096
+
+
 def _add_counts(counts: dict[str, int], set_counts: dict[tuple[str, ...], int]) -> None:
     """Add ticks counted per tuple of active names to the per-name counts (a name once per tuple)."""
     for names, c in set_counts.items():
@@ -611,7 +616,7 @@ class ControlLoop:
                 # turned into its mask once, and counted as a whole (per name at the end)
                 seen = set_counts.get(active)
                 if seen is None:
-                    if len(set_counts) >= 4096:  # bounded (a long run with many distinct sets)
+                    if len(set_counts) >= ACTIVE_SETS_MAX:  # bounded (a long run with many distinct sets)
                         _add_counts(counts, set_counts)
                         set_counts.clear()
                         set_masks.clear()
