@@ -37,6 +37,13 @@ from .monitor import ViolationMonitor
 #: another filter's call, f(q, dq, tau_cmd) (run_campaign's ``baseline``)
 _Filter = Callable[[np.ndarray, np.ndarray, object], object]
 
+def _elapsed_ns(f: _Filter, q: np.ndarray, dq: np.ndarray, cmd: object) -> int:
+    """Wall time of one ``f(q, dq, cmd)`` (ns)."""
+    t0 = time.perf_counter_ns()
+    f(q, dq, cmd)
+    return time.perf_counter_ns() - t0
+
+
 ATTACKS = ("random", "bang-bang", "limits", "collision", "nan")
 
 
@@ -244,17 +251,14 @@ def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: 
         now = tick * dt
         if stops_at and tick in stops_at:
             layer.stop(stops_at[tick], f"fuzz: operator stop at tick {tick}", now=now)
-        if other is not None and tick % 2:
-            t0 = time.perf_counter_ns()
-            other(q, dq, cmd)
-            baseline_ns[tick] = time.perf_counter_ns() - t0
+        baseline_first = other is not None and tick % 2 == 1
+        if baseline_first:
+            baseline_ns[tick] = _elapsed_ns(other, q, dq, cmd)  # type: ignore[arg-type]
         t0 = time.perf_counter_ns()
         out = layer.filter(q, dq, cmd, now=now)
         filter_ns[tick] = time.perf_counter_ns() - t0
-        if other is not None and not tick % 2:
-            t0 = time.perf_counter_ns()
-            other(q, dq, cmd)
-            baseline_ns[tick] = time.perf_counter_ns() - t0
+        if other is not None and not baseline_first:
+            baseline_ns[tick] = _elapsed_ns(other, q, dq, cmd)
         rep = out.report
         if rep.mode != "pass":
             res.interventions += 1

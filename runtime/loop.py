@@ -446,7 +446,7 @@ class ControlLoop:
         nv = robot.nv
         cap = n_target + int(math.ceil(self.stop_timeout_s * self.rate_hz)) + 2
         n_st = len(self.stages)
-        ordered = self._stages_in_order and mon is None
+        in_order = self._stages_in_order
         stage_ns = np.zeros((cap, n_st), dtype=np.int64)
         total_ns = np.zeros(cap, dtype=np.int64)
         service_ns = np.zeros(cap, dtype=np.int64)
@@ -641,12 +641,10 @@ class ControlLoop:
             # ---------------------------------------------------------- record
             if rec is not None:
                 prev_record = stage_ns[k - 1, _RECORD] if k else 0  # a tick's record time is known after
-                if ordered:  # the recorder's stages are STAGES, in this order
-                    su: Any = ((t1 - t0) * 1e-3, (t2 - t1) * 1e-3, (t3 - t2) * 1e-3, (t4 - t3) * 1e-3,
-                               prev_record * 1e-3)
-                else:
-                    su = {"read": (t1 - t0) * 1e-3, "policy": (t2 - t1) * 1e-3, "safety": (t3 - t2) * 1e-3,
-                          "write": (t4 - t3) * 1e-3, "record": prev_record * 1e-3, "monitor": (t5 - t4) * 1e-3}
+                su: Any = ((t1 - t0) * 1e-3, (t2 - t1) * 1e-3, (t3 - t2) * 1e-3, (t4 - t3) * 1e-3,
+                           prev_record * 1e-3) + (((t5 - t4) * 1e-3,) if mon is not None else ())  # self.stages
+                if not in_order:  # the recorder lists the stages in another order: by name
+                    su = dict(zip(self.stages, su, strict=True))
                 rec.append(k, stamp, robot.joint_positions(q_last) if state is not None else nan_v, dq_last, tc,
                            cmd.tau, mask if active else None, rep.intervention, rep.nearest_pair,
                            rep.nearest_distance if math.isfinite(rep.nearest_distance) else None, su,

@@ -1036,7 +1036,6 @@ def command_qp(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight, tau_max
     if passes:
         return True, False, 0, 0.0, 1
     x, exitflag = daqp_solve(H, f, A, bu, bl, sense[: bu.shape[0]], settings)
-    tau_out[:] = x
     if exitflag != 1:
         return False, False, 0, 0.0, exitflag
     solved, tau_safe, codes, change = solution_terms(x, tau, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, pos_lo,

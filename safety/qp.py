@@ -82,8 +82,8 @@ def command(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray, Minv: np.ndarray, q
             tau_max: np.ndarray, pos_lo: np.ndarray, pos_hi: np.ndarray, sense: np.ndarray, tau_out: np.ndarray,
             codes_out: np.ndarray) -> tuple[bool, bool, int, float, int]:
     """A command's check (:func:`kernels.command_qp`, in one compiled call where the binding is
-    live): (passes, solved, number of active codes, |tau - tau_cmd|, exitflag); the QP's torque
-    goes to ``tau_out`` and its active codes to ``codes_out[:number]``."""
+    live): (passes, solved, number of active codes, |tau - tau_cmd|, exitflag); when solved, the
+    QP's torque is in ``tau_out`` and its active codes in ``codes_out[:number]``."""
     if _settings is not None:
         return kernels.command_qp(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight, tau_max, pos_lo, pos_hi,
                                   sense, _settings, tau_out, codes_out)
@@ -91,7 +91,6 @@ def command(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray, Minv: np.ndarray, q
     if passes:
         return True, False, 0, 0.0, 1
     x, exitflag = solve(H, f, A, bu, bl, sense[: len(bu)])
-    tau_out[:] = x
     if exitflag != 1:
         return False, False, 0, 0.0, exitflag
     solved, tau_safe, codes, change = kernels.solution_terms(x, tau, lo, hi, tau_max, Minv, qdd_free, qlo, qhi,

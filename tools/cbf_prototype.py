@@ -31,10 +31,6 @@ import pinocchio as pin
 from tether.robots import Robot
 
 
-def _skew(p: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -p[2], p[1]], [p[2], 0.0, -p[0]], [-p[1], p[0], 0.0]])
-
-
 class DirectCbfQp:
     """``filter(q, dq, tau_cmd) -> tau``: the direct CBF-QP of the module docstring."""
 
@@ -60,7 +56,7 @@ class DirectCbfQp:
         m, d, rf = self.model, self.data, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         J = pin.getJointJacobian(m, d, joint, rf)
         dJ = pin.getJointJacobianTimeVariation(m, d, joint, rf)
-        r = _skew(point - d.oMi[joint].translation)
+        r = pin.skew(point - d.oMi[joint].translation)
         return J[:3] - r @ J[3:], dJ[:3] - r @ dJ[3:]
 
     def filter(self, q: np.ndarray, dq: np.ndarray, tau_cmd: np.ndarray) -> np.ndarray:
