@@ -24,6 +24,8 @@ once (:func:`tether.safety.kernels.braking_parameters`).
 
 from __future__ import annotations
 
+import ctypes
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -131,6 +133,52 @@ REFRESH_EVERY = 4
 #: Pinocchio's one-DOF joint models (shortname) by kind, for the coherence levers
 _REVOLUTE = {f"JointModel{k}{a}" for k in ("R", "RUB") for a in "XYZ"}
 _PRISMATIC = {f"JointModelP{a}" for a in "XYZ"}
+#: a coal DistanceResult read as doubles from its min_distance: min_distance, the normal (3), the
+#: nearest point on a (3), on b (3) (coal 3's member order; checked before use, see result_block)
+RESULT_FIELDS = 10
+
+
+def result_block(model: pin.Model, gm: pin.GeometryModel, gd: pin.GeometryData,
+                 configurations: Iterable[np.ndarray]) -> np.ndarray | None:
+    """A read-only ``(pairs, RESULT_FIELDS)`` numpy view of ``gd``'s distance results, in the
+    memory coal writes them to: ``[:, 0]`` min_distance (m), ``[:, 1:4]`` the normal, ``[:, 4:7]``
+    and ``[:, 7:10]`` the nearest points on a and b (m, world frame). None where that memory does
+    not have this layout.
+
+    Why: every getter of a result (``min_distance``, ``getNearestPoint1``, ...) is a Python call
+    that builds a new object, ~1-3 us each in the control loop: the rows of 5-8 near pairs cost
+    ~20 us a tick that way, a gather from this view ~1 us. ``gd.distanceResults`` is a std::vector
+    (contiguous, one stride, never resized for the life of ``gd``) of ``coal::DistanceResult``,
+    whose ``min_distance``, ``normal`` and ``nearest_points`` follow one another. That is coal's
+    implementation, not its API, so it is checked before it is trusted: the normals must lie one
+    stride apart, and after ``pin.computeDistances`` at each configuration given, every field of
+    every result must equal its getter's value exactly. Any difference (another coal) gives None,
+    and the caller reads the getters. The view is valid while ``gd`` lives (keep both together).
+    """
+    n = len(gm.collisionPairs)
+    if n < 1 or len(gd.distanceResults) != n:
+        return None
+    results = [gd.distanceResults[i] for i in range(n)]
+    addresses = [int(r.normal.__array_interface__["data"][0]) for r in results]
+    stride = addresses[1] - addresses[0] if n > 1 else 8 * RESULT_FIELDS
+    if stride < 8 * RESULT_FIELDS or stride % 8 or np.any(np.diff(addresses) != stride):
+        return None
+    # from the first result's min_distance (the double before its normal) to the last's far point
+    count = (stride // 8) * (n - 1) + RESULT_FIELDS
+    flat = np.ctypeslib.as_array(ctypes.cast(addresses[0] - 8, ctypes.POINTER(ctypes.c_double)), shape=(count,))
+    block = np.lib.stride_tricks.as_strided(flat, shape=(n, RESULT_FIELDS), strides=(stride, 8), writeable=False)
+    data = model.createData()
+    checked = 0
+    for q in configurations:
+        pin.forwardKinematics(model, data, q)
+        pin.updateGeometryPlacements(model, data, gm, gd)
+        pin.computeDistances(gm, gd)
+        expected = np.array([[r.min_distance, *r.normal, *r.getNearestPoint1(), *r.getNearestPoint2()]
+                             for r in results])
+        if not np.array_equal(block, expected):
+            return None
+        checked += 1
+    return block if checked else None
 
 
 class SelfCollisionBarrier:
@@ -168,9 +216,12 @@ class SelfCollisionBarrier:
         for req in self.gd.distanceRequests:
             req.enable_signed_distance = True
         self._results = [self.gd.distanceResults[i] for i in range(len(self.pairs))]
-        # each result's normal as a numpy view of its memory (coal writes it in place; the accessor
-        # builds a new view every time, ~0.5 us; the nearest points come by value, from getters)
-        self._normals = [r.normal for r in self._results]
+        # the results as one view of coal's memory (see result_block), checked at home and at two
+        # seeded configurations; None: read them through the getters
+        rng = np.random.default_rng(0)
+        self._block = result_block(self.model, self.gm, self.gd,
+                                   [robot.home, *(robot.random_configuration(rng) for _ in range(2))])
+        self._min_distance = self._block[:, 0] if self._block is not None else None
         nv = robot.nv
         support = np.zeros((self.model.njoints, nv), dtype=np.int8)  # DOFs that move each joint's body
         for jid in range(1, self.model.njoints):
@@ -184,6 +235,7 @@ class SelfCollisionBarrier:
         self.lever = self._levers(robot)
         self._prev_positions: np.ndarray | None = None
         self._calls = 0  # round robin: one pair computed afresh every REFRESH_EVERY calls, whatever the bound says
+        self.updates = 0  # update_distances calls (rows are valid until the next one)
         self._moved = np.zeros(len(self.pairs))  # bound on how far each pair approached since computed
         self.pairs_computed = 0  # pairs the last update_distances computed for the coherence bound
         self._idx_buf = np.empty(len(self.pairs), dtype=np.int64)
@@ -255,13 +307,14 @@ class SelfCollisionBarrier:
         pair every ``REFRESH_EVERY`` calls is computed afresh anyway (round robin: a check on the
         bound that never costs a burst). Without ``positions`` every pair is computed.
         """
+        self.updates += 1
         pin.updateGeometryPlacements(self.model, data, self.gm, self.gd)
         if not self._results:
             return self.distances
         results, dist = self._results, self.distances
         if positions is None or self._prev_positions is None:
             pin.computeDistances(self.gm, self.gd)
-            dist[:] = [r.min_distance for r in results]
+            dist[:] = self._min_distance if self._min_distance is not None else [r.min_distance for r in results]
             self._moved[:] = 0.0
             self.pairs_computed = len(results)
             k = int(dist.argmin())
@@ -272,12 +325,17 @@ class SelfCollisionBarrier:
             n, k = kernels.coherence_select(self.lever, positions, self._prev_positions, self._moved, dist,
                                             self.d_influence, refresh, lp, level, self._idx_buf)
             # pair by pair: ~0.6 us a call, cheaper than re-masking the GeometryData (~10 us)
-            gm, gd, compute = self.gm, self.gd, pin.computeDistance
+            gm, gd, compute, mind = self.gm, self.gd, pin.computeDistance, self._min_distance
             self.pairs_computed = 0
             while n:  # until no stale pair can be nearer than an exact one it competes with
-                for i in self._idx_buf[:n].tolist():
+                idx = self._idx_buf[:n]
+                for i in idx.tolist():
                     compute(gm, gd, i)
-                    dist[i] = results[i].min_distance
+                if mind is not None:
+                    dist[idx] = mind[idx]
+                else:
+                    for i in idx.tolist():
+                        dist[i] = results[i].min_distance
                 self.pairs_computed += n
                 n, k = kernels.stale_pairs(dist, self._moved, lp, self.d_influence, level, self._idx_buf)
         self._prev_positions = None if positions is None else positions.copy()
@@ -288,13 +346,16 @@ class SelfCollisionBarrier:
         """Closest points and unit normals (from a to b) of pairs ``near``, from the last distances;
         also computes the Jacobians' time variation into ``data`` (data.dJ)."""
         pin.computeJointJacobiansTimeVariation(self.model, data, s.q, s.dq)
-        idx = near.tolist()
-        results = [self._results[i] for i in idx]
-        # one array per kind from a list (row-by-row assignment costs ~1 us a row)
-        Pa = np.array([r.getNearestPoint1() for r in results], dtype=float).reshape(-1, 3)
-        Pb = np.array([r.getNearestPoint2() for r in results], dtype=float).reshape(-1, 3)
-        N = np.array([self._normals[i] for i in idx], dtype=float).reshape(-1, 3)  # a copy: unit_normals writes it
-        kernels.unit_normals(Pa, Pb, N)
+        n = len(near)
+        Pa, Pb, N = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+        if self._block is not None:
+            kernels.closest_from_results(self._block, near, Pa, Pb, N)
+        else:  # through the getters (one array per kind from a list: row by row costs ~1 us a row)
+            results = [self._results[i] for i in near.tolist()]
+            Pa[:] = np.array([r.getNearestPoint1() for r in results], dtype=float).reshape(-1, 3)
+            Pb[:] = np.array([r.getNearestPoint2() for r in results], dtype=float).reshape(-1, 3)
+            N[:] = np.array([r.normal for r in results], dtype=float).reshape(-1, 3)
+            kernels.unit_normals(Pa, Pb, N)
         return Pa, Pb, N
 
     def distance_terms(self, pairs: np.ndarray, data: pin.Data, s: TickState) -> tuple[np.ndarray, np.ndarray]:
@@ -329,9 +390,7 @@ class SelfCollisionBarrier:
             J, dJ, s.dq, self._support_a, self._support_b, near, Pa, Pb, N, dist, self.d_min,
             self._tau_max, self._rate_max, s.jump, s.qdd_prev, s.Minv, s.qdd_free, self.braking_fraction, s.dt,
             s.tau_prev, self.min_row_deceleration, self.max_pairs)
-        # data changes by the time full() may run; copies in Pinocchio's (Fortran) order, so that
-        # collision_rows is called with one array type (each type is one more compiled version)
-        J, dJ = J.copy(order="F"), dJ.copy(order="F")
+        made_at = self.updates  # full() reads J, dJ where Pinocchio writes them: valid until the next update
 
         def full() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             """The same rows with all the braking the limits give (no planning headroom), keeping
@@ -345,6 +404,8 @@ class SelfCollisionBarrier:
             a polytope: the normal jumps), so its approach speed can jump from 0 to some cm/s with
             no distance left, which no torque undoes in one tick. Braking that eats a few um of
             the margin is no reason to stop the robot; eating half of it is."""
+            if self.updates != made_at:
+                raise RuntimeError("CollisionRows.full() of an earlier tick: the distances and Jacobians have moved on")
             d_keep, d_full = dist[pairs], FULL_CLEARANCE_FRACTION * self.d_min[pairs]
             _, h_full, _, t_full = kernels.collision_rows(J, dJ, s.dq, self._support_a[pairs], self._support_b[pairs],
                                                           Pa[keep], Pb[keep], N[keep], d_keep, d_full, self._tau_max,

@@ -814,6 +814,20 @@ def unit_normals(Pa, Pb, N):  # noqa: ANN001,ANN201
 
 
 @njit(cache=True)
+def closest_from_results(block, near, Pa, Pb, N):  # noqa: ANN001,ANN201
+    """Nearest points and unit normals (from a to b) of the pairs ``near`` from the view of coal's
+    results (constraints.result_block: min_distance, normal, point on a, point on b per row), into
+    Pa, Pb, N; a normal is normalised as by :func:`unit_normals`."""
+    for r in range(near.shape[0]):
+        i = near[r]
+        for c in range(3):
+            N[r, c] = block[i, 1 + c]
+            Pa[r, c] = block[i, 4 + c]
+            Pb[r, c] = block[i, 7 + c]
+    unit_normals(Pa, Pb, N)
+
+
+@njit(cache=True)
 def binding_rows(G, h, scale, tau_prev, rate_step, min_scale, max_rows, out):  # noqa: ANN001,ANN201
     """Rows that can bind this tick, the ``max_rows`` most urgent, into ``out`` (count returned).
 

@@ -871,5 +871,54 @@ def test_the_layers_views_of_pinocchio_data_follow_each_tick() -> None:
     pin.forwardKinematics(robot.model, fresh, q)
     pin.updateGeometryPlacements(robot.model, fresh, col.gm, gd)
     pin.computeDistance(col.gm, gd, k)
-    np.testing.assert_allclose(col._normals[k], gd.distanceResults[k].normal, atol=1e-9)
+    assert col._block is not None
+    np.testing.assert_allclose(col._block[k, 1:4], gd.distanceResults[k].normal, atol=1e-9)
     assert gd.distanceResults[k].min_distance == pytest.approx(col.distances[k], abs=1e-9)
+
+
+@pytest.mark.parametrize("name", SUPPORTED)
+def test_the_view_of_coals_results_is_what_its_getters_return(name, robot_factory):
+    """The collision barrier reads coal's distance results through one view of their memory
+    (constraints.result_block), not through a getter per field: on every supported robot the
+    view is used, and after each tick every pair's row of it equals what the getters return
+    (min_distance, normal, both nearest points), at random states and along a sweep."""
+    import pinocchio as pin
+
+    from tether.safety.constraints import result_block
+
+    robot = robot_factory(name)
+    layer = SafetyLayer(robot, dt=0.001)
+    col = layer.collision
+    assert col is not None and col._block is not None, "coal's DistanceResult layout was not recognised"
+    rng = np.random.default_rng(11)
+    for k in range(40):
+        q = robot.random_configuration(rng, margin=0.1)
+        layer.reset()
+        layer.filter(q, rng.uniform(-0.3, 0.3, robot.nv), robot.gravity(q), now=k * 0.001)
+        for i, r in enumerate(col._results):
+            expected = [r.min_distance, *r.normal, *r.getNearestPoint1(), *r.getNearestPoint2()]
+            assert col._block[i].tolist() == expected, (k, i)
+        assert col.distances[col.nearest_index] == col._block[col.nearest_index, 0]
+    # nothing is trusted unchecked, nor a GeometryData of another model
+    assert result_block(robot.model, col.gm, col.gd, []) is None
+    other = robot_factory("panda" if name != "panda" else "ur5").collision.geometry_model
+    assert result_block(robot.model, col.gm, pin.GeometryData(other), [robot.home]) is None
+
+
+def test_the_view_and_the_getters_give_the_same_torques(panda):
+    """The getter path (used where coal's result layout is not recognised) and the view path
+    filter a sweep through every collision row to the same torques and the same active sets."""
+    from tether.runtime.fuzz import run_campaign
+
+    layers = [SafetyLayer(panda, dt=0.002), SafetyLayer(panda, dt=0.002)]
+    layers[1].collision._block = layers[1].collision._min_distance = None
+    states: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    run_campaign(panda, "collision", ticks=600, rate_hz=500.0, seed=4,  # the campaign's states, recorded
+                 baseline=lambda: lambda q, dq, tau: states.append((q.copy(), dq.copy(), np.array(tau, copy=True))))
+    assert len(states) == 600
+    near = 0
+    for k, (q, dq, tau) in enumerate(states):
+        a, b = (lay.filter(q, dq, tau, now=k * 0.002) for lay in layers)
+        assert np.array_equal(a.tau, b.tau) and a.report.active == b.report.active, k
+        near += any(n.startswith("collision:") for n in a.report.active)
+    assert near > 20
