@@ -119,7 +119,14 @@ class CollisionRows:
     h: np.ndarray  # (m,)
     pairs: np.ndarray  # (m,) pair indices into robot.collision.pairs
     scale: np.ndarray  # (m,) planned braking deceleration of each row (m/s^2), to measure a miss
-    full: object = None  # () -> (h, t_stop, room) of the same rows with all the braking the limits give (lazy)
+    # The same rows with all the braking the limits give (no planning headroom), keeping the pairs
+    # FULL_CLEARANCE_FRACTION x their clearance apart: what the layer checks before it calls a miss
+    # infeasible. h_full (m,), t_full: how long that braking takes to end each pair's approach (s),
+    # room: the distance each pair has left to the full rows' distance (m). (None: not computed,
+    # the rows have no full form: a miss of them is infeasible.)
+    h_full: np.ndarray | None = None
+    t_full: np.ndarray | None = None
+    room: np.ndarray | None = None
 
 
 #: a missed collision row is infeasible only if full braking cannot keep the pair this fraction of
@@ -235,7 +242,6 @@ class SelfCollisionBarrier:
         self.lever = self._levers(robot)
         self._prev_positions: np.ndarray | None = None
         self._calls = 0  # round robin: one pair computed afresh every REFRESH_EVERY calls, whatever the bound says
-        self.updates = 0  # update_distances calls (rows are valid until the next one)
         self._moved = np.zeros(len(self.pairs))  # bound on how far each pair approached since computed
         self.pairs_computed = 0  # pairs the last update_distances computed for the coherence bound
         self._idx_buf = np.empty(len(self.pairs), dtype=np.int64)
@@ -307,7 +313,6 @@ class SelfCollisionBarrier:
         pair every ``REFRESH_EVERY`` calls is computed afresh anyway (round robin: a check on the
         bound that never costs a burst). Without ``positions`` every pair is computed.
         """
-        self.updates += 1
         pin.updateGeometryPlacements(self.model, data, self.gm, self.gd)
         if not self._results:
             return self.distances
@@ -386,30 +391,15 @@ class SelfCollisionBarrier:
         # 0 tau <= h that no torque can help: drop it; it comes back as soon as Jd grows. Rows that
         # the previous torque meets with room to spare cannot bind this tick either (the rate box
         # changes G tau by less than the room): leave them out of the QP (kernels.binding_rows).
-        G, h, scale, pairs, keep = kernels.near_pair_rows(
+        #
+        # The full rows come with them: the clearance there is a margin, not the limit (the hulls
+        # must not touch). A pair parked at its clearance while the arm slides along it sees its
+        # closest features switch (a hull is a polytope: the normal jumps), so its approach speed
+        # can jump from 0 to some cm/s with no distance left, which no torque undoes in one tick.
+        # Braking that eats a few um of the margin is no reason to stop the robot; eating half of
+        # it (FULL_CLEARANCE_FRACTION) is.
+        G, h, scale, pairs, h_full, t_full, room = kernels.near_pair_rows(
             J, dJ, s.dq, self._support_a, self._support_b, near, Pa, Pb, N, dist, self.d_min,
             self._tau_max, self._rate_max, s.jump, s.qdd_prev, s.Minv, s.qdd_free, self.braking_fraction, s.dt,
-            s.tau_prev, self.min_row_deceleration, self.max_pairs)
-        made_at = self.updates  # full() reads J, dJ where Pinocchio writes them: valid until the next update
-
-        def full() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-            """The same rows with all the braking the limits give (no planning headroom), keeping
-            the pairs FULL_CLEARANCE_FRACTION x their clearance apart: what the layer checks before
-            calling a miss infeasible; computed only when a row is missed. Returns (h, how long
-            that braking takes to end each pair's approach (s), the room each pair has left to
-            that distance (m)).
-
-            The clearance is a margin, not the limit (the hulls must not touch): a pair parked at
-            its clearance while the arm slides along it sees its closest features switch (a hull is
-            a polytope: the normal jumps), so its approach speed can jump from 0 to some cm/s with
-            no distance left, which no torque undoes in one tick. Braking that eats a few um of
-            the margin is no reason to stop the robot; eating half of it is."""
-            if self.updates != made_at:
-                raise RuntimeError("CollisionRows.full() of an earlier tick: the distances and Jacobians have moved on")
-            d_keep, d_full = dist[pairs], FULL_CLEARANCE_FRACTION * self.d_min[pairs]
-            _, h_full, _, t_full = kernels.collision_rows(J, dJ, s.dq, self._support_a[pairs], self._support_b[pairs],
-                                                          Pa[keep], Pb[keep], N[keep], d_keep, d_full, self._tau_max,
-                                                          self._rate_max, s.jump, s.qdd_prev, s.Minv, s.qdd_free, 1.0,
-                                                          s.dt)
-            return h_full, t_full, d_keep - d_full
-        return CollisionRows(G, h, pairs, scale, full)
+            s.tau_prev, self.min_row_deceleration, self.max_pairs, FULL_CLEARANCE_FRACTION)
+        return CollisionRows(G, h, pairs, scale, h_full, t_full, room)

@@ -387,7 +387,7 @@ def distance_terms(J, dJ, dq, support_a, support_b, Pa, Pb, N):  # noqa: ANN001,
 
 @njit(cache=True)
 def collision_rows(J, dJ, dq, support_a, support_b, Pa, Pb, N, dist, d_min, tau_max, rate_max, jump,
-                   qdd_prev, Minv, qdd_free, frac, T):  # noqa: ANN001,ANN201
+                   qdd_prev, Minv, qdd_free, frac, T, d_full):  # noqa: ANN001,ANN201
     """Rows G tau <= h (and each row's planned deceleration) keeping pairs (see
     :func:`distance_terms`) at least d_min apart.
 
@@ -397,10 +397,12 @@ def collision_rows(J, dJ, dq, support_a, support_b, Pa, Pb, N, dist, d_min, tau_
     budget turned to pulling the pair apart, less what holding the arm takes), jerk frac
     sum_k |w_k| rate_max_k; frac leaves the rest for the joints' own barriers.
 
-    Also returns, per row, how long that braking takes to end the pair's approach (s): reversing
-    the approach acceleration at the jerk bound, then braking the approach speed,
-    ``(max(u_now, 0) + a) / j + max(v, 0) / a`` (what a miss of the row can cost, see
-    SafetyLayer._solve).
+    Also returns the same rows' bounds with all the braking the limits give (frac = 1) keeping
+    the pairs ``d_full`` apart (``h_full``: what SafetyLayer._solve checks before it calls a miss
+    infeasible; ~1 % of the cost of the rows, so computed with them), and how long that braking
+    takes to end each pair's approach (s): reversing the approach acceleration at the jerk bound,
+    then braking the approach speed, ``(max(u_now, 0) + a) / j + max(v, 0) / a`` (what a miss of
+    the row can cost). Returns (G, h, scale, h_full, t_full).
     """
     m = dist.shape[0]
     n = dq.shape[0]
@@ -408,7 +410,8 @@ def collision_rows(J, dJ, dq, support_a, support_b, Pa, Pb, N, dist, d_min, tau_
     G = np.empty((m, n))
     h = np.empty(m)
     scale = np.empty(m)
-    t_stop = np.empty(m)
+    h_full = np.empty(m)
+    t_full = np.empty(m)
     for r in range(m):
         c = c_all[r]
         v_app = 0.0
@@ -429,14 +432,17 @@ def collision_rows(J, dJ, dq, support_a, support_b, Pa, Pb, N, dist, d_min, tau_
             G[r, k] = -w
             a_d += abs(w) * tau_max[k]
             j_d += abs(w) * rate_max[k]
+        a_all = max(a_d - abs(hold), 1e-6)
+        j_all = max(j_d, 1e-6)
         a_d = max(frac * (a_d - abs(hold)), 1e-6)
         j_d = max(frac * j_d, 1e-6)
         u = approach_bound(dist[r] - d_min[r], v_app, u_now, a_d, j_d, T, jump_d)
         # -(Jd (Minv tau + qdd_free) + c) <= u  <=>  (-Jd Minv) tau <= u + Jd qdd_free + c
         h[r] = u + c + hold
         scale[r] = a_d
-        t_stop[r] = (max(u_now, 0.0) + a_d) / j_d + max(v_app, 0.0) / a_d
-    return G, h, scale, t_stop
+        h_full[r] = approach_bound(dist[r] - d_full[r], v_app, u_now, a_all, j_all, T, jump_d) + c + hold
+        t_full[r] = (max(u_now, 0.0) + a_all) / j_all + max(v_app, 0.0) / a_all
+    return G, h, scale, h_full, t_full
 
 
 # ---------------------------------------------------------------------------- the layer's fused steps
@@ -752,15 +758,43 @@ def motion_cost(Minv, weight, target):  # noqa: ANN001,ANN201
 
 
 @njit(cache=True)
-def clip_if_finite(x, lo, hi):  # noqa: ANN001,ANN201
-    """(all finite, x clipped to [lo, hi]) -- the solver's answer, made exact on the box."""
-    n = x.shape[0]
-    out = np.empty(n)
+def least_miss_problem(H, f, G, bu_rows, bl_rows, lo, hi, positions, dq, qdd_prev, q_min, q_max, v_plan, v_max,
+                       a_brake, jerk, frac, jump, T, tau_prev, rate_max, tau_max, qdd_free, h_full,
+                       slack_weight):  # noqa: ANN001,ANN201
+    """SafetyLayer._solve's least-miss QP in one call: the full bounds (:func:`tick_bounds` with
+    all the braking, ``a_brake / frac`` and ``jerk / frac``; the pair rows' ``h_full``) as bounds
+    on ``G tau``, then :func:`least_miss_qp`. Returns (Hs, fs, A, bu, bl, the full qdd bounds
+    flo, fhi, the full braking deceleration a_full)."""
+    n = positions.shape[0]
+    a_full = a_brake / frac
+    j_full = jerk / frac
+    _, _, flo, fhi, _, _, _, _ = tick_bounds(positions, dq, qdd_prev, q_min, q_max, v_plan, v_max, a_full, j_full,
+                                             jump, T, tau_prev, rate_max, tau_max, 1.0, 1.0)
+    m = h_full.shape[0]
+    full_lo = np.empty(n + m)
+    full_hi = np.empty(n + m)
     for i in range(n):
+        full_lo[i] = flo[i] - qdd_free[i]
+        full_hi[i] = fhi[i] - qdd_free[i]
+    for j in range(m):
+        full_lo[n + j] = -1e30
+        full_hi[n + j] = h_full[j]
+    Hs, fs, A, bu, bl = least_miss_qp(H, f, G, bu_rows, bl_rows, lo, hi, full_lo, full_hi, v_max, slack_weight)
+    return Hs, fs, A, bu, bl, flo, fhi, a_full
+
+
+@njit(cache=True)
+def clip_if_finite(x, lo, hi):  # noqa: ANN001,ANN201
+    """(all of x finite, its first len(lo) entries clipped to [lo, hi]) -- the solver's answer,
+    made exact on the box (x may carry more variables, e.g. slacks, after the torque)."""
+    n = lo.shape[0]
+    out = np.empty(n)
+    for i in range(x.shape[0]):
         v = x[i]
         if not math.isfinite(v):
             return False, out
-        out[i] = min(max(v, lo[i]), hi[i])
+        if i < n:
+            out[i] = min(max(v, lo[i]), hi[i])
     return True, out
 
 
@@ -860,17 +894,21 @@ def binding_rows(G, h, scale, tau_prev, rate_step, min_scale, max_rows, out):  #
 
 @njit(cache=True)
 def near_pair_rows(J, dJ, dq, support_a, support_b, near, Pa, Pb, N, distances, d_min, tau_max, rate_max, jump,
-                   qdd_prev, Minv, qdd_free, frac, T, tau_prev, min_scale, max_rows):  # noqa: ANN001,ANN201
+                   qdd_prev, Minv, qdd_free, frac, T, tau_prev, min_scale, max_rows, full_fraction):  # noqa: ANN001,ANN201
     """:func:`collision_rows` of pairs ``near`` (indices into the per-pair arrays ``support_*``,
-    ``distances``, ``d_min``; ``Pa``, ``Pb``, ``N`` per entry of ``near``), then
-    :func:`binding_rows` (the torque-rate step ``rate_max T``), in one call. Returns the rows that
-    can bind this tick, most urgent first: (G, h, scale, their pairs, their entries in ``near``)."""
-    G, h, scale, _ = collision_rows(J, dJ, dq, support_a[near], support_b[near], Pa, Pb, N, distances[near],
-                                    d_min[near], tau_max, rate_max, jump, qdd_prev, Minv, qdd_free, frac, T)
+    ``distances``, ``d_min``; ``Pa``, ``Pb``, ``N`` per entry of ``near``; the full rows keep
+    ``full_fraction`` x d_min), then :func:`binding_rows` (the torque-rate step ``rate_max T``), in
+    one call. Returns the rows that can bind this tick, most urgent first: (G, h, scale, their
+    pairs, h_full, t_full, room: each pair's distance less its full rows' distance (m))."""
+    d_near = distances[near]
+    d_full = full_fraction * d_min[near]
+    G, h, scale, h_full, t_full = collision_rows(J, dJ, dq, support_a[near], support_b[near], Pa, Pb, N, d_near,
+                                                 d_min[near], tau_max, rate_max, jump, qdd_prev, Minv, qdd_free,
+                                                 frac, T, d_full)
     keep = np.empty(near.shape[0], dtype=np.int64)
     kept = binding_rows(G, h, scale, tau_prev, rate_max * T, min_scale, max_rows, keep)
     keep = keep[:kept].copy()
-    return G[keep], h[keep], scale[keep], near[keep], keep
+    return G[keep], h[keep], scale[keep], near[keep], h_full[keep], t_full[keep], d_near[keep] - d_full[keep]
 
 
 @njit(cache=True)

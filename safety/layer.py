@@ -53,6 +53,7 @@ from .constraints import (
 #: weight of a barrier's miss (in its row's scale) against the normalised distance to the target
 _SLACK_WEIGHT = 1e4
 _EMPTY: tuple[str, ...] = ()
+_NO_ROWS = np.zeros(0)
 
 
 @dataclass
@@ -476,20 +477,20 @@ class SafetyLayer:
         # SelfCollisionBarrier.inequalities) are what must hold. Miss the planned rows as little as
         # possible, in least squares, each miss measured on its row's own scale, with an explicit
         # slack e >= 0 per row (kernels.least_miss_qp); the box and the full bounds stay hard.
-        a_full, j_full = s.a_brake / s.frac, s.jerk / s.frac
-        _, _, flo, fhi, _, _, _, _ = kernels.tick_bounds(s.positions, s.dq, s.qdd_prev, self.q_min, self.q_max,
-                                                         self._v_plan, self.v_max, a_full, j_full, s.jump, s.dt,
-                                                         s.tau_prev, self.rate_max, self.tau_max, 1.0, 1.0)
-        h_full, t_full, room = rows.full() if has_rows else (np.zeros(0), np.zeros(0), np.zeros(0))  # type: ignore[union-attr]
-        n_pairs = len(h_full)
-        full_hi = np.concatenate([fhi - s.qdd_free, h_full])
-        full_lo = np.concatenate([flo - s.qdd_free, np.full(n_pairs, -1e30)])
-        Hs, fs, As, bu, bl = kernels.least_miss_qp(H, f, G, bu_all[nv:], bl_all[nv:], lo, hi, full_lo, full_hi,
-                                                   self.v_max, _SLACK_WEIGHT)
-        r = nv + n_pairs
+        if has_rows and rows.h_full is None:  # type: ignore[union-attr]  # rows without a full form: no fallback
+            return False, target, math.inf
+        h_full, t_full, room = ((rows.h_full, rows.t_full, rows.room) if has_rows  # type: ignore[union-attr]
+                                else (_NO_ROWS, _NO_ROWS, _NO_ROWS))
+        Hs, fs, As, bu, bl, flo, fhi, a_full = kernels.least_miss_problem(
+            H, f, G, bu_all[nv:], bl_all[nv:], lo, hi, s.positions, s.dq, s.qdd_prev, self.q_min, self.q_max,
+            self._v_plan, self.v_max, s.a_brake, s.jerk, s.frac, s.jump, s.dt, s.tau_prev, self.rate_max,
+            self.tau_max, s.qdd_free, h_full, _SLACK_WEIGHT)
+        r = nv + len(h_full)
         xs, exitflag = qp.solve(Hs, fs, As, bu, bl, self._sense_hard[: nv + 4 * r])
-        if exitflag == 1 and np.isfinite(xs).all():
-            return True, np.clip(xs[:nv], lo, hi), 0.0
+        if exitflag == 1:
+            finite, x_box = kernels.clip_if_finite(xs, lo, hi)
+            if finite:
+                return True, x_box, 0.0
         # Not even the full bounds hold: the least miss of the planned rows (the full-bound rows,
         # the last r, dropped), and by how much it misses the full bounds, as a fraction of that
         # braking (at least 1 rad/s^2 or 1 m/s^2).
