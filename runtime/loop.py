@@ -63,7 +63,6 @@ RATE_MIN_HZ, RATE_MAX_HZ = 100.0, 1000.0
 #: at most this many overrun / policy-error / fault events per run go to the recording (each is a send;
 #: a run that overruns every tick must not spend its slack logging that); the rest is counted in one event
 MAX_EVENTS_PER_KIND = 10_000
-_RECORD = STAGES.index("record")
 _MODE_TO_STOP_STATE = {"pass": "running", "filtered": "running", "stopping": "stopping", "stopped": "stopped"}
 
 
@@ -508,6 +507,7 @@ class ControlLoop:
         overshoot_s = 0.0  # how far recorder sends ran past their budget, decaying (s)
         clock.start()
         cpu_latency = clock.cpu_latency.status if clock.cpu_latency is not None else None
+        prev_record_ns = 0  # the record stage of the tick before (ns)
         k = 0
         while k < cap:
             # ---------------------------------------------------------- end conditions, signals
@@ -640,9 +640,10 @@ class ControlLoop:
                 tc = nan_v
             # ---------------------------------------------------------- record
             if rec is not None:
-                prev_record = stage_ns[k - 1, _RECORD] if k else 0  # a tick's record time is known after
+                # (a tick's record time is known after it: the previous tick's is sent; Python ints
+                # and floats throughout: a numpy scalar in the tuple costs ~2 us here and in append)
                 su: Any = ((t1 - t0) * 1e-3, (t2 - t1) * 1e-3, (t3 - t2) * 1e-3, (t4 - t3) * 1e-3,
-                           prev_record * 1e-3) + (((t5 - t4) * 1e-3,) if mon is not None else ())  # self.stages
+                           prev_record_ns * 1e-3) + (((t5 - t4) * 1e-3,) if mon is not None else ())  # self.stages
                 if not in_order:  # the recorder lists the stages in another order: by name
                     su = dict(zip(self.stages, su, strict=True))
                 rec.append(k, stamp, robot.joint_positions(q_last) if state is not None else nan_v, dq_last, tc,
@@ -650,10 +651,11 @@ class ControlLoop:
                            rep.nearest_distance if math.isfinite(rep.nearest_distance) else None, su,
                            _MODE_TO_STOP_STATE.get(rep.mode, rep.mode))
             t6 = pc()
-            row = stage_ns[k]
-            row[0], row[1], row[2], row[3], row[_RECORD] = t1 - t0, t2 - t1, t3 - t2, t4 - t3, t6 - t5
+            prev_record_ns = t6 - t5
             if mon is not None:
-                row[5] = t5 - t4
+                stage_ns[k] = (t1 - t0, t2 - t1, t3 - t2, t4 - t3, prev_record_ns, t5 - t4)
+            else:
+                stage_ns[k] = (t1 - t0, t2 - t1, t3 - t2, t4 - t3, prev_record_ns)
             total_ns[k] = t6 - t0
             # ---------------------------------------------------------- end of the stop phase?
             if stopping and rep.mode == "stopped" and (rep.stop is None or rep.stop.category != 1

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numba import njit
 
 from tether.robots.errors import TetherError
 
@@ -157,7 +158,7 @@ class SinePolicy(Policy):
         self.omega = speed_fraction * robot.limits.v_max / self.amplitude * (1.0 - 0.05 * np.arange(robot.nv))
         self.kp = natural_frequency**2
         self.kd = 2.0 * natural_frequency
-        self._err = _angle_error(robot)
+        self._continuous = np.array([j.kind == "continuous" for j in robot.joints], dtype=np.bool_)
         self._zero = np.zeros(robot.nv)
 
     def reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -167,10 +168,25 @@ class SinePolicy(Policy):
 
     def act(self, obs: Observation) -> np.ndarray:
         r = self.robot
-        q_ref, dq_ref = self.reference(obs.time)
-        e = self._err(q_ref, r.joint_positions(obs.q))
+        # qdd_des = kp (q_ref - q) + kd (dq_ref - dq), in one compiled call (a dozen NumPy
+        # operations on 7-vectors cost ~5 us a tick)
+        qdd = np.empty(r.nv)
+        _sine_pd(float(obs.time), self.center, self.amplitude, self.omega, r.joint_positions(obs.q), obs.dq,
+                 self.kp, self.kd, self._continuous, qdd)
         # g(q) + M(q) qdd_des: Newton-Euler at zero velocity (one pass; armature included)
-        return r.inverse_dynamics(obs.q, self._zero, self.kp * e + self.kd * (dq_ref - obs.dq))
+        return r.inverse_dynamics(obs.q, self._zero, qdd)
+
+
+@njit(cache=True)
+def _sine_pd(t, center, amplitude, omega, positions, dq, kp, kd, continuous, out):  # noqa: ANN001,ANN202
+    """SinePolicy's PD acceleration toward reference(t) into ``out`` (continuous joints: the
+    error wrapped to [-pi, pi))."""
+    for i in range(center.shape[0]):
+        ph = omega[i] * t
+        e = center[i] + amplitude[i] * math.sin(ph) - positions[i]
+        if continuous[i]:
+            e = (e + math.pi) % (2 * math.pi) - math.pi
+        out[i] = kp * e + kd * (amplitude[i] * omega[i] * math.cos(ph) - dq[i])
 
 
 class RandomPolicy(Policy):
