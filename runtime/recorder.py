@@ -59,6 +59,9 @@ log = logging.getLogger(__name__)
 
 APPLICATION_ID = "tether"
 STAGES: tuple[str, ...] = ("read", "policy", "safety", "write", "record")
+#: ticks per column batch with a live viewer, and seconds of ticks per batch for a file only
+LIVE_BATCH_TICKS = 1000
+FILE_BATCH_S = 4.0
 LOOPBACK_HOSTS = frozenset({"127.0.0.1", "localhost", "::1"})
 DEFAULT_STOP_STATES: tuple[str, ...] = ("running", "stopping", "stopped")
 
@@ -381,7 +384,9 @@ class Recorder:
     loop's slack time; if it fills before those sends are done, a spare buffer (at most
     ``max_batches`` in all) takes the ticks, and only past that is the backlog sent at once
     (``inline_drains`` counts it), so nothing is lost and the tick is not stalled by a slow send.
-    ``close`` sends what is left and finalises the file; it is idempotent.
+    ``close`` sends what is left and finalises the file; it is idempotent. ``capacity`` (ticks per
+    batch) defaults to ``LIVE_BATCH_TICKS`` with a viewer and ``FILE_BATCH_S`` seconds of ticks
+    for a file only (a send costs about the same for 1000 rows or 4000).
     """
 
     def __init__(
@@ -391,7 +396,7 @@ class Recorder:
         rate_hz: float,
         constraint_names: Sequence[str] = (),
         path: str | Path | None = None,
-        capacity: int = 1000,
+        capacity: int | None = None,
         transform_rate_hz: float = 50.0,
         spawn: bool = False,
         connect_url: str | None = None,
@@ -405,6 +410,12 @@ class Recorder:
     ) -> None:
         if rate_hz <= 0 or not math.isfinite(rate_hz):
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+        if capacity is None:
+            # Each send costs ~60-150 us whatever its length (one Rerun chunk per entity and batch,
+            # ~45 a batch for a Panda): 1000-tick batches cost ~5.5 us a tick at 500 Hz, 4000-tick
+            # ones ~2 us. A viewer shows a batch once it is sent, so a live one gets ~1 s batches.
+            live = spawn or connect_url is not None
+            capacity = LIVE_BATCH_TICKS if live else max(LIVE_BATCH_TICKS, round(FILE_BATCH_S * rate_hz))
         if capacity < 1:
             raise ValueError(f"capacity must be >= 1, got {capacity}")
         if len(set(constraint_names)) != len(constraint_names):

@@ -16,6 +16,7 @@ import pytest
 import rerun as rr
 
 from tether.runtime.recorder import (
+    LIVE_BATCH_TICKS,
     Recorder,
     _MovingJoint,
     check_loopback_url,
@@ -219,6 +220,29 @@ def test_stage_times_as_a_tuple_must_have_one_per_stage(tmp_path: Path) -> None:
     assert read_recording(tmp_path / "s.rrd").ticks.tick.tolist() == [0]
 
 
+def test_batch_length_defaults_to_seconds_of_ticks_for_a_file_and_one_second_live(tmp_path: Path) -> None:
+    """A send costs about the same for 1000 rows or 4000: a file-only recording batches FILE_BATCH_S
+    of ticks (never fewer than LIVE_BATCH_TICKS; a live viewer gets LIVE_BATCH_TICKS, see the
+    connect test); an explicit capacity is kept. A run of no whole number of batches is complete."""
+    from tether.runtime.recorder import FILE_BATCH_S
+
+    robot = urdf_robot("panda")
+    for rate, expected in ((100.0, LIVE_BATCH_TICKS), (500.0, round(FILE_BATCH_S * 500)),
+                           (1000.0, round(FILE_BATCH_S * 1000))):
+        rec = Recorder(robot, rate_hz=rate, constraint_names=CONSTRAINTS, path=tmp_path / f"b{rate:g}.rrd",
+                       log_robot=False)
+        assert rec.capacity == expected
+        rec.close()
+    assert Recorder(robot, rate_hz=500, constraint_names=CONSTRAINTS, path=tmp_path / "c.rrd", capacity=300,
+                    log_robot=False).capacity == 300
+    path = tmp_path / "long.rrd"
+    run = synthetic_run(2 * round(FILE_BATCH_S * 500) + 123)
+    rec = Recorder(robot, rate_hz=500, constraint_names=CONSTRAINTS, path=path, deferred_send=True)
+    record(rec, run, service_every=5)
+    rec.close()
+    np.testing.assert_array_equal(read_recording(path).joint("panda_joint2", "q").values, run["q"][:, 1])
+
+
 def test_close_is_idempotent_and_closed_mid_batch_is_complete(tmp_path: Path) -> None:
     path = tmp_path / "mid.rrd"
     run = synthetic_run(1234)
@@ -403,6 +427,7 @@ def test_streams_to_a_local_server_and_the_file_at_once(tmp_path: Path) -> None:
         with Recorder(urdf_robot("double_pendulum"), rate_hz=100, path=path,
                       connect_url=f"rerun+http://127.0.0.1:{port}/proxy") as rec:
             assert rec.viewer_url is not None
+            assert rec.capacity == LIVE_BATCH_TICKS  # a viewer shows each batch once sent: ~1 s ones
             for k in range(50):
                 rec.append(k, k / 100, [0.1, 0.2], [0, 0], [0, 0], [0, 0], None, 0.0, None, None, {}, 0)
         assert verify_rrd(path).ok and len(read_recording(path).joint("joint1", "q")) == 50
