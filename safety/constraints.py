@@ -252,10 +252,10 @@ class SelfCollisionBarrier:
         self.distances = np.full(len(self.pairs), np.inf)
         self._views_of: pin.Data | None = None  # the Data whose J, dJ views inequalities keeps
         self._J = self._dJ = np.zeros((0, 0))
-        # near_pair_rows' output: G, and per row h, scale, h_full, t_full, room; the rows' pairs
-        self._G_buf = np.zeros((len(self.pairs), nv))
-        self._rows_buf = np.zeros((5, len(self.pairs)))
-        self._pairs_buf = np.zeros(len(self.pairs), dtype=np.int64)
+        # near_pair_rows' output: G, the rows' pairs, h, scale, h_full, t_full, room
+        n_pairs = len(self.pairs)
+        self._row_bufs = (np.zeros((n_pairs, nv)), np.zeros(n_pairs, dtype=np.int64),
+                          *(np.zeros(n_pairs) for _ in range(5)))
         self._empty = CollisionRows(np.zeros((0, nv)), np.zeros(0), np.zeros(0, dtype=np.int64), np.ones(0))
 
     def _levers(self, robot: Robot) -> np.ndarray:
@@ -407,7 +407,6 @@ class SelfCollisionBarrier:
         kept = kernels.near_pair_rows(
             J, dJ, s.dq, self._support_a, self._support_b, near, Pa, Pb, N, dist, self.d_min,
             self._tau_max, self._rate_max, s.jump, s.qdd_prev, s.Minv, s.qdd_free, self.braking_fraction, s.dt,
-            s.tau_prev, self.min_row_deceleration, self.max_pairs, FULL_CLEARANCE_FRACTION, self._G_buf,
-            self._rows_buf, self._pairs_buf)
-        h, scale, h_full, t_full, room = self._rows_buf[:, :kept]
-        return CollisionRows(self._G_buf[:kept], h, self._pairs_buf[:kept], scale, h_full, t_full, room)
+            s.tau_prev, self.min_row_deceleration, self.max_pairs, FULL_CLEARANCE_FRACTION, *self._row_bufs)
+        G, pairs, h, scale, h_full, t_full, room = [b[:kept] for b in self._row_bufs]
+        return CollisionRows(G, h, pairs, scale, h_full, t_full, room)

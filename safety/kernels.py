@@ -895,14 +895,14 @@ def binding_rows(G, h, scale, tau_prev, rate_step, min_scale, max_rows, out):  #
 @njit(cache=True)
 def near_pair_rows(J, dJ, dq, support_a, support_b, near, Pa, Pb, N, distances, d_min, tau_max, rate_max, jump,
                    qdd_prev, Minv, qdd_free, frac, T, tau_prev, min_scale, max_rows, full_fraction, G_out,
-                   rows_out, pairs_out):  # noqa: ANN001,ANN201
+                   pairs_out, h_out, scale_out, h_full_out, t_full_out, room_out):  # noqa: ANN001,ANN201
     """:func:`collision_rows` of pairs ``near`` (indices into the per-pair arrays ``support_*``,
     ``distances``, ``d_min``; ``Pa``, ``Pb``, ``N`` per entry of ``near``; the full rows keep
     ``full_fraction`` x d_min), then :func:`binding_rows` (the torque-rate step ``rate_max T``), in
     one call. The rows that can bind this tick, most urgent first, go to the caller's buffers (at
-    least len(near) rows each; arrays returned would cost ~0.7 us of boxing each): G in
-    ``G_out``, their pairs in ``pairs_out``, and per row in ``rows_out``: h, scale, h_full, t_full,
-    room (each pair's distance less its full rows' distance, m). Returns how many."""
+    least len(near) rows each; arrays returned would cost ~0.7 us of boxing each): G, their pairs,
+    h, scale, h_full, t_full and room (each pair's distance less its full rows' distance, m).
+    Returns how many."""
     d_near = distances[near]
     d_full = full_fraction * d_min[near]
     G, h, scale, h_full, t_full = collision_rows(J, dJ, dq, support_a[near], support_b[near], Pa, Pb, N, d_near,
@@ -914,11 +914,11 @@ def near_pair_rows(J, dJ, dq, support_a, support_b, near, Pa, Pb, N, distances, 
         r = keep[a]
         G_out[a, :] = G[r, :]
         pairs_out[a] = near[r]
-        rows_out[0, a] = h[r]
-        rows_out[1, a] = scale[r]
-        rows_out[2, a] = h_full[r]
-        rows_out[3, a] = t_full[r]
-        rows_out[4, a] = d_near[r] - d_full[r]
+        h_out[a] = h[r]
+        scale_out[a] = scale[r]
+        h_full_out[a] = h_full[r]
+        t_full_out[a] = t_full[r]
+        room_out[a] = d_near[r] - d_full[r]
     return kept
 
 
