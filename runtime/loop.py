@@ -558,9 +558,11 @@ class ControlLoop:
                     tau_cmd = policy.act(Observation(state.q, state.dq, state.tau_measured, now, k, robot))
                 except Exception as exc:  # any policy bug: the stop handles it, the loop goes on
                     problem = f"policy raised {exc!r}"
-                used = cpu() - c1
             t2 = pc()
-            if problem is None and state is not None and (t2 - t1 if realtime else used) > budget_ns:
+            # CPU time <= wall time: the CPU clock (a system call, ~0.6-2 us) is read again only when
+            # the wall time is over the budget
+            if problem is None and state is not None and t2 - t1 > budget_ns and (
+                    realtime or (used := cpu() - c1) > budget_ns):
                 policy_late += 1
                 late_run += 1
                 if late_run >= self.policy_late_ticks:
