@@ -337,16 +337,15 @@ class SelfCollisionBarrier:
             gm, gd, compute, mind = self.gm, self.gd, pin.computeDistance, self._min_distance
             self.pairs_computed = 0
             while n:  # until no stale pair can be nearer than an exact one it competes with
-                idx = self._idx_buf[:n]
-                for i in idx.tolist():
+                idx = self._idx_buf[:n].tolist()
+                for i in idx:
                     compute(gm, gd, i)
-                if mind is not None:
-                    dist[idx] = mind[idx]
-                else:
-                    for i in idx.tolist():
+                if mind is None:  # through the getters
+                    for i in idx:
                         dist[i] = results[i].min_distance
                 self.pairs_computed += n
-                n, k = kernels.stale_pairs(dist, self._moved, lp, self.d_influence, level, self._idx_buf)
+                n, k = kernels.stale_pairs(dist, self._moved, lp, self.d_influence, level, self._idx_buf,
+                                           0 if mind is None else n, dist if mind is None else mind)
         self._prev_positions = None if positions is None else positions.copy()
         self.nearest_index, self.nearest_distance = k, float(dist[k])
         return dist

@@ -649,9 +649,14 @@ def coherence_select(lever, positions, previous, moved, distances, threshold, re
 
 
 @njit(cache=True)
-def stale_pairs(distances, moved, link_pair_id, threshold, level, out):  # noqa: ANN001,ANN201
-    """After the computed pairs' distances are in: the pairs still to compute (:func:`_select_stale`),
-    their count and the index of the nearest kept distance (exact when the count is 0)."""
+def stale_pairs(distances, moved, link_pair_id, threshold, level, out, computed, fresh):  # noqa: ANN001,ANN201
+    """After pairs ``out[:computed]`` were computed: their distances from ``fresh`` (the results'
+    min_distance, per pair; ``computed`` 0: the caller has put them in ``distances``), then the
+    pairs still to compute (:func:`_select_stale`), their count and the index of the nearest kept
+    distance (exact when the count is 0)."""
+    for a in range(computed):
+        i = out[a]
+        distances[i] = fresh[i]
     return _select_stale(distances, moved, link_pair_id, threshold, level, out, 0)
 
 
