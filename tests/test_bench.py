@@ -6,6 +6,9 @@ import json
 import subprocess
 import sys
 
+import numpy as np
+import pytest
+
 
 def bench(*argv: str) -> dict:
     out = subprocess.run([sys.executable, "-m", "tether.tools.cli", "bench", *argv, "--json"], capture_output=True,
@@ -26,7 +29,6 @@ def test_bench_safety_json() -> None:
 
 
 def test_the_benchmark_baseline_filters_within_the_box_and_the_rate_bound() -> None:
-    import numpy as np
 
     from tether.robots import load
     from tether.tools.cbf_prototype import DirectCbfQp
@@ -43,12 +45,17 @@ def test_the_benchmark_baseline_filters_within_the_box_and_the_rate_bound() -> N
 
 
 def test_bench_loop_json() -> None:
-    d = bench("loop", "--seconds", "0.3", "--sim-repeats", "1")
+    d = bench("loop", "--seconds", "0.3", "--sim-repeats", "2")
     for mode in ("realtime", "simulated"):
         x = d[mode]
         assert {"p50", "p99", "max"} <= set(x["tick_us"]) and x["tick_us"]["p50"] > 0
         assert 0.0 <= x["overrun_fraction"] <= 1.0 and x["realtime_factor"] > 0
         assert x["stops"] == [] or all("reason" in s for s in x["stops"])
     assert isinstance(d["logging_overhead_fraction"], float)
+    # the median of the adjacent pairs' ratios, each pair from one run with and one without logging
+    on, off = d["simulated"]["realtime_factor_runs"], d["simulated"]["without_logging"]["realtime_factor_runs"]
+    pairs = [1.0 - a / b for a, b in zip(on, off, strict=True)]
+    assert d["logging_overhead_fraction_runs"] == pytest.approx(pairs)
+    assert d["logging_overhead_fraction"] == pytest.approx(float(np.median(pairs)))
     assert set(d["goals"]) == {"tick_p99_us", "overrun_fraction", "simulated_realtime_factor",
                                "logging_overhead_fraction"}

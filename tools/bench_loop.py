@@ -2,15 +2,16 @@
 
 The ``sine`` policy on the MuJoCo twin (its sweeps keep position, collision and torque constraints
 active), every safety constraint on (default SafetyConfig), no violation monitor (a deployment
-does not run one). Four runs, interleaved so that machine load affects both sides alike: real time
-without / with logging, then simulated time without / with logging.
+does not run one). Real time without / with logging, then pairs of simulated-time runs without /
+with logging, so that machine load affects both sides alike.
 
 - ``tick_us``: compute of a tick (read .. record), not the wait or the recorder's slack-time sends.
 - ``overrun_fraction``: ticks that finished after their deadline / ticks.
 - ``realtime_factor``: simulated seconds / wall seconds (real time: ~1, less after skipped periods).
 - ``logging_overhead_fraction``: the wall time per simulated tick that logging adds (1 - factor_on /
-  factor_off in simulated time, medians over ``--sim-repeats`` alternating runs): every cost, the
-  recorder's encoder thread competing for the cores included. ``logging_us_per_tick`` is the
+  factor_off in simulated time, the median over ``--sim-repeats`` pairs of adjacent runs, each
+  pair's order alternating; ``..._runs``: each pair's, ``..._of_medians``: from the two medians):
+  every cost, the recorder's encoder thread competing for the cores included. ``logging_us_per_tick`` is the
   direct cost in real time: the mean append (in the tick) plus sends (in the slack, where they
   only matter if they make a tick late: compare the overruns).
 
@@ -28,6 +29,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 GOALS = {"tick_p99_us": 300.0, "overrun_fraction": 0.001, "simulated_realtime_factor": 20.0,
          "logging_overhead_fraction": 0.10}
 
@@ -40,8 +43,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=30.0, help="length of each run: wall s in real time, "
                                                                "simulated s in simulated time (default 30)")
     p.add_argument("--policy", default="sine")
-    p.add_argument("--sim-repeats", type=int, default=3, help="simulated-time runs with and without logging, "
-                                                              "alternating; medians are reported (default 3)")
+    p.add_argument("--sim-repeats", type=int, default=5, help="pairs of simulated-time runs without and with "
+                                                              "logging, adjacent, in alternating order; medians are "
+                                                              "reported (default 5)")
 
 
 def _one(robot: Any, policy: str, rate: float, seconds: float, realtime: bool, logging: bool,
@@ -84,9 +88,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         # a simulated run takes a few wall seconds: machine noise moves one run by +-10 %, so the
         # runs alternate and the medians are compared
         offs, ons = [], []
-        for _ in range(max(1, args.sim_repeats)):
-            offs.append(_one(robot, args.policy, args.sim_rate, args.seconds, False, False, tmp))
-            ons.append(_one(robot, args.policy, args.sim_rate, args.seconds, False, True, tmp))
+        for i in range(max(1, args.sim_repeats)):
+            for logging in ((False, True) if i % 2 == 0 else (True, False)):  # a linear drift cancels out
+                (ons if logging else offs).append(_one(robot, args.policy, args.sim_rate, args.seconds, False,
+                                                       logging, tmp))
     m_on, m_off = rt_on.pop("_mean"), rt_off.pop("_mean")
     for x in offs + ons:
         x.pop("_mean")
@@ -94,7 +99,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     sim_on = sorted(ons, key=lambda x: x["realtime_factor"])[len(ons) // 2]
     sim_on["realtime_factor_runs"] = [x["realtime_factor"] for x in ons]
     sim_off["realtime_factor_runs"] = [x["realtime_factor"] for x in offs]
-    throughput = 1.0 - sim_on["realtime_factor"] / sim_off["realtime_factor"]
+    # each pair's runs are adjacent in time: the median of the pairs' ratios is the same-run figure
+    # (the machine's speed drifts by up to 2x within minutes, so the two medians may come from
+    # different phases; that ratio is reported too)
+    pair_overheads = [1.0 - on["realtime_factor"] / off["realtime_factor"] for on, off in zip(ons, offs, strict=True)]
+    throughput = float(np.median(pair_overheads))
+    of_medians = 1.0 - sim_on["realtime_factor"] / sim_off["realtime_factor"]
     direct = {"append": m_on.get("record", 0.0), "sends_in_slack": m_on.get("service", 0.0),
               "tick_without_logging": m_off["tick"]}
     realtime = {**rt_on, "without_logging": {k: rt_off[k] for k in ("tick_us", "overrun_fraction",
@@ -116,7 +126,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     return {
         "benchmark": "loop", "robot": robot.name, "policy": args.policy, "seconds": args.seconds,
         "realtime": realtime, "simulated": simulated,
-        "logging_overhead_fraction": throughput, "logging_us_per_tick": direct,
+        "logging_overhead_fraction": throughput, "logging_overhead_fraction_runs": pair_overheads,
+        "logging_overhead_fraction_of_medians": of_medians, "logging_us_per_tick": direct,
         "goals": goals,
         "machine": {"cpus": os.cpu_count(), "load_avg_1m": os.getloadavg()[0], "python": platform.python_version()},
     }
