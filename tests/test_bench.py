@@ -29,7 +29,6 @@ def test_bench_safety_json() -> None:
 
 
 def test_the_benchmark_baseline_filters_within_the_box_and_the_rate_bound() -> None:
-
     from tether.robots import load
     from tether.tools.cbf_prototype import DirectCbfQp
 
