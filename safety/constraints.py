@@ -38,7 +38,8 @@ from . import kernels
 
 @dataclass
 class TickState:
-    """What every constraint needs at one tick (arrays per DOF, ``joint_names`` order)."""
+    """What every constraint needs at one tick (arrays per DOF, ``joint_names`` order). The layer's
+    TickState arrays are its buffers, rewritten by the next tick: valid for one ``filter`` call."""
 
     q: np.ndarray  # configuration (nq)
     positions: np.ndarray  # joint positions (nv), rad or m

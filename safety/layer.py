@@ -156,6 +156,10 @@ class SafetyLayer:
         # numpy views of the Data's M (upper triangle), h = C dq + g and g: Pinocchio's algorithms
         # write them in place, and each attribute access builds a new view (~0.2-0.4 us)
         self._M_upper, self._h, self._g = self._data.M, self._data.nle, self._data.g
+        # M, M^-1 and the per-joint work rows of a tick (kernels.W_*): the TickState's arrays, rewritten
+        # every tick (a TickState lives for one filter call; what outlives it, a stop's state or the
+        # torque, is copied). One set, not three new arrays every tick
+        self._tick_bufs = (np.empty((nv, nv)), np.empty((nv, nv)), np.empty((12, nv)))
         self._inv_v2 = 1.0 / self.v_max**2
         cap = cfg.braking_deceleration_max
         self._a_cap = float(cap) if cap is not None else 0.0
@@ -407,8 +411,7 @@ class SafetyLayer:
         # M, h = C dq + g, g, the joint Jacobians and placements in one pass (M^-1: in tick_terms)
         pin.computeAllTerms(m, d, q, dq)
         positions = self.robot.joint_positions(q)
-        # fresh buffers each tick: a TickState (or a stop) may keep its arrays
-        M, Minv, w = np.empty((self.nv, self.nv)), np.empty((self.nv, self.nv)), np.empty((12, self.nv))
+        M, Minv, w = self._tick_bufs  # rewritten: the previous tick's TickState is gone
         outside, where = kernels.tick_terms(self._M_upper, self._h, self._g, self.tau_prev, positions, dq, self._limits,
                                             self._params, M, Minv, w)
         self._bounds = (w[kernels.W_LO], w[kernels.W_HI], w[kernels.W_QLO], w[kernels.W_QHI],
