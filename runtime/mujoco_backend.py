@@ -152,11 +152,12 @@ class MujocoTwin(Backend):
         self.data: mujoco.MjData = self.twin.data
         self._dof = self.twin.dof_adr
         self._qpos = self.twin.qpos_adr
-        # read() every tick: views of MjData's arrays (fixed for its lifetime; each attribute access
+        # read() and write() every tick: views of MjData's arrays (fixed for its lifetime; each attribute access
         # builds a new view) and basic slices where the robot's joints are contiguous (a slice and
         # a copy cost ~0.3 us, an index array ~0.9 us)
         d = self.data
         self._qpos_view, self._qvel_view, self._qfrc_view = d.qpos, d.qvel, d.qfrc_actuator
+        self._ctrl_view = d.ctrl
         self._qpos_at, self._dof_at = _as_slice(self._qpos), _as_slice(self._dof)
         self._positions_are_q = robot.nq == robot.nv and not any(j.kind == "continuous" for j in robot.joints)
         self._apply_dynamics_perturbations()
@@ -245,7 +246,7 @@ class MujocoTwin(Backend):
             self._set_brake(bool(brake))
         self.applied_torque = np.array(applied)
         m, d = self.model, self.data
-        d.ctrl[:] = applied
+        self._ctrl_view[:] = applied
         cb = self.on_substep
         if cb is None:
             mujoco.mj_step(m, d, nstep=self.substeps)
