@@ -6,8 +6,11 @@ Why the design is what it is (rerun-sdk 0.41, measured on the 2-core dev machine
   ``send_columns``, one call per entity and batch. A call costs ~30-50 us alone and 60-250 us inside a
   real batch (the SDK's encoder thread competes for the 2 cores), whatever its length, so the number
   of calls is what counts: constraint activity (~80 entities for a Panda, most never active) is sent
-  as its changes only, and a steady-state Panda batch is ~47 calls, ~5-10 ms per 1000 ticks. Spread
-  it over the loop's slack time with ``deferred_send=True`` + :meth:`Recorder.service`.
+  as its changes only, and a steady-state Panda batch is ~47 calls, ~5-10 ms per batch. Spread it
+  over the loop's slack time with ``deferred_send=True`` + :meth:`Recorder.service`. A batch is 4 s
+  of ticks for a file (``FILE_BATCH_S``; 1000-tick batches cost 1.6x more per tick in the loop, 8 s
+  ones 1.6x less again, but a native crash or SIGKILL loses what is not sent yet), 1000 ticks for a
+  live viewer (it shows a batch once sent).
 - The robot comes from rerun's own URDF importer (``rr.urdf.UrdfTree``, the one behind
   ``log_file_from_path``). It resolves ``package://`` only through ``ROS_PACKAGE_PATH`` as
   ``root/<pkg>/<rest>``, so the URDF is rewritten with absolute mesh paths first (same resolution
