@@ -519,13 +519,15 @@ class SafetyLayer:
 
     def _names_of(self, codes: np.ndarray, rows: CollisionRows | None) -> tuple[str, ...]:
         """Constraint names of kernels.active_codes' codes. The same limits tend to stay active
-        tick after tick: the names of a set of joint codes are kept (a pair code's name depends on
-        the tick's rows, so sets with one are not)."""
+        tick after tick: the names of a set of codes are kept (a pair code names the pair of that
+        row of the tick's rows, so a set with one is kept with the rows' pairs)."""
+        n = self.nv
         key = codes.tobytes()
+        if len(codes) and codes[-1] >= 8 * n:  # pair codes come last (kernels.active_codes)
+            key += b"|" + rows.pairs.tobytes()  # type: ignore[union-attr]
         names = self._names_cache.get(key)
         if names is not None:
             return names
-        n = self.nv
         out = []
         for c in codes.tolist():
             if c >= 8 * n:
@@ -533,10 +535,9 @@ class SafetyLayer:
             else:
                 out.append(self._code_names[c])
         names = tuple(out)
-        if len(codes) == 0 or codes[-1] < 8 * n:  # pair codes come last (kernels.active_codes)
-            if len(self._names_cache) >= 4096:  # bounded: at most 4096 sets (~1 MB)
-                self._names_cache.clear()
-            self._names_cache[key] = names
+        if len(self._names_cache) >= 4096:  # bounded: at most 4096 sets (~1 MB)
+            self._names_cache.clear()
+        self._names_cache[key] = names
         return names
 
     def _report(self, active: tuple[str, ...], intervention: float, mode: str,

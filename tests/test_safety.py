@@ -651,8 +651,8 @@ def test_fuzz_campaigns_are_the_same_with_daqp_solve_as_with_the_compiled_call(n
 
 
 def test_constraint_names_kept_for_joint_codes_are_never_served_for_pair_rows(panda):
-    """SafetyLayer._names_of keeps the names of sets of joint codes (the same limits stay active
-    tick after tick); a set with a pair code names the pair of *that* tick's rows."""
+    """SafetyLayer._names_of keeps the names of sets of codes (the same limits stay active tick
+    after tick); a set with a pair code names the pair of *that* tick's rows, kept per rows' pairs."""
     from tether.safety.constraints import CollisionRows
 
     layer = SafetyLayer(panda, dt=0.001)
@@ -662,10 +662,11 @@ def test_constraint_names_kept_for_joint_codes_are_never_served_for_pair_rows(pa
     assert first == ("torque:panda_joint1:lower", "torque_rate:panda_joint4:lower", "velocity:panda_joint7:upper")
     assert layer._names_of(joint_codes.copy(), None) == first
     pair_codes = np.array([3, 8 * n + 1])  # torque j4 lower, then the tick's second row
-    for pairs in ([3, 10], [5, 20]):
+    for pairs in ([3, 10], [5, 20], [3, 10], [3, 20], [5, 20]):
         rows = CollisionRows(np.zeros((2, n)), np.zeros(2), np.array(pairs), np.ones(2))
         names = layer._names_of(pair_codes, rows)
         assert names == ("torque:panda_joint4:lower", f"collision:{panda.collision.pairs[pairs[1]].name}")
+    assert len(layer._names_cache) == 4  # one joint set, three pairs of rows
 
 
 def test_warm_up_loads_every_kernel_a_run_uses():
