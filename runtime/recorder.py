@@ -32,6 +32,7 @@ Why the design is what it is (rerun-sdk 0.41, measured on the 2-core dev machine
 from __future__ import annotations
 
 import contextlib
+import functools
 import importlib.metadata
 import importlib.util
 import json
@@ -449,6 +450,10 @@ class Recorder:
         self.max_batches = max(2, int(max_batches))
         self.inline_drains = 0  # full batches that had to send the backlog at once (no spare buffer)
         self._stage_index = {s: i for i, s in enumerate(self.stages)}
+        # entity paths of the per-tick series (escaped once, not every batch)
+        self._joint_entities = [[joint_entity(j, q) for q in ("q", "dq", "tau_cmd", "tau_safe")]
+                                for j in self.joint_names]
+        self._timing_entities = [timing_entity(s) for s in (*self.stages, "total")]
         self._stage_index["total"] = len(self.stages)
         self._stage_lengths = (len(self.stages), len(self.stages) + 1)
         # Names that arrive as strings per tick are stored as small integer codes (cheap dict lookup).
@@ -480,6 +485,10 @@ class Recorder:
         with contextlib.suppress(Exception):  # a display name only
             self._rec.send_recording_name(f"{self.robot_name} @ {self.rate_hz:g} Hz")
         self._log_static(robot, static_joints, run_info or {})
+        # the first time columns and scalar column of a process cost ~6 ms (rerun / pyarrow set-up):
+        # here, not in the first batch's sends in the loop's slack (a 2 ms stall at 1 kHz)
+        _scalar_column(pa.array(np.zeros(1)), self._unit_offsets[:2])
+        _time_columns(np.zeros(1, dtype=np.int64), np.zeros(1))
 
     # ------------------------------------------------------------------ setup
     def _open_sinks(self, spawn: bool, connect_url: str | None, viewer_port: int) -> None:
@@ -755,9 +764,11 @@ class Recorder:
             self._run_jobs(self._batch_jobs(full))
             self._reset(full)
             return
-        # Even building the sends (~0.1-0.5 ms) waits for service(); they read `full`, left untouched
-        # until its last send, which returns it to the pool.
-        self._jobs.append(lambda: self._jobs.extend([*self._batch_jobs(full), lambda: self._free.append(full)]))
+        # Even building the sends waits for service(), in two jobs (~0.2-0.8 ms each on a busy machine:
+        # the series, then the constraints' activity and the transforms); they read `full`, left
+        # untouched until its last send, which returns it to the pool.
+        self._jobs.append(lambda: self._jobs.extend(self._series_jobs(full)))
+        self._jobs.append(lambda: self._jobs.extend([*self._other_jobs(full), lambda: self._free.append(full)]))
         if self._free:
             other = self._free.popleft()
         elif len(self._buffers) < self.max_batches:
@@ -802,6 +813,10 @@ class Recorder:
 
     def _batch_jobs(self, b: _Buffers) -> list[Callable[[], None]]:
         """One closure per entity; each copies its slice when run (the buffer is not reused before)."""
+        return [*self._series_jobs(b), *self._other_jobs(b)]
+
+    def _series_jobs(self, b: _Buffers) -> list[Callable[[], None]]:
+        """The per-tick series: joints, safety, timing."""
         n = b.n
         if n == 0:
             return []
@@ -816,15 +831,14 @@ class Recorder:
             return send
 
         jobs: list[Callable[[], None]] = []
-        for k, j in enumerate(self.joint_names):
-            for quantity in ("q", "dq", "tau_cmd", "tau_safe"):
+        for k, entities in enumerate(self._joint_entities):
+            for quantity, ent in zip(("q", "dq", "tau_cmd", "tau_safe"), entities, strict=True):
                 arr = getattr(b, quantity)
-                jobs.append(scalars(joint_entity(j, quantity), lambda arr=arr, k=k: arr[:n, k]))
-        jobs += self._activity_jobs(b)
+                jobs.append(scalars(ent, lambda arr=arr, k=k: arr[:n, k]))
         for k, ent in enumerate(SAFETY_SERIES.values()):
             jobs.append(scalars(ent, lambda k=k: b.safety[:n, k]))
-        for k, s in enumerate(self.stages):
-            jobs.append(scalars(timing_entity(s), lambda k=k: b.stage[:n, k]))
+        for k, ent in enumerate(self._timing_entities[:-1]):
+            jobs.append(scalars(ent, lambda k=k: b.stage[:n, k]))
         ns = len(self.stages)
 
         def total() -> np.ndarray:
@@ -836,7 +850,15 @@ class Recorder:
                 t[missing] = np.where(given.any(axis=1), sums, np.nan)[missing]
             return t
 
-        jobs.append(scalars(timing_entity("total"), total))
+        jobs.append(scalars(self._timing_entities[-1], total))
+        return jobs
+
+    def _other_jobs(self, b: _Buffers) -> list[Callable[[], None]]:
+        """The constraints' activity, the joint transforms, the registry if it changed."""
+        n = b.n
+        if n == 0:
+            return []
+        jobs = self._activity_jobs(b)
         if self._decimation and self._moving:
             rows = np.flatnonzero((b.row0 + np.arange(n)) % self._decimation == 0)
             if len(rows):
@@ -850,27 +872,25 @@ class Recorder:
     def _activity_jobs(self, b: _Buffers) -> list[Callable[[], None]]:
         """Constraint activity is sent as its changes only (plus the first tick): a Panda has ~80
         constraints, most never active, and each send_columns call costs ~50-200 us. With step
-        interpolation the plot is identical; recording.py expands it back to one value per tick."""
+        interpolation the plot is identical; recording.py expands it back to one value per tick.
+
+        Which constraints changed is found here (vectorised); each one's rows and time columns are
+        built in its own job: built here, the ~80 of them took ~4 ms in one piece of the slack, a
+        stall of 4 periods at 1 kHz (the plant runs on with the last torque meanwhile)."""
         n = b.n
         a = b.active[:n]
         changed = np.zeros_like(a)
         changed[1:] = a[1:] != a[:-1]
         changed[0] = (self._last_active < 0) | (a[0] != (self._last_active > 0))
-        jobs = []
-        for k in np.flatnonzero(changed.any(axis=0)):
-            rows = np.flatnonzero(changed[:, k])
-            idx = _time_columns(b.tick[rows], b.sim[rows])
-            values = a[rows, k].astype(np.float64)
-            jobs.append(self._scalar_send(constraint_entity(self.constraint_names[k]), idx, values))
         self._last_active[:] = a[-1]  # n >= 1 here
-        return jobs
 
-    def _scalar_send(self, ent: str, idx: list[rr.TimeColumn], values: np.ndarray) -> Callable[[], None]:
-        offsets = self._unit_offsets[: len(values) + 1]
-
-        def send() -> None:
-            self._rec.send_columns(ent, indexes=idx, columns=[_scalar_column(pa.array(values), offsets)])
-        return send
+        def send(k: int) -> None:
+            rows = np.flatnonzero(changed[:, k])
+            values = a[rows, k].astype(np.float64)
+            self._rec.send_columns(constraint_entity(self.constraint_names[k]),
+                                   indexes=_time_columns(b.tick[rows], b.sim[rows]),
+                                   columns=[_scalar_column(pa.array(values), self._unit_offsets[: len(rows) + 1])])
+        return [functools.partial(send, int(k)) for k in np.flatnonzero(changed.any(axis=0))]
 
     def _transform_job(self, m: _MovingJoint, b: _Buffers, rows: np.ndarray,
                        idx: list[rr.TimeColumn]) -> Callable[[], None]:
