@@ -544,6 +544,12 @@ class HilSimulator:
         data = bytes(msg.data)
         if len(data) > MIT_FRAME_BYTES and msg.is_fd and not any(data[MIT_FRAME_BYTES:]):
             data = data[:MIT_FRAME_BYTES]
+        reply = self._handle(b, m, data)
+        if reply is not None:
+            self._send(b, reply)
+
+    def _handle(self, b: _SimBus, m: _SimMotor, data: bytes) -> can.Message | None:
+        """A frame for motor ``m`` under the lock; returns the reply to send now, if any."""
         with self._lock:
             if not self.lockstep:
                 self._advance()
@@ -559,12 +565,10 @@ class HilSimulator:
             if kind is not None:
                 m.stats.specials += 1
                 if m.dead(t_now):
-                    return
-                if self._special(m, kind):
-                    self._answer(b, m)
-                return
+                    return None
+                return self._answer(b, m) if self._special(m, kind) else None
             if len(data) != MIT_FRAME_BYTES:
-                return
+                return None
             if self.lockstep and m.index in self._pending:
                 self._complete_batch()  # a second command for this motor: the last batch is over
             m.stats.commands += 1
@@ -583,8 +587,8 @@ class HilSimulator:
                 self._pending[m.index] = answers
                 if len(self._pending) == len(self._motors):
                     self._complete_batch()
-            elif answers:
-                self._answer(b, m)
+                return None
+            return self._answer(b, m) if answers else None
 
     def _special(self, m: _SimMotor, kind: SpecialFrame) -> bool:
         """Apply a special frame; True if the motor answers it."""
@@ -637,19 +641,20 @@ class HilSimulator:
         j = m.rng.uniform(-f.jitter_us, f.jitter_us) if f.jitter_us else 0.0
         return max(0.0, f.delay_us + j) * 1e-6
 
-    def _answer(self, b: _SimBus, m: _SimMotor) -> None:
-        """Reply now (real time: possibly delayed by the fault; lock-step specials: at once)."""
+    def _answer(self, b: _SimBus, m: _SimMotor) -> can.Message | None:
+        """The reply to send now (None: dropped, or delayed by the fault; real time) -- the caller
+        sends it once it has released the lock: another bus's thread need not wait for the send."""
         if self.faults.drop and m.rng.random() < self.faults.drop:
             m.stats.dropped_replies += 1
-            return
+            return None
         msg = self._reply(m)
         m.stats.replies += 1
         delay = 0.0 if self.lockstep else self._delay_s(m)
         if delay > 0:
             self._seq += 1
             heapq.heappush(b.delayed, (time.perf_counter() + delay, self._seq, msg))
-        else:
-            self._send(b, msg)
+            return None
+        return msg
 
     def _release_late(self, _batch: int = 0) -> None:
         """Lock-step: the controller's deadline passed: send the replies delayed past it."""
