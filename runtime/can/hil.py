@@ -515,7 +515,16 @@ class HilSimulator:
                     while b.delayed and b.delayed[0][0] <= now:
                         self._send(b, heapq.heappop(b.delayed)[2])
                 if msg is not None:
-                    self._on_frame(b, msg)
+                    # every frame already on the wire, under one hold of the lock; the replies after it
+                    replies = []
+                    with self._lock:
+                        while msg is not None:
+                            reply = self._on_frame(b, msg)
+                            if reply is not None:
+                                replies.append(reply)
+                            msg = b.handle.recv(0)  # type: ignore[union-attr]
+                    for reply in replies:
+                        self._send(b, reply)
                 elif not self.lockstep:
                     with self._lock:
                         self._advance()
@@ -535,21 +544,17 @@ class HilSimulator:
                 return
         b.frames += 1
 
-    def _on_frame(self, b: _SimBus, msg: can.Message) -> None:
+    def _on_frame(self, b: _SimBus, msg: can.Message) -> can.Message | None:
+        """Handle a received frame; returns the reply to send now, if any (the caller sends it
+        once it has released the lock: another bus's thread need not wait for the send)."""
         if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
-            return
+            return None
         m = b.motors.get(msg.arbitration_id)
         if m is None:
-            return
+            return None
         data = bytes(msg.data)
         if len(data) > MIT_FRAME_BYTES and msg.is_fd and not any(data[MIT_FRAME_BYTES:]):
             data = data[:MIT_FRAME_BYTES]
-        reply = self._handle(b, m, data)
-        if reply is not None:
-            self._send(b, reply)
-
-    def _handle(self, b: _SimBus, m: _SimMotor, data: bytes) -> can.Message | None:
-        """A frame for motor ``m`` under the lock; returns the reply to send now, if any."""
         with self._lock:
             if not self.lockstep:
                 self._advance()
@@ -642,8 +647,7 @@ class HilSimulator:
         return max(0.0, f.delay_us + j) * 1e-6
 
     def _answer(self, b: _SimBus, m: _SimMotor) -> can.Message | None:
-        """The reply to send now (None: dropped, or delayed by the fault; real time) -- the caller
-        sends it once it has released the lock: another bus's thread need not wait for the send."""
+        """The reply to send now (None: dropped, or delayed by the fault; real time)."""
         if self.faults.drop and m.rng.random() < self.faults.drop:
             m.stats.dropped_replies += 1
             return None
