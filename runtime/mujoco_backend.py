@@ -152,9 +152,9 @@ class MujocoTwin(Backend):
         self.data: mujoco.MjData = self.twin.data
         self._dof = self.twin.dof_adr
         self._qpos = self.twin.qpos_adr
-        # read() and write() every tick: views of MjData's arrays (fixed for its lifetime; each attribute access
-        # builds a new view) and basic slices where the robot's joints are contiguous (a slice and
-        # a copy cost ~0.3 us, an index array ~0.9 us)
+        # read() and write() every tick: views of MjData's arrays (fixed for its lifetime; each
+        # attribute access builds a new view) and basic slices where the robot's joints are
+        # contiguous (a slice and a copy cost ~0.3 us, an index array ~0.9 us)
         d = self.data
         self._qpos_view, self._qvel_view, self._qfrc_view = d.qpos, d.qvel, d.qfrc_actuator
         self._ctrl_view = d.ctrl

@@ -175,7 +175,7 @@ class SafetyLayer:
         }
         self._pair_names = tuple(f"collision:{p.name}" for p in self._pairs)
         # kernels.active_codes numbering: kind * 2n + side * n + joint
-        self._names_cache: dict[bytes, tuple[str, ...]] = {}  # see _names_of
+        self._names_cache: dict[bytes | tuple[bytes, bytes], tuple[str, ...]] = {}  # see _names_of
         self._code_names = tuple(self._names[(kind, side)][i]
                                  for kind in ("torque", "torque_rate", "position", "velocity")
                                  for side in ("lower", "upper") for i in range(nv))
@@ -522,9 +522,9 @@ class SafetyLayer:
         tick after tick: the names of a set of codes are kept (a pair code names the pair of that
         row of the tick's rows, so a set with one is kept with the rows' pairs)."""
         n = self.nv
-        key = codes.tobytes()
+        key: bytes | tuple[bytes, bytes] = codes.tobytes()
         if len(codes) and codes[-1] >= 8 * n:  # pair codes come last (kernels.active_codes)
-            key += b"|" + rows.pairs.tobytes()  # type: ignore[union-attr]
+            key = (key, rows.pairs.tobytes())  # type: ignore[union-attr]
         names = self._names_cache.get(key)
         if names is not None:
             return names
