@@ -312,6 +312,11 @@ class Robot:
         return q
 
     # ------------------------------------------------------------------ spaces
+    @property
+    def positions_are_configuration(self) -> bool:
+        """True when ``q`` is the joint positions themselves (nq == nv, no continuous joint)."""
+        return self._simple
+
     def joint_positions(self, q: np.ndarray) -> np.ndarray:
         """Per-DOF joint positions (rad/m, length nv) of configuration ``q`` (length nq)."""
         if self._simple:

@@ -37,6 +37,7 @@ from .monitor import ViolationMonitor
 #: another filter's call, f(q, dq, tau_cmd) (run_campaign's ``baseline``)
 _Filter = Callable[[np.ndarray, np.ndarray, object], object]
 
+
 def _elapsed_ns(f: _Filter, q: np.ndarray, dq: np.ndarray, cmd: object) -> int:
     """Wall time of one ``f(q, dq, cmd)`` (ns)."""
     t0 = time.perf_counter_ns()

@@ -159,7 +159,6 @@ class MujocoTwin(Backend):
         self._qpos_view, self._qvel_view, self._qfrc_view = d.qpos, d.qvel, d.qfrc_actuator
         self._ctrl_view = d.ctrl
         self._qpos_at, self._dof_at = _as_slice(self._qpos), _as_slice(self._dof)
-        self._positions_are_q = robot.nq == robot.nv and not any(j.kind == "continuous" for j in robot.joints)
         self._apply_dynamics_perturbations()
         m = self.model
         self._nominal = (m.dof_damping.copy(), m.dof_frictionloss.copy(), m.dof_solref.copy(), m.dof_solimp.copy())
@@ -220,8 +219,7 @@ class MujocoTwin(Backend):
             pos = pos + self._rng.normal(0.0, p.q_noise_std, pos.shape)
         if p.dq_noise_std:
             dq += self._rng.normal(0.0, p.dq_noise_std, dq.shape)
-        # (the joints' positions are the configuration itself unless a joint is continuous)
-        q = pos if self._positions_are_q else self._robot.configuration(pos)
+        q = pos if self._robot.positions_are_configuration else self._robot.configuration(pos)  # pos: a copy
         return JointState(q, dq, self._qfrc_view[self._dof_at].copy(), float(self.data.time))
 
     def write(self, tau: np.ndarray, brake: bool = False) -> None:

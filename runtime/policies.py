@@ -160,11 +160,13 @@ class SinePolicy(Policy):
         self.kd = 2.0 * natural_frequency
         self._continuous = np.array([j.kind == "continuous" for j in robot.joints], dtype=np.bool_)
         self._zero = np.zeros(robot.nv)
+        self._ref = (np.empty(robot.nv), np.empty(robot.nv))  # act's scratch: the reference at its tick
 
     def reference(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """(positions rad/m, velocities rad/s) of the sweep at time t (s)."""
-        ph = self.omega * t
-        return self.center + self.amplitude * np.sin(ph), self.amplitude * self.omega * np.cos(ph)
+        q_ref, dq_ref = np.empty(self.robot.nv), np.empty(self.robot.nv)
+        _sine_reference(float(t), self.center, self.amplitude, self.omega, q_ref, dq_ref)
+        return q_ref, dq_ref
 
     def act(self, obs: Observation) -> np.ndarray:
         r = self.robot
@@ -172,21 +174,30 @@ class SinePolicy(Policy):
         # operations on 7-vectors cost ~5 us a tick)
         qdd = np.empty(r.nv)
         _sine_pd(float(obs.time), self.center, self.amplitude, self.omega, r.joint_positions(obs.q), obs.dq,
-                 self.kp, self.kd, self._continuous, qdd)
+                 self.kp, self.kd, self._continuous, *self._ref, qdd)
         # g(q) + M(q) qdd_des: Newton-Euler at zero velocity (one pass; armature included)
         return r.inverse_dynamics(obs.q, self._zero, qdd)
 
 
 @njit(cache=True)
-def _sine_pd(t, center, amplitude, omega, positions, dq, kp, kd, continuous, out):  # noqa: ANN001,ANN202
-    """SinePolicy's PD acceleration toward reference(t) into ``out`` (continuous joints: the
-    error wrapped to [-pi, pi))."""
+def _sine_reference(t, center, amplitude, omega, q_ref, dq_ref):  # noqa: ANN001,ANN202
+    """SinePolicy's sweep at time t: ``center + amplitude sin(omega t)`` and its rate, into q_ref, dq_ref."""
     for i in range(center.shape[0]):
         ph = omega[i] * t
-        e = center[i] + amplitude[i] * math.sin(ph) - positions[i]
+        q_ref[i] = center[i] + amplitude[i] * math.sin(ph)
+        dq_ref[i] = amplitude[i] * omega[i] * math.cos(ph)
+
+
+@njit(cache=True)
+def _sine_pd(t, center, amplitude, omega, positions, dq, kp, kd, continuous, q_ref, dq_ref, out):  # noqa: ANN001,ANN202
+    """SinePolicy's PD acceleration toward the sweep at t into ``out`` (continuous joints: the
+    error wrapped to [-pi, pi)); q_ref, dq_ref: scratch, the sweep."""
+    _sine_reference(t, center, amplitude, omega, q_ref, dq_ref)
+    for i in range(center.shape[0]):
+        e = q_ref[i] - positions[i]
         if continuous[i]:
             e = (e + math.pi) % (2 * math.pi) - math.pi
-        out[i] = kp * e + kd * (amplitude[i] * omega[i] * math.cos(ph) - dq[i])
+        out[i] = kp * e + kd * (dq_ref[i] - dq[i])
 
 
 class RandomPolicy(Policy):
