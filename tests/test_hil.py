@@ -132,7 +132,8 @@ def test_hil_follows_the_direct_twin_within_quantisation(robot_factory, name, po
     twin.read = traced  # type: ignore[method-assign]
     s_twin = ControlLoop(twin, make_policy(policy, robot, rate), SafetyLayer(robot, dt=1.0 / rate), rate).run(
         duration_s=duration)
-    s_hil, backend, _, through_can = hil(robot, policy=policy, rate=rate, duration=duration, name=name, q0=q0)
+    s_hil, backend, sim, through_can = hil(robot, policy=policy, rate=rate, duration=duration, name=name, q0=q0)
+    assert sim.serving_threads == 1  # panda's two virtual buses too: one queue, one thread
     a = np.array(direct[1:])
     assert a.shape == through_can.shape
     step = np.array([j.model.step("p") / j.gear_ratio for j in backend.validation.joints])  # rad, joint side
@@ -354,6 +355,58 @@ def test_deploy_drives_can_sim(tmp_path) -> None:
     run = json.loads(out)
     assert set(run) == DEPLOY_KEYS | {"can"} and run["ticks"] > 20
     assert run["can"]["shutdown"]["confirmed"] == 2 and result["sim"][0] == 0
+
+
+class _OwnBus(can.BusABC):
+    """A user's own bus class over a virtual bus (not python-can's VirtualBus: no shared queue)."""
+
+    def __init__(self, channel: str) -> None:
+        self._bus = can.Bus(interface="virtual", channel=channel)
+        super().__init__(channel=channel)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._bus.send(msg, timeout)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return self._bus.recv(timeout), False
+
+    def shutdown(self) -> None:
+        self._bus.shutdown()
+        super().shutdown()
+
+
+def test_virtual_buses_share_one_receive_queue_and_keep_their_wires_apart() -> None:
+    from tether.runtime.can.hil import _share_virtual_queue
+
+    run = uuid.uuid4().hex[:8]
+    a, b = f"share-a-{run}", f"share-b-{run}"
+    sim_a, sim_b = can.Bus(interface="virtual", channel=a), can.Bus(interface="virtual", channel=b)
+    ctl_a, ctl_b = can.Bus(interface="virtual", channel=a), can.Bus(interface="virtual", channel=b)
+    same = can.Bus(interface="virtual", channel=a)
+    try:
+        assert not _share_virtual_queue([sim_a, same])  # one channel twice: refused, nothing changed
+        assert sim_a.queue is not same.queue
+        assert _share_virtual_queue([sim_a, sim_b]) and sim_a.queue is sim_b.queue
+        ctl_a.send(can.Message(arbitration_id=1, data=b"a", is_extended_id=False))
+        ctl_b.send(can.Message(arbitration_id=2, data=b"b", is_extended_id=False))
+        got = [sim_a.recv(1.0), sim_a.recv(1.0)]
+        assert [(m.channel, m.arbitration_id) for m in got] == [(a, 1), (b, 2)]
+        same.recv(1.0)  # a's other instance saw ctl_a's frame as well
+        sim_b.send(can.Message(arbitration_id=3, data=b"r", is_extended_id=False))  # a reply on wire b
+        assert ctl_b.recv(1.0).arbitration_id == 3
+        assert ctl_a.recv(0.05) is None and same.recv(0.05) is None and sim_a.recv(0.05) is None
+    finally:
+        for h in (sim_a, sim_b, ctl_a, ctl_b, same):
+            h.shutdown()
+
+
+def test_buses_of_another_class_get_a_thread_each(robot_factory) -> None:
+    robot = robot_factory("panda")
+    summary, backend, sim, _ = hil(robot, name="panda", duration=0.3, bus_factory=lambda b: _OwnBus(b.channel))
+    assert sim.serving_threads == 2
+    st = backend.stats()
+    assert summary.stops == [] and st["missed_reply_fraction"] == 0.0 and st["faults"] == []
+    assert all(n >= summary.ticks for n in st["frames_received"].values())
 
 
 def test_real_time_simulated_motors_hold_the_cpu_latency_request_while_started(robot_factory) -> None:

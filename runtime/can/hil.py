@@ -9,9 +9,14 @@ the enter / exit motor mode, set-zero and (Damiao) clear-error frames with a sta
 that is not in motor mode ignores command frames without answering (Damiao, AK). The controller
 sees frames only: it cannot tell this from hardware.
 
-Threads. One thread per bus receives that bus's frames and hands each to the simulated motor it
-addresses (a bus is one wire: per-motor threads would each receive a copy of every frame and only
-add GIL contention); one physics owner steps the twin:
+Threads. One thread receives the frames and hands each to the simulated motor it addresses; one
+physics owner steps the twin. On python-can's ``virtual`` interface every bus's frames arrive in
+one receive queue (:func:`_share_virtual_queue`), so one thread serves all the buses: a tick then
+waits for one thread's wake-up instead of one per bus, and no two bus threads contend for the GIL
+(Panda's two buses at 500 Hz, 4 alternating 15 s pairs: CAN cycle p50 242 against 331 us, lower in
+every pair; missed replies 0.013 against 0.041 %). Other interfaces have one thread per bus (a bus
+is one wire: per-motor threads would each receive a copy of every frame and only add GIL
+contention).
 
 - real time (default): the twin follows the wall clock in ``physics_dt`` steps, each motor
   applying its latest command (the MIT law evaluated at every physics step, as the motor's own
@@ -65,6 +70,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import can
+import can.interfaces.virtual as can_virtual
 import mujoco
 import numpy as np
 
@@ -339,6 +345,7 @@ class HilSimulator:
         self._lock = threading.RLock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
+        self.serving_threads = 0  # threads receiving frames, once started (one for all virtual buses)
         self._pending: dict[int, bool] = {}  # lock-step: motor index -> answers this batch
         self._late: list[tuple[_SimBus, can.Message]] = []
         self._seq = 0
@@ -383,9 +390,15 @@ class HilSimulator:
         self._state = "started"
         if self.cpu_latency is not None:
             self.cpu_latency.acquire()
-        for b in self._buses:
-            t = threading.Thread(target=self._serve, args=(b,), name=f"hil-{b.config.name}", daemon=True)
-            self._threads.append(t)
+        shared = [b for b in self._buses if isinstance(b.handle, can_virtual.VirtualBus)]
+        if len(shared) < 2 or not _share_virtual_queue([b.handle for b in shared]):  # type: ignore[misc]
+            shared = []
+        groups = [shared] if shared else []
+        groups += [[b] for b in self._buses if b not in shared]
+        self.serving_threads = len(groups)
+        for g in groups:
+            name = "hil-" + "+".join(b.config.name for b in g)
+            self._threads.append(threading.Thread(target=self._serve, args=(g,), name=name, daemon=True))
         for t in self._threads:
             t.start()
 
@@ -497,40 +510,48 @@ class HilSimulator:
         self._publish()
 
     # ------------------------------------------------------------------ frames
-    def _serve(self, b: _SimBus) -> None:
+    def _serve(self, buses: list[_SimBus]) -> None:
+        """Receive and answer the frames of ``buses`` (several: they share one receive queue, see
+        :meth:`start`; a frame's ``channel`` says which bus it came on)."""
         pc = time.perf_counter
+        handle = buses[0].handle
+        assert handle is not None
+        route = {b.handle.channel_id: b for b in buses} if len(buses) > 1 else None  # type: ignore[union-attr]
         try:
             while not self._stop.is_set():
                 timeout = IDLE_ADVANCE_S
-                if b.delayed:
-                    timeout = max(0.0, min(timeout, b.delayed[0][0] - pc()))
+                for b in buses:
+                    if b.delayed:
+                        timeout = max(0.0, min(timeout, b.delayed[0][0] - pc()))
                 try:
-                    msg = b.handle.recv(timeout)  # type: ignore[union-attr]
+                    msg = handle.recv(timeout)
                 except can.CanError:
                     if self._stop.is_set():
                         return
                     raise
-                if b.delayed:
-                    now = pc()
-                    while b.delayed and b.delayed[0][0] <= now:
-                        self._send(b, heapq.heappop(b.delayed)[2])
+                for b in buses:
+                    if b.delayed:
+                        now = pc()
+                        while b.delayed and b.delayed[0][0] <= now:
+                            self._send(b, heapq.heappop(b.delayed)[2])
                 if msg is not None:
                     # every frame already on the wire, under one hold of the lock; the replies after it
                     replies = []
                     with self._lock:
                         while msg is not None:
-                            reply = self._on_frame(b, msg)
+                            b = buses[0] if route is None else route.get(msg.channel)
+                            reply = self._on_frame(b, msg) if b is not None else None
                             if reply is not None:
-                                replies.append(reply)
-                            msg = b.handle.recv(0)  # type: ignore[union-attr]
-                    for reply in replies:
+                                replies.append((b, reply))
+                            msg = handle.recv(0)
+                    for b, reply in replies:
                         self._send(b, reply)
                 elif not self.lockstep:
                     with self._lock:
                         self._advance()
         except Exception as exc:  # noqa: BLE001
             if not self._stop.is_set():
-                self.errors.append(f"bus {b.config.name}: {exc!r}")
+                self.errors.append(f"bus {'+'.join(b.config.name for b in buses)}: {exc!r}")
 
     def _send(self, b: _SimBus, msg: can.Message) -> None:
         with b.send_lock:
@@ -734,3 +755,30 @@ def override_buses(motor_map: MotorMap, interface: str | None = None,
         buses[name] = replace(b, **kw) if kw else b
     return MotorMap(robot_name=motor_map.robot_name, buses=buses, joints=dict(motor_map.joints),
                     source=motor_map.source)
+
+
+def _share_virtual_queue(handles: list[can_virtual.VirtualBus]) -> bool:
+    """Make ``handles`` (python-can virtual buses on distinct channels) receive into one queue, so
+    that one thread can wait for a frame on any of them. A sent frame reaches every other bus
+    instance of its channel through that instance's queue, listed in the channel (python-can 4's
+    ``VirtualBus.queue`` and ``.channel``); the shared queue replaces each handle's own in its
+    channel's list, so each bus still skips its own frames. Returns False, changing nothing, where
+    the bus objects are not laid out so (another python-can): each bus keeps its own thread then."""
+    channels = [getattr(h, "channel_id", None) for h in handles]
+    if len(set(channels)) != len(handles):
+        return False
+    shared: Any = None
+    with can_virtual.channels_lock:
+        for h in handles:
+            q, members = getattr(h, "queue", None), getattr(h, "channel", None)
+            if not (isinstance(members, list) and any(x is q for x in members) and hasattr(q, "get")):
+                return False
+            if shared is None:
+                shared = type(q)(q.maxsize) if hasattr(q, "maxsize") else None
+                if shared is None:
+                    return False
+        for h in handles:
+            members = h.channel
+            members[next(i for i, x in enumerate(members) if x is h.queue)] = shared
+            h.queue = shared
+    return True
