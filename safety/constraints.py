@@ -38,8 +38,9 @@ from . import kernels
 
 @dataclass
 class TickState:
-    """What every constraint needs at one tick (arrays per DOF, ``joint_names`` order). The layer's
-    TickState arrays are its buffers, rewritten by the next tick: valid for one ``filter`` call."""
+    """What every constraint needs at one tick (arrays per DOF, ``joint_names`` order). The layer
+    keeps one TickState, its arrays the layer's buffers, and rewrites it every tick: valid for one
+    ``filter`` call."""
 
     q: np.ndarray  # configuration (nq)
     positions: np.ndarray  # joint positions (nv), rad or m

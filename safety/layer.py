@@ -160,6 +160,16 @@ class SafetyLayer:
         # every tick (a TickState lives for one filter call; what outlives it, a stop's state or the
         # torque, is copied). One set, not three new arrays every tick
         self._tick_bufs = (np.empty((nv, nv)), np.empty((nv, nv)), np.empty((12, nv)))
+        M, Minv, w = self._tick_bufs
+        # the rows of w as views, built once (each indexing builds a new view, ~0.2 us): the per-joint
+        # bounds (lo, hi, qlo, qhi, pos_lo, pos_hi) and one TickState whose arrays they are; a tick
+        # sets only what is new in it (q, positions, dq, tau_prev, h_rigid)
+        self._bound_rows = tuple(w[k] for k in (kernels.W_LO, kernels.W_HI, kernels.W_QLO, kernels.W_QHI,
+                                                kernels.W_POS_LO, kernels.W_POS_HI))  # pos_*: 1.0 = position binds
+        self._tick_state_buf = TickState(np.zeros(robot.nq), np.zeros(nv), np.zeros(nv), self.dt, M, Minv,
+                                w[kernels.W_H], w[kernels.W_FREE], np.zeros(nv), w[kernels.W_PREV],
+                                w[kernels.W_A], w[kernels.W_J], w[kernels.W_JUMP], cfg.braking_fraction,
+                                np.empty(nv))
         self._inv_v2 = 1.0 / self.v_max**2
         cap = cfg.braking_deceleration_max
         self._a_cap = float(cap) if cap is not None else 0.0
@@ -414,11 +424,11 @@ class SafetyLayer:
         M, Minv, w = self._tick_bufs  # rewritten: the previous tick's TickState is gone
         outside, where = kernels.tick_terms(self._M_upper, self._h, self._g, self.tau_prev, positions, dq, self._limits,
                                             self._params, M, Minv, w)
-        self._bounds = (w[kernels.W_LO], w[kernels.W_HI], w[kernels.W_QLO], w[kernels.W_QHI],
-                        w[kernels.W_POS_LO], w[kernels.W_POS_HI], outside, where)  # pos_*: 1.0 = position binds
-        s = TickState(q, positions, dq, self.dt, M, Minv, w[kernels.W_H], w[kernels.W_FREE], self.tau_prev,
-                      w[kernels.W_PREV], w[kernels.W_A], w[kernels.W_J], w[kernels.W_JUMP],  # type: ignore[arg-type]
-                      self.config.braking_fraction, self._h.copy())
+        self._bounds = self._bound_rows + (outside, where)
+        s = self._tick_state_buf  # its arrays are the buffers tick_terms just rewrote
+        s.q, s.positions, s.dq, s.tau_prev = q, positions, dq, self.tau_prev  # type: ignore[assignment]
+        s.frac = self.config.braking_fraction
+        s.h_rigid[:] = self._h  # type: ignore[index]
         if self.collision is not None:
             self.collision.update_distances(d, positions)
         return s
