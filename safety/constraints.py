@@ -190,6 +190,50 @@ def result_block(model: pin.Model, gm: pin.GeometryModel, gd: pin.GeometryData,
     return block if checked else None
 
 
+PLACEMENT_FIELDS = 12
+
+
+def placement_block(model: pin.Model, gm: pin.GeometryModel, gd: pin.GeometryData,
+                    configurations: Iterable[np.ndarray]) -> np.ndarray | None:
+    """A read-only ``(geometries, PLACEMENT_FIELDS)`` numpy view of ``gd.oMg``, the geometries'
+    world placements, in the memory Pinocchio writes them to: ``[:, 0:9]`` the rotation
+    (column-major), ``[:, 9:12]`` the translation (m). None where that memory does not have this
+    layout.
+
+    Why: reading a placement through ``gd.oMg[i]`` is a Python call or two per geometry (~1 us
+    each); the temporal-coherence bound (:func:`tether.safety.kernels.coherence_select`) reads all
+    17 of a Panda's every tick, from this view, in compiled code. ``gd.oMg`` is a std::vector
+    (contiguous, never resized for the life of ``gd``) of ``pin.SE3``, an Eigen 3x3 rotation then a
+    3-vector. As with :func:`result_block`, that is the implementation, not the API, so it is
+    checked before it is trusted: the rotations one stride apart, each translation right after its
+    rotation, and after ``pin.updateGeometryPlacements`` at each configuration given, every entry
+    equal to the getters' exactly. Any difference gives None (the caller uses the joint-space bound
+    alone). The view is valid while ``gd`` lives (keep both together).
+    """
+    n = len(gm.geometryObjects)
+    if n < 1 or len(gd.oMg) != n:
+        return None
+    rot = [int(gd.oMg[i].rotation.__array_interface__["data"][0]) for i in range(n)]
+    trans = [int(gd.oMg[i].translation.__array_interface__["data"][0]) for i in range(n)]
+    stride = rot[1] - rot[0] if n > 1 else 8 * PLACEMENT_FIELDS
+    if (stride < 8 * PLACEMENT_FIELDS or stride % 8 or np.any(np.diff(rot) != stride)
+            or any(t - r != 72 for r, t in zip(rot, trans, strict=True))):
+        return None
+    count = (stride // 8) * (n - 1) + PLACEMENT_FIELDS
+    flat = np.ctypeslib.as_array(ctypes.cast(rot[0], ctypes.POINTER(ctypes.c_double)), shape=(count,))
+    block = np.lib.stride_tricks.as_strided(flat, shape=(n, PLACEMENT_FIELDS), strides=(stride, 8), writeable=False)
+    data = model.createData()
+    checked = 0
+    for q in configurations:
+        pin.forwardKinematics(model, data, q)
+        pin.updateGeometryPlacements(model, data, gm, gd)
+        expected = np.array([[*gd.oMg[i].rotation.ravel(order="F"), *gd.oMg[i].translation] for i in range(n)])
+        if not np.array_equal(block, expected):
+            return None
+        checked += 1
+    return block if checked else None
+
+
 class SelfCollisionBarrier:
     """Keeps every checked pair at least ``d_min`` (m) apart.
 
@@ -231,6 +275,20 @@ class SelfCollisionBarrier:
         self._block = result_block(self.model, self.gm, self.gd,
                                    [robot.home, *(robot.random_configuration(rng) for _ in range(2))])
         self._min_distance = self._block[:, 0] if self._block is not None else None
+        # the geometries' placements, for the tighter coherence bound (see update_distances); with
+        # each pair's geometries and the bounding sphere of its geometry b (in b's frame)
+        configurations = [robot.home, *(robot.random_configuration(rng) for _ in range(2))]
+        poses = placement_block(self.model, self.gm, self.gd, configurations) if self.pairs else None
+        self._poses = poses if poses is not None else np.zeros((0, PLACEMENT_FIELDS))
+        self._pair_geoms = np.array([[cp.first, cp.second] for cp in self.gm.collisionPairs],
+                                    dtype=np.int64).reshape(-1, 2)
+        spheres = []
+        for go in self.gm.geometryObjects:
+            go.geometry.computeLocalAABB()
+            spheres.append([*np.asarray(go.geometry.aabb_center, dtype=float), float(go.geometry.aabb_radius)])
+        spheres_a = np.array(spheres, dtype=float).reshape(-1, 4)
+        self._centers, self._radii = spheres_a[:, :3].copy(), spheres_a[:, 3].copy()
+        self._rel_poses = np.zeros((len(self.pairs), PLACEMENT_FIELDS))  # at the last update_distances
         nv = robot.nv
         support = np.zeros((self.model.njoints, nv), dtype=np.int8)  # DOFs that move each joint's body
         for jid in range(1, self.model.njoints):
@@ -329,12 +387,15 @@ class SelfCollisionBarrier:
             self._moved[:] = 0.0
             self.pairs_computed = len(results)
             k = int(dist.argmin())
+            if len(self._poses):
+                kernels.relative_poses(self._poses, self._pair_geoms, self._rel_poses)
         else:
             self._calls += 1
             refresh = (self._calls // REFRESH_EVERY) % len(results) if self._calls % REFRESH_EVERY == 0 else -1
             lp, level = self._link_pair_id, self._link_level
             n, k = kernels.coherence_select(self.lever, positions, self._prev_positions, self._moved, dist,
-                                            self.d_influence, refresh, lp, level, self._idx_buf)
+                                            self.d_influence, refresh, lp, level, self._idx_buf, self._poses,
+                                            self._pair_geoms, self._centers, self._radii, self._rel_poses)
             # pair by pair: ~0.6 us a call, cheaper than re-masking the GeometryData (~10 us)
             gm, gd, compute, mind = self.gm, self.gd, pin.computeDistance, self._min_distance
             self.pairs_computed = 0

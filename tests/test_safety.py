@@ -923,3 +923,86 @@ def test_the_view_and_the_getters_give_the_same_torques(panda):
         assert np.array_equal(a.tau, b.tau) and a.report.active == b.report.active, k
         near += any(n.startswith("collision:") for n in a.report.active)
     assert near > 20
+
+
+@pytest.mark.parametrize("name", SUPPORTED)
+def test_the_pose_bound_bounds_every_pair_motion(name, robot_factory):
+    """The placements' coherence bound (kernels.coherence_select with the placements): between two
+    configurations no pair's distance changes by more than how far its geometry b moved in a's
+    frame, for steps small and large; it is tighter than the joint-space lever bound, and not
+    vacuous."""
+    import pinocchio as pin
+
+    from tether.safety import kernels
+
+    robot = robot_factory(name)
+    col = SafetyLayer(robot, dt=0.001).collision
+    assert col is not None and len(col._poses), "Pinocchio's placement layout was not recognised"
+    m, data = robot.model, robot.model.createData()
+    n = len(col.pairs)
+    rng = np.random.default_rng(6)
+    lo, hi = m.lowerPositionLimit, m.upperPositionLimit
+    ratios, worst = [], 0.0
+    for t in range(150):
+        q1 = rng.uniform(lo, hi)
+        q2 = np.clip(q1 + rng.normal(0.0, (0.02, 0.2, 1.0)[t % 3], robot.nq), lo, hi)
+        pin.forwardKinematics(m, data, q1)
+        pin.updateGeometryPlacements(m, data, col.gm, col.gd)
+        rel = np.zeros((n, 12))
+        kernels.relative_poses(col._poses, col._pair_geoms, rel)
+        pin.forwardKinematics(m, data, q2)
+        pin.updateGeometryPlacements(m, data, col.gm, col.gd)
+        moved = np.zeros(n)  # a huge lever: the increment is the placements' bound
+        kernels.coherence_select(np.full((n, robot.nv), 1e9), np.ones(robot.nv), np.zeros(robot.nv), moved,
+                                 np.full(n, np.inf), 0.0, -1, col._link_pair_id, col._link_level.copy(),
+                                 np.empty(n, dtype=np.int64), col._poses, col._pair_geoms, col._centers, col._radii,
+                                 rel)
+        d1, d2 = robot.collision.compute(q1).copy(), robot.collision.compute(q2).copy()
+        assert np.all(np.abs(d2 - d1) <= moved + 1e-9), (t, np.max(np.abs(d2 - d1) - moved))
+        lever = col.lever @ np.abs(robot.joint_positions(q2) - robot.joint_positions(q1))
+        ratios += list(moved[lever > 0] / lever[lever > 0])
+        worst = max(worst, float(np.max(np.abs(d2 - d1) / np.maximum(moved, 1e-12))))
+    assert worst > 0.2  # not vacuous
+    assert np.median(ratios) < 0.8  # tighter than the lever bound
+
+
+@pytest.mark.parametrize("name", SUPPORTED)
+def test_the_view_of_the_placements_is_what_the_getters_return(name, robot_factory):
+    """The collision barrier reads the geometries' placements through one view of Pinocchio's
+    memory (constraints.placement_block): on every supported robot the view is used, and after
+    each tick every geometry's row equals the getters' rotation (column-major) and translation."""
+    import pinocchio as pin
+
+    from tether.safety.constraints import placement_block
+
+    robot = robot_factory(name)
+    layer = SafetyLayer(robot, dt=0.001)
+    col = layer.collision
+    rng = np.random.default_rng(12)
+    for k in range(30):
+        q = robot.random_configuration(rng, margin=0.1)
+        layer.filter(q, rng.uniform(-0.3, 0.3, robot.nv), robot.gravity(q), now=k * 0.001)
+        for i in range(len(col.gm.geometryObjects)):
+            M = col.gd.oMg[i]
+            assert col._poses[i].tolist() == [*M.rotation.ravel(order="F"), *M.translation], (k, i)
+    assert placement_block(robot.model, col.gm, col.gd, []) is None  # nothing is trusted unchecked
+    assert placement_block(robot.model, col.gm, pin.GeometryData(pin.GeometryModel()), [robot.home]) is None
+
+
+def test_the_joint_space_bound_alone_gives_the_same_torques(panda):
+    """Without the placements' view (another Pinocchio) the lever bound works alone: the layer
+    computes more pairs but filters a collision campaign to the same torques and active sets."""
+    from tether.runtime.fuzz import run_campaign
+
+    layers = [SafetyLayer(panda, dt=0.002), SafetyLayer(panda, dt=0.002)]
+    layers[1].collision._poses = np.zeros((0, 12))
+    states: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    run_campaign(panda, "collision", ticks=600, rate_hz=500.0, seed=4,
+                 baseline=lambda: lambda q, dq, tau: states.append((q.copy(), dq.copy(), np.array(tau, copy=True))))
+    computed = [0, 0]
+    for k, (q, dq, tau) in enumerate(states):
+        a, b = (lay.filter(q, dq, tau, now=k * 0.002) for lay in layers)
+        assert np.array_equal(a.tau, b.tau) and a.report.active == b.report.active, k
+        computed[0] += layers[0].collision.pairs_computed
+        computed[1] += layers[1].collision.pairs_computed
+    assert computed[0] < computed[1]  # the placements' bound spares computations
