@@ -443,12 +443,6 @@ class SelfCollisionBarrier:
         if self.nearest_distance >= self.d_influence:  # exact (update_distances): no pair is near
             return self._empty
         dist = self.distances
-        # nearest first; one row per link pair (its nearest geometry pair)
-        n_near = kernels.nearest_per_link_pair(dist, self.d_influence, self._link_pair_id, self._idx_buf)
-        if not n_near:
-            return self._empty
-        near = self._idx_buf[:n_near].copy()
-        Pa, Pb, N = self.closest_points(near, data, s)
         if data is not self._views_of:  # numpy views of data.J, data.dJ (written in place by Pinocchio)
             self._views_of, self._J, self._dJ = data, data.J, data.dJ
         J, dJ = self._J, self._dJ
@@ -466,9 +460,23 @@ class SelfCollisionBarrier:
         # it (FULL_CLEARANCE_FRACTION) is.
         #
         # The rows are written to the barrier's buffers: valid for this tick (the next call writes them).
-        kept = kernels.near_pair_rows(
-            J, dJ, s.dq, self._support_a, self._support_b, near, Pa, Pb, N, dist, self.d_min,
-            self._tau_max, self._rate_max, s.jump, s.qdd_prev, s.Minv, s.qdd_free, self.braking_fraction, s.dt,
-            s.tau_prev, self.min_row_deceleration, self.max_pairs, FULL_CLEARANCE_FRACTION, *self._row_bufs)
+        # The pairs: nearest first, one per link pair (its nearest geometry pair).
+        if self._block is not None:  # pairs, closest points and rows in one compiled call
+            pin.computeJointJacobiansTimeVariation(self.model, data, s.q, s.dq)
+            kept = kernels.near_rows_from_results(
+                self._block, dist, self.d_influence, self._link_pair_id, self._idx_buf, J, dJ, s.dq,
+                self._support_a, self._support_b, self.d_min, self._tau_max, self._rate_max, s.jump, s.qdd_prev,
+                s.Minv, s.qdd_free, self.braking_fraction, s.dt, s.tau_prev, self.min_row_deceleration,
+                self.max_pairs, FULL_CLEARANCE_FRACTION, *self._row_bufs)
+        else:
+            n_near = kernels.nearest_per_link_pair(dist, self.d_influence, self._link_pair_id, self._idx_buf)
+            if not n_near:
+                return self._empty
+            near = self._idx_buf[:n_near].copy()
+            Pa, Pb, N = self.closest_points(near, data, s)
+            kept = kernels.near_pair_rows(
+                J, dJ, s.dq, self._support_a, self._support_b, near, Pa, Pb, N, dist, self.d_min,
+                self._tau_max, self._rate_max, s.jump, s.qdd_prev, s.Minv, s.qdd_free, self.braking_fraction, s.dt,
+                s.tau_prev, self.min_row_deceleration, self.max_pairs, FULL_CLEARANCE_FRACTION, *self._row_bufs)
         G, pairs, h, scale, h_full, t_full, room = [b[:kept] for b in self._row_bufs]
         return CollisionRows(G, h, pairs, scale, h_full, t_full, room)

@@ -979,6 +979,26 @@ def near_pair_rows(J, dJ, dq, support_a, support_b, near, Pa, Pb, N, distances, 
 
 
 @njit(cache=True)
+def near_rows_from_results(block, distances, threshold, link_pair_id, idx_buf, J, dJ, dq, support_a, support_b,
+                           d_min, tau_max, rate_max, jump, qdd_prev, Minv, qdd_free, frac, T, tau_prev, min_scale,
+                           max_rows, full_fraction, G_out, pairs_out, h_out, scale_out, h_full_out, t_full_out,
+                           room_out):  # noqa: ANN001,ANN201
+    """The collision rows of a tick in one call: :func:`nearest_per_link_pair` (into ``idx_buf``),
+    their closest points from the view of coal's results (:func:`closest_from_results`), then
+    :func:`near_pair_rows` into the caller's buffers. Returns how many rows (0: no pair within
+    ``threshold``). Three compiled calls were ~2-4 us of dispatch and argument unboxing a tick."""
+    n_near = nearest_per_link_pair(distances, threshold, link_pair_id, idx_buf)
+    if n_near == 0:
+        return 0
+    near = idx_buf[:n_near].copy()
+    Pa, Pb, N = np.empty((n_near, 3)), np.empty((n_near, 3)), np.empty((n_near, 3))
+    closest_from_results(block, near, Pa, Pb, N)
+    return near_pair_rows(J, dJ, dq, support_a, support_b, near, Pa, Pb, N, distances, d_min, tau_max, rate_max,
+                          jump, qdd_prev, Minv, qdd_free, frac, T, tau_prev, min_scale, max_rows, full_fraction,
+                          G_out, pairs_out, h_out, scale_out, h_full_out, t_full_out, room_out)
+
+
+@njit(cache=True)
 def pass_or_qp(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight):  # noqa: ANN001,ANN201
     """One call for a command: (True, empty arrays) when ``tau`` meets every constraint
     (:func:`command_satisfies`), else (False, H, f, A, bu, bl): the QP of :func:`motion_cost` and
