@@ -25,7 +25,7 @@ once (:func:`tether.safety.kernels.braking_parameters`).
 from __future__ import annotations
 
 import ctypes
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -173,21 +173,37 @@ def result_block(model: pin.Model, gm: pin.GeometryModel, gd: pin.GeometryData,
     if stride < 8 * RESULT_FIELDS or stride % 8 or np.any(np.diff(addresses) != stride):
         return None
     # from the first result's min_distance (the double before its normal) to the last's far point
-    count = (stride // 8) * (n - 1) + RESULT_FIELDS
-    flat = np.ctypeslib.as_array(ctypes.cast(addresses[0] - 8, ctypes.POINTER(ctypes.c_double)), shape=(count,))
-    block = np.lib.stride_tricks.as_strided(flat, shape=(n, RESULT_FIELDS), strides=(stride, 8), writeable=False)
+    block = _strided_view(addresses[0] - 8, n, stride, RESULT_FIELDS)
+
+    def getters() -> np.ndarray:
+        return np.array([[r.min_distance, *r.normal, *r.getNearestPoint1(), *r.getNearestPoint2()] for r in results])
+
+    return block if _equals_getters(model, gm, gd, configurations, block, getters, distances=True) else None
+
+
+def _strided_view(address: int, n: int, stride: int, fields: int) -> np.ndarray:
+    """A read-only (n, fields) float64 view of memory from ``address``, rows ``stride`` bytes apart."""
+    count = (stride // 8) * (n - 1) + fields
+    flat = np.ctypeslib.as_array(ctypes.cast(address, ctypes.POINTER(ctypes.c_double)), shape=(count,))
+    return np.lib.stride_tricks.as_strided(flat, shape=(n, fields), strides=(stride, 8), writeable=False)
+
+
+def _equals_getters(model: pin.Model, gm: pin.GeometryModel, gd: pin.GeometryData,
+                    configurations: Iterable[np.ndarray], block: np.ndarray, getters: Callable[[], np.ndarray],
+                    distances: bool) -> bool:
+    """Whether ``block`` equals ``getters()`` exactly after the placements (and with ``distances``,
+    every pair's distance) are computed at each of ``configurations`` (at least one)."""
     data = model.createData()
     checked = 0
     for q in configurations:
         pin.forwardKinematics(model, data, q)
         pin.updateGeometryPlacements(model, data, gm, gd)
-        pin.computeDistances(gm, gd)
-        expected = np.array([[r.min_distance, *r.normal, *r.getNearestPoint1(), *r.getNearestPoint2()]
-                             for r in results])
-        if not np.array_equal(block, expected):
-            return None
+        if distances:
+            pin.computeDistances(gm, gd)
+        if not np.array_equal(block, getters()):
+            return False
         checked += 1
-    return block if checked else None
+    return checked > 0
 
 
 PLACEMENT_FIELDS = 12
@@ -219,19 +235,12 @@ def placement_block(model: pin.Model, gm: pin.GeometryModel, gd: pin.GeometryDat
     if (stride < 8 * PLACEMENT_FIELDS or stride % 8 or np.any(np.diff(rot) != stride)
             or any(t - r != 72 for r, t in zip(rot, trans, strict=True))):
         return None
-    count = (stride // 8) * (n - 1) + PLACEMENT_FIELDS
-    flat = np.ctypeslib.as_array(ctypes.cast(rot[0], ctypes.POINTER(ctypes.c_double)), shape=(count,))
-    block = np.lib.stride_tricks.as_strided(flat, shape=(n, PLACEMENT_FIELDS), strides=(stride, 8), writeable=False)
-    data = model.createData()
-    checked = 0
-    for q in configurations:
-        pin.forwardKinematics(model, data, q)
-        pin.updateGeometryPlacements(model, data, gm, gd)
-        expected = np.array([[*gd.oMg[i].rotation.ravel(order="F"), *gd.oMg[i].translation] for i in range(n)])
-        if not np.array_equal(block, expected):
-            return None
-        checked += 1
-    return block if checked else None
+    block = _strided_view(rot[0], n, stride, PLACEMENT_FIELDS)
+
+    def getters() -> np.ndarray:
+        return np.array([[*gd.oMg[i].rotation.ravel(order="F"), *gd.oMg[i].translation] for i in range(n)])
+
+    return block if _equals_getters(model, gm, gd, configurations, block, getters, distances=False) else None
 
 
 class SelfCollisionBarrier:
