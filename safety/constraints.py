@@ -291,7 +291,7 @@ class SelfCollisionBarrier:
         self._poses = poses if poses is not None else np.zeros((0, PLACEMENT_FIELDS))
         self._pair_geoms = np.array([[cp.first, cp.second] for cp in self.gm.collisionPairs],
                                     dtype=np.int64).reshape(-1, 2)
-        spheres = []
+        spheres = []  # (also the coherence levers')
         for go in self.gm.geometryObjects:
             go.geometry.computeLocalAABB()
             spheres.append([*np.asarray(go.geometry.aabb_center, dtype=float), float(go.geometry.aabb_radius)])
@@ -345,16 +345,14 @@ class SelfCollisionBarrier:
         reach = max(1.0, max(float(np.linalg.norm(robot.data.oMi[j].translation)) for j in range(m.njoints)) + 0.3)
         offset = np.array([float(np.linalg.norm(m.jointPlacements[j].translation)) for j in range(m.njoints)])
 
-        def radius(go: pin.GeometryObject) -> float:
-            g = go.geometry
-            g.computeLocalAABB()
-            centre = go.placement.act(np.asarray(g.aabb_center, dtype=float))
-            return float(np.linalg.norm(centre)) + float(g.aabb_radius)
+        def radius(gid: int) -> float:  # of the geometry's bounding sphere, about its joint's origin
+            centre = gm.geometryObjects[gid].placement.act(self._centers[gid])
+            return float(np.linalg.norm(centre)) + float(self._radii[gid])
 
         lever = np.zeros((len(self.pairs), nv))
         for n, p in enumerate(self.pairs):
             for geom, joint, other in ((p.geom_a, p.joint_a, p.joint_b), (p.geom_b, p.joint_b, p.joint_a)):
-                r_geom = radius(gm.geometryObjects[gm.getGeometryId(geom)])
+                r_geom = radius(gm.getGeometryId(geom))
                 chain = list(m.supports[joint])  # root .. joint
                 shared = set(m.supports[other])
                 for pos, k in enumerate(chain):

@@ -53,7 +53,6 @@ from .constraints import (
 #: weight of a barrier's miss (in its row's scale) against the normalised distance to the target
 _SLACK_WEIGHT = 1e4
 _EMPTY: tuple[str, ...] = ()
-_NO_ROWS = np.zeros(0)
 
 
 @dataclass
@@ -156,14 +155,13 @@ class SafetyLayer:
         # numpy views of the Data's M (upper triangle), h = C dq + g and g: Pinocchio's algorithms
         # write them in place, and each attribute access builds a new view (~0.2-0.4 us)
         self._M_upper, self._h, self._g = self._data.M, self._data.nle, self._data.g
-        # M, M^-1 and the per-joint work rows of a tick (kernels.W_*): the TickState's arrays, rewritten
-        # every tick (a TickState lives for one filter call; what outlives it, a stop's state or the
-        # torque, is copied). One set, not three new arrays every tick
+        # M, M^-1 and the per-joint work rows of a tick (kernels.W_*), rewritten every tick, with the
+        # rows' views built once (each indexing builds a new view, ~0.2 us): the per-joint bounds
+        # (lo, hi, qlo, qhi, pos_lo, pos_hi) and one TickState whose arrays they are. A TickState
+        # lives for one filter call (what outlives it, a stop's state or the torque, is copied); a
+        # tick sets only what is new in it (q, positions, dq, tau_prev, h_rigid)
         self._tick_bufs = (np.empty((nv, nv)), np.empty((nv, nv)), np.empty((12, nv)))
         M, Minv, w = self._tick_bufs
-        # the rows of w as views, built once (each indexing builds a new view, ~0.2 us): the per-joint
-        # bounds (lo, hi, qlo, qhi, pos_lo, pos_hi) and one TickState whose arrays they are; a tick
-        # sets only what is new in it (q, positions, dq, tau_prev, h_rigid)
         self._bound_rows = tuple(w[k] for k in (kernels.W_LO, kernels.W_HI, kernels.W_QLO, kernels.W_QHI,
                                                 kernels.W_POS_LO, kernels.W_POS_HI))  # pos_*: 1.0 = position binds
         self._tick_state_buf = TickState(np.zeros(robot.nq), np.zeros(nv), np.zeros(nv), self.dt, M, Minv,
@@ -493,7 +491,7 @@ class SafetyLayer:
         if has_rows and rows.h_full is None:  # type: ignore[union-attr]  # rows without a full form: no fallback
             return False, target, math.inf
         h_full, t_full, room = ((rows.h_full, rows.t_full, rows.room) if has_rows  # type: ignore[union-attr]
-                                else (_NO_ROWS, _NO_ROWS, _NO_ROWS))
+                                else (self._no_rows_h,) * 3)
         Hs, fs, As, bu, bl, flo, fhi, a_full = kernels.least_miss_problem(
             H, f, G, bu_all[nv:], bl_all[nv:], lo, hi, s.positions, s.dq, s.qdd_prev, self.q_min, self.q_max,
             self._v_plan, self.v_max, s.a_brake, s.jerk, s.frac, s.jump, s.dt, s.tau_prev, self.rate_max,

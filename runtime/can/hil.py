@@ -63,6 +63,7 @@ from __future__ import annotations
 import contextlib
 import heapq
 import math
+import queue
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -767,16 +768,13 @@ def _share_virtual_queue(handles: list[can_virtual.VirtualBus]) -> bool:
     channels = [getattr(h, "channel_id", None) for h in handles]
     if len(set(channels)) != len(handles):
         return False
-    shared: Any = None
     with can_virtual.channels_lock:
         for h in handles:
             q, members = getattr(h, "queue", None), getattr(h, "channel", None)
-            if not (isinstance(members, list) and any(x is q for x in members) and hasattr(q, "get")):
+            if not (isinstance(members, list) and any(x is q for x in members) and isinstance(q, queue.Queue)):
                 return False
-            if shared is None:
-                shared = type(q)(q.maxsize) if hasattr(q, "maxsize") else None
-                if shared is None:
-                    return False
+        first = handles[0].queue
+        shared = type(first)(first.maxsize)
         for h in handles:
             members = h.channel
             members[next(i for i, x in enumerate(members) if x is h.queue)] = shared
