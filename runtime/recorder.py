@@ -4,13 +4,16 @@ Why the design is what it is (rerun-sdk 0.41, measured on the 2-core dev machine
 
 - ``rr.log`` per tick costs 640-850 us, so ticks go into preallocated numpy buffers and are sent with
   ``send_columns``, one call per entity and batch. A call costs ~30-50 us alone and 60-250 us inside a
-  real batch (the SDK's encoder thread competes for the 2 cores), whatever its length, so the number
-  of calls is what counts: constraint activity (~80 entities for a Panda, most never active) is sent
-  as its changes only, and a steady-state Panda batch is ~47 calls, ~5-10 ms per batch. Spread it
-  over the loop's slack time with ``deferred_send=True`` + :meth:`Recorder.service`. A batch is 4 s
-  of ticks for a file (``FILE_BATCH_S``; 1000-tick batches cost 1.6x more per tick in the loop, 8 s
-  ones 1.6x less again, but a native crash or SIGKILL loses what is not sent yet), 1000 ticks for a
-  live viewer (it shows a batch once sent).
+  real batch (the SDK's encoder thread competes for the 2 cores), whatever its length or width
+  (2000 rows of one joint's q or of all 7 cost the same), so the number of entities is what counts.
+  Hence one entity per quantity with a named series per joint (``/joints/q`` ...), one for the stage
+  times (``/timing``), one per constraint kind for the activity (``/safety/active/position`` ...),
+  sent as its changes only: a steady-state Panda batch is ~20 calls, ~2-4 ms (one entity per joint
+  and quantity and per constraint was ~90: 1.3 against 4.9 us of sends per tick at 500 Hz). Spread
+  it over the loop's slack time with ``deferred_send=True`` + :meth:`Recorder.service`. A batch is
+  4 s of ticks for a file (``FILE_BATCH_S``; 1000-tick batches cost 1.6x more per tick in the loop,
+  8 s ones 1.6x less again, but a native crash or SIGKILL loses what is not sent yet), 1000 ticks
+  for a live viewer (it shows a batch once sent).
 - The robot comes from rerun's own URDF importer (``rr.urdf.UrdfTree``, the one behind
   ``log_file_from_path``). It resolves ``package://`` only through ``ROS_PACKAGE_PATH`` as
   ``root/<pkg>/<rest>``, so the URDF is rewritten with absolute mesh paths first (same resolution
@@ -104,17 +107,29 @@ def entity_path(*parts: str) -> str:
     return "/" + "/".join(rr.escape_entity_path_part(str(p)) for p in parts)
 
 
-def joint_entity(joint: str, quantity: str) -> str:
-    return entity_path("joints", joint, quantity)
+#: the per-joint series: one entity per quantity, one scalar per joint in each row (in the
+#: recording's ``joint_names`` order, each a named series in the viewer)
+JOINT_QUANTITIES: tuple[str, ...] = ("q", "dq", "tau_cmd", "tau_safe")
 
 
-def constraint_entity(name: str) -> str:
-    """``position:panda_joint4:upper`` -> ``/safety/active/position/panda_joint4/upper`` (grouped by kind)."""
-    return entity_path("safety", "active", *name.split(":"))
+def joint_series_entity(quantity: str) -> str:
+    """``q`` -> ``/joints/q``: every joint's q per tick (a Scalars row of ``len(joint_names)``)."""
+    return entity_path("joints", quantity)
 
 
-def timing_entity(stage: str) -> str:
-    return entity_path("timing", stage)
+def constraint_kind(name: str) -> str:
+    """``position:panda_joint4:upper`` -> ``position``: a recording's activity series go by kind."""
+    return name.split(":", 1)[0]
+
+
+def constraint_activity_entity(kind: str) -> str:
+    """``position`` -> ``/safety/active/position``: 1.0 (active) / 0.0 per constraint of that kind in
+    each row, in the recording's ``constraint_names`` order, a row only where one of them changed."""
+    return entity_path("safety", "active", kind)
+
+
+#: the loop's stage times per tick (us): a Scalars row of the recording's ``stages`` and ``total``
+TIMING_ENTITY = "/timing"
 
 
 def transform_entity(joint: str) -> str:
@@ -416,8 +431,9 @@ class Recorder:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         if capacity is None:
             # Each send costs ~60-150 us whatever its length (one Rerun chunk per entity and batch,
-            # ~45 a batch for a Panda): 1000-tick batches cost ~5.5 us a tick at 500 Hz, 4000-tick
-            # ones ~2 us. A viewer shows a batch once it is sent, so a live one gets ~1 s batches.
+            # ~20 a batch for a Panda), so a tick's share falls with the batch's length (1.3 us at
+            # 500 Hz in 2000-tick batches). A viewer shows a batch once it is sent, so a live one
+            # gets ~1 s batches.
             live = spawn or connect_url is not None
             capacity = LIVE_BATCH_TICKS if live else max(LIVE_BATCH_TICKS, round(FILE_BATCH_S * rate_hz))
         if capacity < 1:
@@ -451,9 +467,11 @@ class Recorder:
         self.inline_drains = 0  # full batches that had to send the backlog at once (no spare buffer)
         self._stage_index = {s: i for i, s in enumerate(self.stages)}
         # entity paths of the per-tick series (escaped once, not every batch)
-        self._joint_entities = [[joint_entity(j, q) for q in ("q", "dq", "tau_cmd", "tau_safe")]
-                                for j in self.joint_names]
-        self._timing_entities = [timing_entity(s) for s in (*self.stages, "total")]
+        self._joint_entities = [joint_series_entity(q) for q in JOINT_QUANTITIES]
+        kinds: dict[str, list[int]] = {}
+        for i, c in enumerate(self.constraint_names):
+            kinds.setdefault(constraint_kind(c), []).append(i)
+        self._activity_groups = [(constraint_activity_entity(kind), np.array(cols)) for kind, cols in kinds.items()]
         self._stage_index["total"] = len(self.stages)
         self._stage_lengths = (len(self.stages), len(self.stages) + 1)
         # Names that arrive as strings per tick are stored as small integer codes (cheap dict lookup).
@@ -565,17 +583,18 @@ class Recorder:
             self._robot_chunks = []
         for j, value in static_joints:
             rec.log(transform_entity(j.name), j.compute_transform(value, clamp=False), static=True)
-        for k, j in enumerate(self.joint_names):
-            color = _PALETTE[k % len(_PALETTE)]
-            for quantity, width in (("q", 1.5), ("dq", 1.5), ("tau_cmd", 1.0), ("tau_safe", 2.0)):
-                rec.log(joint_entity(j, quantity),
-                        rr.SeriesLines(names=[f"{j} {quantity}"], colors=[color], widths=[width]), static=True)
-        for c in self.constraint_names:
-            rec.log(constraint_entity(c), rr.SeriesLines(names=[c], interpolation_mode="StepAfter"), static=True)
+        # one entity per quantity, one named series per joint (a joint has the same colour in each)
+        colors = [_PALETTE[k % len(_PALETTE)] for k in range(len(self.joint_names))]
+        for quantity, width in zip(JOINT_QUANTITIES, (1.5, 1.5, 1.0, 2.0), strict=True):
+            rec.log(joint_series_entity(quantity), rr.SeriesLines(
+                names=[f"{j} {quantity}" for j in self.joint_names], colors=colors,
+                widths=[width] * len(self.joint_names)), static=True)
+        for ent, cols in self._activity_groups:
+            rec.log(ent, rr.SeriesLines(names=[self.constraint_names[i] for i in cols], interpolation_mode="StepAfter"),
+                    static=True)
         for key, ent in SAFETY_SERIES.items():
             rec.log(ent, rr.SeriesLines(names=[key]), static=True)
-        for s in (*self.stages, "total"):
-            rec.log(timing_entity(s), rr.SeriesLines(names=[f"{s} [us]"]), static=True)
+        rec.log(TIMING_ENTITY, rr.SeriesLines(names=[f"{s} [us]" for s in (*self.stages, "total")]), static=True)
         info = {
             "tether_version": _tether_version(),
             "rerun_version": rr.__version__,
@@ -616,7 +635,6 @@ class Recorder:
         def series(name: str, paths: Sequence[str]) -> rrb.TimeSeriesView:
             return rrb.TimeSeriesView(name=name, origin="/", contents=[f"+ {p}" for p in paths] or ["- /**"])
 
-        js = self.joint_names
         views_3d: list[rrb.View] = []
         if self.urdf_robot_name is not None:
             root = entity_path(ROBOT_ROOT, self.urdf_robot_name)
@@ -625,13 +643,12 @@ class Recorder:
                 name=self.robot_name, origin=root,
                 overrides={f"{root}/collision_geometries": rrb.EntityBehavior(visible=False)}))
         right = rrb.Vertical(
-            rrb.Tabs(series("q", [joint_entity(j, "q") for j in js]),
-                     series("dq", [joint_entity(j, "dq") for j in js])),
-            series("tau_cmd vs tau_safe", [joint_entity(j, t) for j in js for t in ("tau_cmd", "tau_safe")]),
+            rrb.Tabs(series("q", [joint_series_entity("q")]), series("dq", [joint_series_entity("dq")])),
+            series("tau_cmd vs tau_safe", [joint_series_entity("tau_cmd"), joint_series_entity("tau_safe")]),
             rrb.Horizontal(series("nearest distance [m]", [SAFETY_SERIES["nearest_distance"]]),
                            series("constraint activity", ["/safety/active/**"])),
             rrb.Tabs(rrb.TextLogView(name="events", origin=EVENTS_ENTITY),
-                     series("timing [us]", ["/timing/**"]),
+                     series("timing [us]", [TIMING_ENTITY]),
                      series("intervention", [SAFETY_SERIES["intervention_norm"], SAFETY_SERIES["stop_state"]])),
             row_shares=[2, 2, 1.5, 1.5],
         )
@@ -825,32 +842,34 @@ class Recorder:
         rec = self._rec
 
         def scalars(ent: str, get: Callable[[], np.ndarray]) -> Callable[[], None]:
+            """``get()``: (n,) one value per row or (n, k) k values per row (k named series)."""
             def send() -> None:
-                values = pa.array(np.array(get(), dtype=np.float64))  # copy: the buffer gets reused
-                rec.send_columns(ent, indexes=indexes, columns=[_scalar_column(values, offsets)])
+                values = np.array(get(), dtype=np.float64)  # a copy: the buffer gets reused
+                k = 1 if values.ndim == 1 else values.shape[1]
+                row_offsets = offsets if k == 1 else offsets * np.int32(k)
+                rec.send_columns(ent, indexes=indexes,
+                                 columns=[_scalar_column(pa.array(values.ravel()), row_offsets)])
             return send
 
-        jobs: list[Callable[[], None]] = []
-        for k, entities in enumerate(self._joint_entities):
-            for quantity, ent in zip(("q", "dq", "tau_cmd", "tau_safe"), entities, strict=True):
-                arr = getattr(b, quantity)
-                jobs.append(scalars(ent, lambda arr=arr, k=k: arr[:n, k]))
+        # one send per entity: its cost is per entity, hardly per value (~0.4 ms for a batch of the
+        # 7 joints' q in one entity against ~1.5 ms for 7 entities of one joint each)
+        joint_arrays = (b.q, b.dq, b.tau_cmd, b.tau_safe)  # JOINT_QUANTITIES
+        jobs = [scalars(ent, lambda arr=arr: arr[:n])
+                for arr, ent in zip(joint_arrays, self._joint_entities, strict=True)]
         for k, ent in enumerate(SAFETY_SERIES.values()):
             jobs.append(scalars(ent, lambda k=k: b.safety[:n, k]))
-        for k, ent in enumerate(self._timing_entities[:-1]):
-            jobs.append(scalars(ent, lambda k=k: b.stage[:n, k]))
         ns = len(self.stages)
 
-        def total() -> np.ndarray:
-            t = b.stage[:n, ns].copy()
-            missing = np.isnan(t)
+        def timing() -> np.ndarray:
+            t = b.stage[:n].copy()  # stages..., total
+            missing = np.isnan(t[:, ns])
             if missing.any():  # no explicit total: sum the stages that were given
-                given = ~np.isnan(b.stage[:n, :ns])
-                sums = np.where(given, b.stage[:n, :ns], 0.0).sum(axis=1)
-                t[missing] = np.where(given.any(axis=1), sums, np.nan)[missing]
+                given = ~np.isnan(t[:, :ns])
+                sums = np.where(given, t[:, :ns], 0.0).sum(axis=1)
+                t[missing, ns] = np.where(given.any(axis=1), sums, np.nan)[missing]
             return t
 
-        jobs.append(scalars(self._timing_entities[-1], total))
+        jobs.append(scalars(TIMING_ENTITY, timing))
         return jobs
 
     def _other_jobs(self, b: _Buffers) -> list[Callable[[], None]]:
@@ -870,13 +889,15 @@ class Recorder:
         return jobs
 
     def _activity_jobs(self, b: _Buffers) -> list[Callable[[], None]]:
-        """Constraint activity is sent as its changes only (plus the first tick): a Panda has ~80
-        constraints, most never active, and each send_columns call costs ~50-200 us. With step
-        interpolation the plot is identical; recording.py expands it back to one value per tick.
+        """Constraint activity is sent as its changes only (plus the first tick), one entity per kind
+        (position, velocity, torque, torque_rate, collision): a Panda has ~80 constraints, most never
+        active, and a send_columns call costs ~50-200 us whatever its width. A row goes out where any
+        constraint of the kind changed; with step interpolation the plot is identical, and
+        recording.py expands it back to one value per tick.
 
-        Which constraints changed is found here (vectorised); each one's rows and time columns are
-        built in its own job: built here, the ~80 of them took ~4 ms in one piece of the slack, a
-        stall of 4 periods at 1 kHz (the plant runs on with the last torque meanwhile)."""
+        Which rows changed is found here (vectorised); each kind's rows are gathered in its own job
+        (the slack-time sends are short pieces: a stall of a period lets the plant run on with the
+        last torque)."""
         n = b.n
         a = b.active[:n]
         changed = np.zeros_like(a)
@@ -884,13 +905,14 @@ class Recorder:
         changed[0] = (self._last_active < 0) | (a[0] != (self._last_active > 0))
         self._last_active[:] = a[-1]  # n >= 1 here
 
-        def send(k: int) -> None:
-            rows = np.flatnonzero(changed[:, k])
-            values = a[rows, k].astype(np.float64)
-            self._rec.send_columns(constraint_entity(self.constraint_names[k]),
-                                   indexes=_time_columns(b.tick[rows], b.sim[rows]),
-                                   columns=[_scalar_column(pa.array(values), self._unit_offsets[: len(rows) + 1])])
-        return [functools.partial(send, int(k)) for k in np.flatnonzero(changed.any(axis=0))]
+        def send(ent: str, cols: np.ndarray) -> None:
+            rows = np.flatnonzero(changed[:, cols].any(axis=1))
+            values = a[np.ix_(rows, cols)].astype(np.float64)
+            offsets = self._unit_offsets[: len(rows) + 1] * np.int32(len(cols))
+            self._rec.send_columns(ent, indexes=_time_columns(b.tick[rows], b.sim[rows]),
+                                   columns=[_scalar_column(pa.array(values.ravel()), offsets)])
+        any_changed = changed.any(axis=0)
+        return [functools.partial(send, ent, cols) for ent, cols in self._activity_groups if any_changed[cols].any()]
 
     def _transform_job(self, m: _MovingJoint, b: _Buffers, rows: np.ndarray,
                        idx: list[rr.TimeColumn]) -> Callable[[], None]:

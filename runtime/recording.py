@@ -27,11 +27,12 @@ from .recorder import (
     RUN_INFO_ENTITY,
     SAFETY_SERIES,
     STOP_EVENT_RE,
-    constraint_entity,
-    joint_entity,
+    TIMING_ENTITY,
+    constraint_activity_entity,
+    constraint_kind,
+    joint_series_entity,
     rerun_env,
     rerun_executable,
-    timing_entity,
     transform_entity,
 )
 
@@ -49,6 +50,10 @@ class Series:
 
     def __len__(self) -> int:
         return len(self.tick)
+
+
+def _empty_series() -> Series:
+    return Series(np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
 
 
 @dataclass
@@ -99,13 +104,22 @@ class RecordingData:
 
     def _get(self, entity: str) -> Series:
         s = self.series.get(entity)
-        if s is None:
-            return Series(np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
-        return s
+        return _empty_series() if s is None else s
+
+    def _column(self, entity: str, names: list[str], name: str) -> Series:
+        """Column ``names.index(name)`` of an entity with one scalar per name in each row."""
+        s = self._get(entity)
+        if name not in names or not len(s):
+            return _empty_series()
+        k = names.index(name)
+        values = s.values.reshape(len(s), -1)
+        if values.shape[1] != len(names):
+            raise ValueError(f"{entity} has {values.shape[1]} values per row, not one per name in {names}")
+        return Series(s.tick, s.time_s, values[:, k].copy())
 
     def joint(self, joint: str, quantity: str) -> Series:
-        """``quantity``: q, dq, tau_cmd or tau_safe."""
-        return self._get(joint_entity(joint, quantity))
+        """``quantity``: q, dq, tau_cmd or tau_safe (empty for a joint or quantity not recorded)."""
+        return self._column(joint_series_entity(quantity), self.joint_names, joint)
 
     @property
     def ticks(self) -> Series:
@@ -120,7 +134,9 @@ class RecordingData:
 
         The recorder sends activity as changes only; this holds each value until the next change.
         """
-        changes = self._get(constraint_entity(name))
+        kind = constraint_kind(name)
+        changes = self._column(constraint_activity_entity(kind), [c for c in self.constraint_names
+                                                                  if constraint_kind(c) == kind], name)
         axis = self.ticks
         k = np.searchsorted(changes.tick, axis.tick, side="right") - 1
         values = np.where(k >= 0, changes.values[np.maximum(k, 0)] if len(changes) else 0.0, 0.0)
@@ -128,7 +144,7 @@ class RecordingData:
 
     def timing(self, stage: str) -> Series:
         """Microseconds per tick for a stage, or ``total``."""
-        return self._get(timing_entity(stage))
+        return self._column(TIMING_ENTITY, [*self.stages, "total"], stage)
 
     def safety(self, key: str) -> Series:
         """``intervention_norm``, ``nearest_distance`` (m), ``nearest_pair`` (index) or ``stop_state``."""

@@ -153,6 +153,42 @@ def test_recording_verifies_and_reads_back_every_tick(panda_run) -> None:
     assert data.stop_state_names[0] == "running"
 
 
+def _static_series_names(path: Path) -> dict[str, list[str]]:
+    """SeriesLines names per entity, as the viewer reads them from the file."""
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(path)
+    out: dict[str, list[str]] = {}
+    for chunk in reader.store(store=reader.recordings()[0]).stream():
+        rb = chunk.to_record_batch()
+        if chunk.is_static and "SeriesLines:names" in rb.schema.names:
+            out[chunk.entity_path] = rb.column("SeriesLines:names").to_pylist()[-1]
+    return out
+
+
+def test_series_are_one_entity_per_quantity_with_a_named_series_per_joint(panda_run) -> None:
+    # a send costs per entity, not per value: the joints share one entity per quantity, the
+    # constraints one per kind, and the viewer still shows (and names) one series each
+    path = panda_run[0]
+    data = read_recording(path)
+    names = _static_series_names(path)
+    for quantity in ("q", "dq", "tau_cmd", "tau_safe"):
+        assert names[f"/joints/{quantity}"] == [f"{j} {quantity}" for j in PANDA_JOINTS]
+        assert data.series[f"/joints/{quantity}"].values.shape == (2500, len(PANDA_JOINTS))
+    assert not any(e.startswith(f"/joints/{j}") for e in data.entities for j in PANDA_JOINTS)
+    assert names["/timing"] == [f"{s} [us]" for s in (*STAGES, "total")]
+    kinds = list(dict.fromkeys(c.split(":", 1)[0] for c in CONSTRAINTS))
+    assert {e for e in data.entities if e.startswith("/safety/active/")} == {f"/safety/active/{k}" for k in kinds}
+    for kind in kinds:
+        assert names[f"/safety/active/{kind}"] == [c for c in CONSTRAINTS if c.startswith(f"{kind}:")]
+    # changes only: a kind's rows are the first tick and the ticks where one of its constraints changed
+    cols = [k for k, c in enumerate(CONSTRAINTS) if c.startswith("collision:")]
+    a = panda_run[1]["active"][:, cols]
+    expected_rows = 1 + int((a[1:] != a[:-1]).any(axis=1).sum())
+    assert len(data.series["/safety/active/collision"]) == expected_rows < len(a)
+    assert data.joint("no_such_joint", "q").tick.size == 0 and data.timing("no_such_stage").tick.size == 0
+
+
 def test_events_text_and_stops(panda_run) -> None:
     data = read_recording(panda_run[0])
     assert [(e.tick, e.level) for e in data.events] == [(1200, "WARN"), (1300, "ERROR"), (2000, "WARN")]
