@@ -403,12 +403,12 @@ def _write_tick(rows: np.ndarray, active: np.ndarray, i: int, tick: float, sim_s
                 norm: float, dist: float, pair: float, state: float, stages: tuple) -> bool:  # type: ignore[type-arg]
     """Row ``i`` of a batch (the layout of :class:`_Buffers`) in one call: ~0.8 us against ~2.5 us
     for the same dozen numpy assignments. False (nothing written) where a length does not fit."""
-    r = rows[i]
     nj = q.shape[0]
-    n_stage = r.shape[0] - 6 - 4 * nj
-    if (dq.shape[0] != nj or tau_cmd.shape[0] != nj or tau_safe.shape[0] != nj or len(stages) > n_stage
-            or (has_mask and mask.shape[0] != active.shape[1]) or i >= rows.shape[0]):
+    n_stage = rows.shape[1] - 6 - 4 * nj
+    if (i >= rows.shape[0] or dq.shape[0] != nj or tau_cmd.shape[0] != nj or tau_safe.shape[0] != nj
+            or len(stages) > n_stage or (has_mask and mask.shape[0] != active.shape[1])):
         return False
+    r = rows[i]
     r[0] = tick
     r[1] = sim_s
     for j in range(nj):
@@ -738,7 +738,8 @@ class Recorder:
         if not (self._fast_append and type(q) is np.ndarray and type(dq) is np.ndarray
                 and type(tau_cmd) is np.ndarray and type(tau_safe) is np.ndarray
                 and (active_mask is None or type(active_mask) is np.ndarray)
-                and type(stage_us) is tuple and len(stage_us) in self._stage_lengths and type(stage_us[0]) is float
+                and type(stage_us) is tuple and len(stage_us) in self._stage_lengths and stage_us
+                and type(stage_us[0]) is float
                 and self._write_fast(b, i, tick, sim_time_s, q, dq, tau_cmd, tau_safe, active_mask,
                                      intervention_norm, dist, pair, state, stage_us)):
             self._write_slow(b, i, tick, sim_time_s, q, dq, tau_cmd, tau_safe, active_mask, intervention_norm,

@@ -256,6 +256,34 @@ def test_stage_times_as_a_tuple_must_have_one_per_stage(tmp_path: Path) -> None:
     assert read_recording(tmp_path / "s.rrd").ticks.tick.tolist() == [0]
 
 
+def test_append_takes_any_numeric_vectors_and_refuses_wrong_lengths(tmp_path: Path) -> None:
+    # the compiled fast path takes float64 vectors and a tuple of floats; everything else (lists,
+    # other dtypes, stage times by name) takes the numpy path, with the same row as the result
+    path = tmp_path / "types.rrd"
+    rec = Recorder(urdf_robot("panda"), rate_hz=100, constraint_names=CONSTRAINTS, path=path, capacity=100,
+                   log_robot=False)
+    q = np.linspace(-1.0, 1.0, 7)
+    as_given = [q, q.tolist(), q.astype(np.float32), np.arange(7), q[::-1].copy()[::-1]]  # last: a strided view
+    mask = np.zeros(len(CONSTRAINTS), dtype=bool)
+    mask[2] = True
+    for k, v in enumerate(as_given):
+        rec.append(k, k * 0.01, v, q, q, q, mask if k % 2 else None, 0.5, None, None, (1.0,) * len(STAGES))
+    n_good = len(as_given)
+    with pytest.raises(ValueError):  # a 6-vector for a 7-joint robot: refused, the row not counted
+        rec.append(n_good, n_good * 0.01, q[:6], q, q, q, None, 0.0, None, None, (1.0,) * len(STAGES))
+    with pytest.raises(ValueError):
+        rec.append(n_good, n_good * 0.01, q, q, q, q, mask[:-1], 0.0, None, None, (1.0,) * len(STAGES))
+    rec.append(n_good, n_good * 0.01, q, q, q, q, None, 0.0, None, None, (1, 2, 3, 4, 5))  # ints
+    rec.close()
+    data = read_recording(path)
+    assert len(data.ticks) == n_good + 1
+    expected = [np.asarray(v, dtype=float) for v in as_given] + [q]
+    for j, name in enumerate(PANDA_JOINTS):
+        np.testing.assert_allclose(data.joint(name, "q").values, [e[j] for e in expected], rtol=1e-7)
+    np.testing.assert_array_equal(data.constraint(CONSTRAINTS[2]).values, [0, 1, 0, 1, 0, 0])
+    np.testing.assert_array_equal(data.timing("policy").values, [1.0] * n_good + [2.0])
+
+
 def test_batch_length_defaults_to_seconds_of_ticks_for_a_file_and_one_second_live(tmp_path: Path) -> None:
     """A send costs about the same for 1000 rows or 4000: a file-only recording batches FILE_BATCH_S
     of ticks (never fewer than LIVE_BATCH_TICKS; a live viewer gets LIVE_BATCH_TICKS, see the
