@@ -43,9 +43,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=30.0, help="length of each run: wall s in real time, "
                                                                "simulated s in simulated time (default 30)")
     p.add_argument("--policy", default="sine")
-    p.add_argument("--sim-repeats", type=int, default=5, help="pairs of simulated-time runs without and with "
+    # one pair's ratio moves by +-0.2 with the machine's speed (seconds apart): the median of 9 pairs
+    # has about 3/4 the spread of the median of 5 (~30 s of wall time more)
+    p.add_argument("--sim-repeats", type=int, default=9, help="pairs of simulated-time runs without and with "
                                                               "logging, adjacent, in alternating order; medians are "
-                                                              "reported (default 5)")
+                                                              "reported (default 9)")
 
 
 def _one(robot: Any, policy: str, rate: float, seconds: float, realtime: bool, logging: bool,
