@@ -399,14 +399,14 @@ class _Buffers:
 
 @numba.njit(cache=True, nogil=True)
 def _write_tick(rows: np.ndarray, active: np.ndarray, i: int, tick: float, sim_s: float, q: np.ndarray,
-                dq: np.ndarray, tau_cmd: np.ndarray, tau_safe: np.ndarray, mask: np.ndarray, has_mask: bool,
-                norm: float, dist: float, pair: float, state: float, stages: tuple) -> bool:  # type: ignore[type-arg]
+                dq: np.ndarray, tau_cmd: np.ndarray, tau_safe: np.ndarray, mask: np.ndarray, norm: float,
+                dist: float, pair: float, state: float, stages: tuple) -> bool:  # type: ignore[type-arg]
     """Row ``i`` of a batch (the layout of :class:`_Buffers`) in one call: ~0.8 us against ~2.5 us
     for the same dozen numpy assignments. False (nothing written) where a length does not fit."""
     nj = q.shape[0]
     n_stage = rows.shape[1] - 6 - 4 * nj
     if (i >= rows.shape[0] or dq.shape[0] != nj or tau_cmd.shape[0] != nj or tau_safe.shape[0] != nj
-            or len(stages) > n_stage or (has_mask and mask.shape[0] != active.shape[1])):
+            or len(stages) > n_stage or mask.shape[0] != active.shape[1]):
         return False
     r = rows[i]
     r[0] = tick
@@ -425,7 +425,7 @@ def _write_tick(rows: np.ndarray, active: np.ndarray, i: int, tick: float, sim_s
     for j in range(n_stage):
         r[o + j] = stages[j] if j < len(stages) else np.nan
     for j in range(active.shape[1]):
-        active[i, j] = has_mask and mask[j]
+        active[i, j] = mask[j]
     return True
 
 
@@ -761,10 +761,10 @@ class Recorder:
     def _write_fast(self, b: _Buffers, i: int, tick: int, sim_time_s: float, q: np.ndarray, dq: np.ndarray,
                     tau_cmd: np.ndarray, tau_safe: np.ndarray, active_mask: np.ndarray | None, norm: float,
                     dist: float, pair: int, state: int, stage_us: tuple[float, ...]) -> bool:
-        mask = self._no_mask if active_mask is None else active_mask
+        mask = self._no_mask if active_mask is None else active_mask  # no mask: nothing active
         try:
-            return _write_tick(b.rows, b.active, i, tick, sim_time_s, q, dq, tau_cmd, tau_safe, mask,
-                               active_mask is not None, norm, dist, pair, state, stage_us)
+            return _write_tick(b.rows, b.active, i, tick, sim_time_s, q, dq, tau_cmd, tau_safe, mask, norm, dist,
+                               pair, state, stage_us)
         except Exception as exc:  # noqa: BLE001 - e.g. a dtype numba cannot take: the numpy path from now on
             self._fast_append = False
             log.debug("Recorder: compiled append off (%s)", exc)

@@ -281,12 +281,12 @@ class SelfCollisionBarrier:
         # the results as one view of coal's memory (see result_block), checked at home and at two
         # seeded configurations; None: read them through the getters
         rng = np.random.default_rng(0)
-        self._block = result_block(self.model, self.gm, self.gd,
-                                   [robot.home, *(robot.random_configuration(rng) for _ in range(2))])
-        self._min_distance = self._block[:, 0] if self._block is not None else None
-        # the geometries' placements, for the tighter coherence bound (see update_distances); with
-        # each pair's geometries and the bounding sphere of its geometry b (in b's frame)
         configurations = [robot.home, *(robot.random_configuration(rng) for _ in range(2))]
+        self._block = result_block(self.model, self.gm, self.gd, configurations)
+        self._min_distance = self._block[:, 0] if self._block is not None else None
+        # the geometries' placements (checked at the same configurations), for the tighter coherence
+        # bound (see update_distances); with each pair's geometries and the bounding sphere of its
+        # geometry b (in b's frame)
         poses = placement_block(self.model, self.gm, self.gd, configurations) if self.pairs else None
         self._poses = poses if poses is not None else np.zeros((0, PLACEMENT_FIELDS))
         self._pair_geoms = np.array([[cp.first, cp.second] for cp in self.gm.collisionPairs],
