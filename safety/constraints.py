@@ -326,6 +326,7 @@ class SelfCollisionBarrier:
         self._row_bufs = (np.zeros((n_pairs, nv)), np.zeros(n_pairs, dtype=np.int64),
                           *(np.zeros(n_pairs) for _ in range(5)))
         self._empty = CollisionRows(np.zeros((0, nv)), np.zeros(0), np.zeros(0, dtype=np.int64), np.ones(0))
+        self._rows_of: dict[int, CollisionRows] = {}  # inequalities' result per row count (views of _row_bufs)
 
     def _levers(self, robot: Robot) -> np.ndarray:
         """``lever[p, k]`` (m per rad, or per m): how far a unit move of DOF k can move pair p's
@@ -396,34 +397,41 @@ class SelfCollisionBarrier:
             k = int(dist.argmin())
             if len(self._poses):
                 kernels.relative_poses(self._poses, self._pair_geoms, self._rel_poses)
+            self._prev_positions = None if positions is None else positions.copy()
         else:
-            self._calls += 1
-            refresh = (self._calls // REFRESH_EVERY) % len(results) if self._calls % REFRESH_EVERY == 0 else -1
-            lp, level = self._link_pair_id, self._link_level
-            n, k = kernels.coherence_select(self.lever, positions, self._prev_positions, self._moved, dist,
-                                            self.d_influence, refresh, lp, level, self._idx_buf, self._poses,
-                                            self._pair_geoms, self._centers, self._radii, self._rel_poses)
-            # pair by pair: ~0.6 us a call, cheaper than re-masking the GeometryData (~10 us)
+            self._calls = calls = self._calls + 1
+            refresh = (calls // REFRESH_EVERY) % len(results) if calls % REFRESH_EVERY == 0 else -1
+            lp, level, idx_buf, moved, d_inf = (self._link_pair_id, self._link_level, self._idx_buf, self._moved,
+                                                self.d_influence)
+            # (and _prev_positions becomes positions, in place)
+            n, k = kernels.coherence_select(self.lever, positions, self._prev_positions, moved, dist, d_inf, refresh,
+                                            lp, level, idx_buf, self._poses, self._pair_geoms, self._centers,
+                                            self._radii, self._rel_poses)
+            # pair by pair: ~0.6 us a call, cheaper than re-masking the GeometryData (~10 us); until
+            # no stale pair can be nearer than an exact one it competes with
             gm, gd, compute, mind = self.gm, self.gd, pin.computeDistance, self._min_distance
-            self.pairs_computed = 0
-            while n:  # until no stale pair can be nearer than an exact one it competes with
-                idx = self._idx_buf[:n].tolist()
-                for i in idx:
-                    compute(gm, gd, i)
-                if mind is None:  # through the getters
+            computed = 0
+            if mind is not None:  # the results' distances through the view
+                while n:
+                    for i in idx_buf[:n].tolist():
+                        compute(gm, gd, i)
+                    computed += n
+                    n, k = kernels.stale_pairs(dist, moved, lp, d_inf, level, idx_buf, n, mind)
+            else:  # through the getters
+                while n:
+                    idx = idx_buf[:n].tolist()
+                    for i in idx:
+                        compute(gm, gd, i)
                     for i in idx:
                         dist[i] = results[i].min_distance
-                self.pairs_computed += n
-                n, k = kernels.stale_pairs(dist, self._moved, lp, self.d_influence, level, self._idx_buf,
-                                           0 if mind is None else n, dist if mind is None else mind)
-        self._prev_positions = None if positions is None else positions.copy()
+                    computed += n
+                    n, k = kernels.stale_pairs(dist, moved, lp, d_inf, level, idx_buf, 0, dist)
+            self.pairs_computed = computed
         self.nearest_index, self.nearest_distance = k, float(dist[k])
         return dist
 
-    def closest_points(self, near: np.ndarray, data: pin.Data, s: TickState) -> tuple[np.ndarray, ...]:
-        """Closest points and unit normals (from a to b) of pairs ``near``, from the last distances;
-        also computes the Jacobians' time variation into ``data`` (data.dJ)."""
-        pin.computeJointJacobiansTimeVariation(self.model, data, s.q, s.dq)
+    def closest_points(self, near: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Closest points and unit normals (from a to b) of pairs ``near``, from the last distances."""
         n = len(near)
         Pa, Pb, N = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
         if self._block is not None:
@@ -437,15 +445,19 @@ class SelfCollisionBarrier:
         return Pa, Pb, N
 
     def distance_terms(self, pairs: np.ndarray, data: pin.Data, s: TickState) -> tuple[np.ndarray, np.ndarray]:
-        """(Jd, c) of ``pairs`` at the tick's state: d' = Jd dq, d'' = Jd qdd + c (see kernels)."""
-        Pa, Pb, N = self.closest_points(pairs, data, s)
+        """(Jd, c) of ``pairs`` at the tick's state: d' = Jd dq, d'' = Jd qdd + c (see kernels);
+        ``data`` as :meth:`inequalities` needs it."""
+        Pa, Pb, N = self.closest_points(pairs)
         return kernels.distance_terms(data.J, data.dJ, s.dq, self._support_a[pairs], self._support_b[pairs],
                                       Pa, Pb, N)
 
     def inequalities(self, s: TickState, data: pin.Data) -> CollisionRows:
         """Rows for the pairs closer than d_influence (at most ``max_pairs``, nearest first).
 
-        ``data`` must hold the joint Jacobians (``data.J``) at s.q; their time variation is computed here.
+        ``data`` must hold ``pin.computeAllTerms`` at (s.q, s.dq), as the layer's tick computes it:
+        the joint Jacobians ``data.J`` and their time variation ``data.dJ`` (computeAllTerms writes
+        dJ too, bit for bit what computeJointJacobiansTimeVariation gives; a second pass over the
+        model here would cost ~1 us a tick with a pair near).
         """
         if self.nearest_distance >= self.d_influence:  # exact (update_distances): no pair is near
             return self._empty
@@ -466,10 +478,10 @@ class SelfCollisionBarrier:
         # Braking that eats a few um of the margin is no reason to stop the robot; eating half of
         # it (FULL_CLEARANCE_FRACTION) is.
         #
-        # The rows are written to the barrier's buffers: valid for this tick (the next call writes them).
+        # The rows are written to the barrier's buffers: valid for this tick (the next call writes them;
+        # the CollisionRows returned, views of them, is the same object for the same row count).
         # The pairs: nearest first, one per link pair (its nearest geometry pair).
         if self._block is not None:  # pairs, closest points and rows in one compiled call
-            pin.computeJointJacobiansTimeVariation(self.model, data, s.q, s.dq)
             kept = kernels.near_rows_from_results(
                 self._block, dist, self.d_influence, self._link_pair_id, self._idx_buf, J, dJ, s.dq,
                 self._support_a, self._support_b, self.d_min, self._tau_max, self._rate_max, s.jump, s.qdd_prev,
@@ -480,10 +492,13 @@ class SelfCollisionBarrier:
             if not n_near:
                 return self._empty
             near = self._idx_buf[:n_near].copy()
-            Pa, Pb, N = self.closest_points(near, data, s)
+            Pa, Pb, N = self.closest_points(near)
             kept = kernels.near_pair_rows(
                 J, dJ, s.dq, self._support_a, self._support_b, near, Pa, Pb, N, dist, self.d_min,
                 self._tau_max, self._rate_max, s.jump, s.qdd_prev, s.Minv, s.qdd_free, self.braking_fraction, s.dt,
                 s.tau_prev, self.min_row_deceleration, self.max_pairs, FULL_CLEARANCE_FRACTION, *self._row_bufs)
-        G, pairs, h, scale, h_full, t_full, room = [b[:kept] for b in self._row_bufs]
-        return CollisionRows(G, h, pairs, scale, h_full, t_full, room)
+        rows = self._rows_of.get(kept)
+        if rows is None:  # the views of the buffers' first ``kept`` rows, built once per count
+            G, pairs, h, scale, h_full, t_full, room = (b[:kept] for b in self._row_bufs)
+            rows = self._rows_of[kept] = CollisionRows(G, h, pairs, scale, h_full, t_full, room)
+        return rows

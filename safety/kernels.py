@@ -503,6 +503,12 @@ def all_finite(a, b):  # noqa: ANN001,ANN201
 
 
 @njit(cache=True)
+def all_finite3(a, b, c):  # noqa: ANN001,ANN201
+    """No NaN/Inf in a, b or c (the layer's state and command, in one call)."""
+    return all_finite(a, b) and all_finite(c, c[:0])
+
+
+@njit(cache=True)
 def active_codes(tau, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, pos_lo, pos_hi, G, h_rows):  # noqa: ANN001,ANN201
     """Binding constraints at tau, as codes: kind * 2n + side * n + joint (kinds: 0 torque,
     1 torque_rate, 2 position, 3 velocity; side 0 lower, 1 upper), then 8n + row for collision rows."""
@@ -548,9 +554,10 @@ P_FRAC, P_DT, P_ACAP, P_POSTOL, P_VELTOL = range(5)
 
 
 @njit(cache=True)
-def tick_terms(Mu, h, g, tau_prev, positions, dq, limits, params, M, Minv, work):  # noqa: ANN001,ANN201
+def tick_terms(Mu, h, g, tau_prev, positions, dq, limits, params, M, Minv, work, h_rigid):  # noqa: ANN001,ANN201
     """M, M^-1, :func:`braking_parameters`, :func:`accelerations` and :func:`tick_bounds` in one call,
-    written into preallocated buffers (M, Minv and the rows W_* of ``work``). Returns
+    written into preallocated buffers (M, Minv, the rows W_* of ``work``, and ``h_rigid``: ``h`` as
+    Pinocchio gives it, without the friction terms below). Returns
     (outside, joint) as :func:`tick_bounds` does, or (3, -1) when M is not positive definite (a
     broken model: nothing can be controlled). M^-1 comes from M's Cholesky factor (in this call:
     a second pass of Pinocchio over the model, computeMinverse, costs several times more).
@@ -562,9 +569,11 @@ def tick_terms(Mu, h, g, tau_prev, positions, dq, limits, params, M, Minv, work)
     the joint-acceleration bounds are tightened by that much (a robust constraint).
     """
     n = h.shape[0]
-    h = h.copy()
+    h_full = work[W_H]  # h with the joints' damping and friction
     for i in range(n):
-        h[i] += limits[L_DAMPING, i] * dq[i] + limits[L_FRICTION, i] * math.tanh(dq[i] / FRICTION_SPEED)
+        h_rigid[i] = h[i]
+        h_full[i] = h[i] + (limits[L_DAMPING, i] * dq[i] + limits[L_FRICTION, i] * math.tanh(dq[i] / FRICTION_SPEED))
+    h = h_full
     for i in range(n):
         for k in range(n):
             M[i, k] = Mu[i, k] if k >= i else Mu[k, i]
@@ -596,7 +605,6 @@ def tick_terms(Mu, h, g, tau_prev, positions, dq, limits, params, M, Minv, work)
         work[W_QHI, i] = qhi[i]
         work[W_POS_LO, i] = 1.0 if pos_lo[i] else 0.0
         work[W_POS_HI, i] = 1.0 if pos_hi[i] else 0.0
-        work[W_H, i] = h[i]
     return outside, where
 
 
@@ -657,7 +665,8 @@ def coherence_select(lever, positions, previous, moved, distances, threshold, re
                      out, poses, pair_geoms, centers, radii, rel):  # noqa: ANN001,ANN201
     """Temporal coherence step: ``moved`` grows by a bound on how far each pair approached since the
     last call; pair ``refresh`` and the pairs :func:`_select_stale` picks go to ``out``, ``moved``
-    restarting at 0. Returns (count, the index of the nearest kept distance).
+    restarting at 0; ``previous`` becomes ``positions`` (the next call's previous). Returns (count,
+    the index of the nearest kept distance).
 
     The bound is ``lever @ |positions - previous|`` (any path between the two configurations), or,
     with the placements (``poses`` not empty; ``rel``: each pair's :func:`relative_poses` at the
@@ -696,6 +705,8 @@ def coherence_select(lever, positions, previous, moved, distances, threshold, re
             out[count] = p
             count += 1
             moved[p] = 0.0
+    for k in range(n):
+        previous[k] = positions[k]
     return _select_stale(distances, moved, link_pair_id, threshold, level, out, count)
 
 
@@ -1163,8 +1174,8 @@ def daqp_solve(H, f, A, bupper, blower, sense, settings):  # noqa: ANN001,ANN201
 
 
 @njit(cache=True, nogil=True)
-def command_qp(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight, tau_max, pos_lo, pos_hi, sense,
-               settings, tau_out, codes_out):  # noqa: ANN001,ANN201
+def command_qp(settings, tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight, tau_max, pos_lo, pos_hi, sense,
+               tau_out, codes_out):  # noqa: ANN001,ANN201
     """A command's whole check in one call: :func:`pass_or_qp`, its QP (:func:`daqp_solve`, every
     row hard) and :func:`solution_terms`. Returns (passes, solved, number of codes, change, exitflag):
     passes: ``tau`` meets every constraint as it is; solved: the QP's answer, checked, is in

@@ -77,7 +77,7 @@ class StopState:
                 "time": self.time, "phase": self.phase, "predicted_stop_time": self.predicted_stop_time}
 
 
-@dataclass
+@dataclass(slots=True)  # one per tick: no per-instance dict
 class SafetyReport:
     """What happened at one tick."""
 
@@ -96,7 +96,7 @@ class SafetyReport:
         return self.mode != "pass"
 
 
-@dataclass
+@dataclass(slots=True)
 class SafeCommand:
     tau: np.ndarray  # Nm, finite, within the torque and rate bounds
     report: SafetyReport = field(repr=False)
@@ -310,17 +310,23 @@ class SafetyLayer:
         now = time.monotonic() if now is None else float(now)
         self.tick += 1
         reason = None
-        # watchdog
-        if self.watchdog_expired(now):
-            late = (now - self.last_call) * 1e3  # type: ignore[operator]
-            limit = self.config.watchdog_timeout * 1e3  # type: ignore[operator]
-            reason = f"watchdog: {late:.1f} ms since the last command (timeout {limit:.1f} ms)"
+        # watchdog (as watchdog_expired, inline: this runs every tick)
+        timeout, last = self.config.watchdog_timeout, self.last_call
+        if timeout is not None and last is not None and now - last > timeout:
+            reason = f"watchdog: {(now - last) * 1e3:.1f} ms since the last command (timeout {timeout * 1e3:.1f} ms)"
             self.stop(self.config.stop_category["watchdog"], reason, "watchdog", now)
         self.last_call = now
-        # state guard: without a valid state nothing can be controlled
-        if not (type(q) is np.ndarray and type(dq) is np.ndarray and q.dtype == np.float64
-                and dq.dtype == np.float64 and q.shape == self._q_shape and dq.shape == self._v_shape
-                and kernels.all_finite(q, dq)):
+        v_shape = self._v_shape
+        if (type(q) is np.ndarray and type(dq) is np.ndarray and type(tau_cmd) is np.ndarray
+                and q.dtype == np.float64 and dq.dtype == np.float64 and tau_cmd.dtype == np.float64
+                and q.shape == self._q_shape and dq.shape == v_shape and tau_cmd.shape == v_shape
+                and kernels.all_finite3(q, dq, tau_cmd)):
+            # the usual tick: a valid state and a valid command, checked in one compiled call
+            if self.tau_prev is None:
+                self.start(q, now=now)
+            tau: np.ndarray | None = tau_cmd.copy()  # the layer keeps it (tau_prev): the caller may reuse its array
+        else:
+            # state guard: without a valid state nothing can be controlled
             state_problem = self._state_problem(q, dq)
             if state_problem is not None:
                 self.stop(self.config.stop_category["invalid_state"], f"invalid state: {state_problem}",
@@ -328,29 +334,32 @@ class SafetyLayer:
                 return self._blind_stop(f"invalid state: {state_problem}")
             q = np.asarray(q, dtype=float)
             dq = np.asarray(dq, dtype=float)
-        if self.tau_prev is None:
-            self.start(q, now=now)
-        # command guard
-        tau = _as_command(tau_cmd, self.nv)
-        if isinstance(tau, str):
-            reason = f"invalid command: {tau}"
-            self.stop(self.config.stop_category["invalid_command"], reason, "invalid_command", now)
-            tau = None
+            if self.tau_prev is None:
+                self.start(q, now=now)
+            # command guard
+            checked = _as_command(tau_cmd, self.nv)
+            if isinstance(checked, str):
+                reason = f"invalid command: {checked}"
+                self.stop(self.config.stop_category["invalid_command"], reason, "invalid_command", now)
+                tau = None
+            else:
+                tau = checked
         s = self._tick_state(q, dq)
         lo, hi, qlo, qhi, pos_lo, pos_hi, outside, where = self._bounds
         if outside == 3:  # no dynamics at this q: nothing can be planned
             problem = "invalid state: the mass matrix is not positive definite at q (a broken model?)"
             self.stop(self.config.stop_category["invalid_state"], problem, "invalid_state", now)
             return self._blind_stop(problem)
-        # outside the safe set?
-        if self.stop_state is None:
+        # outside the safe set? (a joint beyond a limit, or a pair in contact)
+        col = self.collision
+        if self.stop_state is None and (outside or (col is not None and col.nearest_distance < 0.0)):
             problem = self._outside_safe_set(s, outside, where)
             if problem is not None:
                 reason = f"outside the safe set: {problem}"
                 self.stop(self.config.stop_category["outside_safe_set"], reason, "outside_safe_set", now)
         if self.stop_state is not None:
             return self._stop_tick(s, tau, now, reason, lo, hi, qlo, qhi)
-        rows = self.collision.inequalities(s, self._data) if self.collision is not None else None
+        rows = col.inequalities(s, self._data) if col is not None else None
         G, hrows = (rows.G, rows.h) if rows is not None else (self._no_rows_G, self._no_rows_h)
         # fast path: the command already satisfies everything; else the torque whose motion is
         # closest to the command's, every row hard (see _solve), in the same compiled call. The QP's
@@ -420,13 +429,12 @@ class SafetyLayer:
         pin.computeAllTerms(m, d, q, dq)
         positions = self.robot.joint_positions(q)
         M, Minv, w = self._tick_bufs  # rewritten: the previous tick's TickState is gone
+        s = self._tick_state_buf  # its arrays are the buffers tick_terms rewrites
         outside, where = kernels.tick_terms(self._M_upper, self._h, self._g, self.tau_prev, positions, dq, self._limits,
-                                            self._params, M, Minv, w)
+                                            self._params, M, Minv, w, s.h_rigid)
         self._bounds = self._bound_rows + (outside, where)
-        s = self._tick_state_buf  # its arrays are the buffers tick_terms just rewrote
         s.q, s.positions, s.dq, s.tau_prev = q, positions, dq, self.tau_prev  # type: ignore[assignment]
         s.frac = self.config.braking_fraction
-        s.h_rigid[:] = self._h  # type: ignore[index]
         if self.collision is not None:
             self.collision.update_distances(d, positions)
         return s
@@ -531,7 +539,7 @@ class SafetyLayer:
         row of the tick's rows, so a set with one is kept with the rows' pairs)."""
         n = self.nv
         key: bytes | tuple[bytes, bytes] = codes.tobytes()
-        if len(codes) and codes[-1] >= 8 * n:  # pair codes come last (kernels.active_codes)
+        if rows is not None and len(rows.h) and len(codes) and codes[-1] >= 8 * n:  # pair codes come last
             key = (key, rows.pairs.tobytes())  # type: ignore[union-attr]
         names = self._names_cache.get(key)
         if names is not None:

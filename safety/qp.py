@@ -16,6 +16,7 @@ which path is live.
 from __future__ import annotations
 
 import ctypes
+import functools
 import importlib.metadata
 
 import daqp
@@ -77,16 +78,15 @@ def solve(H: np.ndarray, f: np.ndarray, A: np.ndarray, bupper: np.ndarray, blowe
     return kernels.daqp_solve(H, f, A, bupper, blower, sense, _settings)
 
 
-def command(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray, Minv: np.ndarray, qdd_free: np.ndarray,
+def command_python(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray, Minv: np.ndarray, qdd_free: np.ndarray,
             qlo: np.ndarray, qhi: np.ndarray, G: np.ndarray, h_rows: np.ndarray, weight: np.ndarray,
             tau_max: np.ndarray, pos_lo: np.ndarray, pos_hi: np.ndarray, sense: np.ndarray, tau_out: np.ndarray,
             codes_out: np.ndarray) -> tuple[bool, bool, int, float, int]:
-    """A command's check (:func:`kernels.command_qp`, in one compiled call where the binding is
-    live): (passes, solved, number of active codes, |tau - tau_cmd|, exitflag); when solved, the
-    QP's torque is in ``tau_out`` and its active codes in ``codes_out[:number]``."""
-    if _settings is not None:
-        return kernels.command_qp(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight, tau_max, pos_lo, pos_hi,
-                                  sense, _settings, tau_out, codes_out)
+    """A command's check: (passes, solved, number of active codes, |tau - tau_cmd|, exitflag); when
+    solved, the QP's torque is in ``tau_out`` and its active codes in ``codes_out[:number]``.
+    Through ``daqp.solve``, between compiled steps; where the binding is live, ``command`` is
+    :func:`kernels.command_qp` itself with the settings bound (the same check in one compiled
+    call, with no Python frame in between: that frame cost ~0.3 us a tick)."""
     passes, H, f, A, bu, bl = kernels.pass_or_qp(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight)
     if passes:
         return True, False, 0, 0.0, 1
@@ -98,3 +98,8 @@ def command(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray, Minv: np.ndarray, q
     tau_out[:] = tau_safe
     codes_out[: len(codes)] = codes
     return False, solved, len(codes), change, exitflag
+
+
+#: the layer's check of a command, (tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight, tau_max,
+#: pos_lo, pos_hi, sense, tau_out, codes_out) -> (passes, solved, codes, change, exitflag): see command_python
+command = functools.partial(kernels.command_qp, _settings) if _settings is not None else command_python

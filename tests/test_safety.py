@@ -646,6 +646,7 @@ def test_fuzz_campaigns_are_the_same_with_daqp_solve_as_with_the_compiled_call(n
 
     compiled = outcome()
     monkeypatch.setattr(qp, "_settings", None)
+    monkeypatch.setattr(qp, "command", qp.command_python)
     assert outcome() == compiled
     assert compiled["interventions"] > 300, compiled
 
