@@ -402,11 +402,16 @@ def _write_tick(rows: np.ndarray, active: np.ndarray, i: int, tick: float, sim_s
                 dq: np.ndarray, tau_cmd: np.ndarray, tau_safe: np.ndarray, mask: np.ndarray, norm: float,
                 dist: float, pair: float, state: float, stages: tuple) -> bool:  # type: ignore[type-arg]
     """Row ``i`` of a batch (the layout of :class:`_Buffers`) in one call: ~0.8 us against ~2.5 us
-    for the same dozen numpy assignments. False (nothing written) where a length does not fit."""
+    for the same dozen numpy assignments. False (nothing written) where a length does not fit: a
+    vector of another length than q, a mask of another length than the batch's, or stage times
+    other than one per stage, optionally with their total.
+
+    Compiled only for the types :meth:`Recorder._warm_fast_append` gives it (then compilation is
+    off: see there), so the types need no check in Python: any other raises TypeError."""
     nj = q.shape[0]
-    n_stage = rows.shape[1] - 6 - 4 * nj
+    n_stage = rows.shape[1] - 6 - 4 * nj  # the stages and their total
     if (i >= rows.shape[0] or dq.shape[0] != nj or tau_cmd.shape[0] != nj or tau_safe.shape[0] != nj
-            or len(stages) > n_stage or mask.shape[0] != active.shape[1]):
+            or not n_stage - 1 <= len(stages) <= n_stage or mask.shape[0] != active.shape[1]):
         return False
     r = rows[i]
     r[0] = tick
@@ -733,15 +738,19 @@ class Recorder:
         if state is None:
             state = self._new_stop_code(stop_state)
         dist = math.nan if nearest_distance_m is None else nearest_distance_m
-        # the fast path takes what the control loop gives: ndarrays and a tuple of floats (anything
-        # else, e.g. lists, would make numba compile for it); a call it cannot take turns it off
-        if not (self._fast_append and type(q) is np.ndarray and type(dq) is np.ndarray
-                and type(tau_cmd) is np.ndarray and type(tau_safe) is np.ndarray
-                and (active_mask is None or type(active_mask) is np.ndarray)
-                and type(stage_us) is tuple and len(stage_us) in self._stage_lengths and stage_us
-                and type(stage_us[0]) is float
-                and self._write_fast(b, i, tick, sim_time_s, q, dq, tau_cmd, tau_safe, active_mask,
-                                     intervention_norm, dist, pair, state, stage_us)):
+        # the fast path takes what the control loop gives (float64 vectors, a bool mask, a tuple of
+        # stage times): _write_tick is compiled for those types only and refuses any other with a
+        # TypeError, which turns the fast path off for this recorder (a refusal costs ~50 us)
+        written = False
+        if self._fast_append:
+            try:
+                written = _write_tick(b.rows, b.active, i, tick, sim_time_s, q, dq, tau_cmd, tau_safe,
+                                      self._no_mask if active_mask is None else active_mask, intervention_norm,
+                                      dist, pair, state, stage_us)
+            except Exception as exc:  # noqa: BLE001 - e.g. lists, float32, a dict of stage times
+                self._fast_append = False
+                log.debug("Recorder: compiled append off (%s)", exc)
+        if not written:
             self._write_slow(b, i, tick, sim_time_s, q, dq, tau_cmd, tau_safe, active_mask, intervention_norm,
                              dist, pair, state, stage_us)
         b.n = i + 1
@@ -751,24 +760,17 @@ class Recorder:
 
     def _warm_fast_append(self) -> None:
         """Compile (or load from numba's cache) the fast append for the loop's types now, not in its
-        first tick."""
+        first tick; then lock it to the types compiled so far (other types: TypeError, see append)."""
         nj, nc, ns = len(self.joint_names), len(self.constraint_names), len(self.stages)
         b = _Buffers(1, nj, nc, ns)
         v = np.zeros(nj)
-        for n in self._stage_lengths:
-            self._write_fast(b, 0, 0, 0.0, v, v, v, v, np.zeros(nc, dtype=bool), 0.0, 0.0, 0, 0, (0.0,) * n)
-
-    def _write_fast(self, b: _Buffers, i: int, tick: int, sim_time_s: float, q: np.ndarray, dq: np.ndarray,
-                    tau_cmd: np.ndarray, tau_safe: np.ndarray, active_mask: np.ndarray | None, norm: float,
-                    dist: float, pair: int, state: int, stage_us: tuple[float, ...]) -> bool:
-        mask = self._no_mask if active_mask is None else active_mask  # no mask: nothing active
+        _write_tick.disable_compile(False)  # numba's dispatcher: compile on, off again below
         try:
-            return _write_tick(b.rows, b.active, i, tick, sim_time_s, q, dq, tau_cmd, tau_safe, mask, norm, dist,
-                               pair, state, stage_us)
-        except Exception as exc:  # noqa: BLE001 - e.g. a dtype numba cannot take: the numpy path from now on
-            self._fast_append = False
-            log.debug("Recorder: compiled append off (%s)", exc)
-            return False
+            for n in self._stage_lengths:
+                _write_tick(b.rows, b.active, 0, 0, 0.0, v, v, v, v, np.zeros(nc, dtype=bool), 0.0, 0.0, 0, 0,
+                            (0.0,) * n)
+        finally:
+            _write_tick.disable_compile()
 
     def _write_slow(self, b: _Buffers, i: int, tick: int, sim_time_s: float, q: Any, dq: Any, tau_cmd: Any,
                     tau_safe: Any, active_mask: Any, norm: float, dist: float, pair: int, state: int,
