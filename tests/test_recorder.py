@@ -284,6 +284,42 @@ def test_append_takes_any_numeric_vectors_and_refuses_wrong_lengths(tmp_path: Pa
     np.testing.assert_array_equal(data.timing("policy").values, [1.0] * n_good + [2.0])
 
 
+def test_compiled_append_refuses_wrong_lengths_itself_and_other_types_turn_it_off(tmp_path: Path) -> None:
+    """The compiled append is locked to the types recorders were built for: a wrong length (a
+    vector, the mask, the stage times of another recorder's stage count) is refused without counting
+    the row and leaves it on; a type it was not compiled for (a list) falls to the numpy path, which
+    writes the same row, and turns it off for that recorder."""
+    robot = urdf_robot("panda")
+    q = np.linspace(-1.0, 1.0, 7)
+    stages = (1.0,) * len(STAGES)
+    # a recorder with one more stage: the compiled append now also takes its 6 and 7 stage times
+    more = Recorder(robot, rate_hz=100, constraint_names=CONSTRAINTS, path=tmp_path / "more.rrd", capacity=100,
+                    log_robot=False, stages=(*STAGES, "monitor"))
+    with pytest.raises(ValueError):  # 5 stage times for 6 stages
+        more.append(0, 0.0, q, q, q, q, None, 0.5, None, None, stages)
+    assert more._fast_append
+    more.close()
+    path = tmp_path / "locked.rrd"
+    rec = Recorder(robot, rate_hz=100, constraint_names=CONSTRAINTS, path=path, capacity=100, log_robot=False)
+    rec.append(0, 0.0, q, q, q, q, None, 0.5, None, None, stages)
+    for vec, tau, mask, su in ((q[:6], q, None, stages), (q, q[:6], None, stages),
+                               (q, q, np.zeros(len(CONSTRAINTS) - 1, dtype=bool), stages),
+                               (q, q, None, stages + (2.0, 3.0))):  # 7 stage times for 5 stages
+        with pytest.raises(ValueError):
+            rec.append(1, 0.01, vec, q, q, tau, mask, 0.0, None, None, su)
+        assert rec._fast_append
+    rec.append(1, 0.01, q, q, q, q, None, 0.5, None, None, stages + (4.0,))  # with the total
+    assert rec._fast_append
+    rec.append(2, 0.02, (-q).tolist(), q, q, q, None, 0.5, None, None, stages)
+    assert not rec._fast_append
+    rec.append(3, 0.03, q, q, q, q, None, 0.5, None, None, stages)  # the numpy path from now on
+    rec.close()
+    data = read_recording(path)
+    assert len(data.ticks) == 4
+    np.testing.assert_array_equal(data.joint(PANDA_JOINTS[0], "q").values, [q[0], q[0], -q[0], q[0]])
+    np.testing.assert_array_equal(data.timing("total").values[:2], [float(len(STAGES)), 4.0])
+
+
 def test_batch_length_defaults_to_seconds_of_ticks_for_a_file_and_one_second_live(tmp_path: Path) -> None:
     """A send costs about the same for 1000 rows or 4000: a file-only recording batches FILE_BATCH_S
     of ticks (never fewer than LIVE_BATCH_TICKS; a live viewer gets LIVE_BATCH_TICKS, see the
