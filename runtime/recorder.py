@@ -11,9 +11,12 @@ Why the design is what it is (rerun-sdk 0.41, measured on the 2-core dev machine
   sent as its changes only: a steady-state Panda batch is ~20 calls, ~2-4 ms (one entity per joint
   and quantity and per constraint was ~90: 1.3 against 4.9 us of sends per tick at 500 Hz). Spread
   it over the loop's slack time with ``deferred_send=True`` + :meth:`Recorder.service`. A batch is
-  4 s of ticks for a file (``FILE_BATCH_S``; 1000-tick batches cost 1.6x more per tick in the loop,
-  8 s ones 1.6x less again, but a native crash or SIGKILL loses what is not sent yet), 1000 ticks
-  for a live viewer (it shows a batch once sent).
+  8 s of ticks for a file, at most 4000 (``FILE_BATCH_S``, ``FILE_BATCH_TICKS``), 1000 ticks for a
+  live viewer (it shows a batch once sent). Longer batches cost less per tick (1000-tick batches
+  1.6x more in the loop than 2000-tick ones; at 500 Hz, 8 s batches took the logging overhead from
+  11.6 to 9.9 % of the tick against 4 s ones), but a native crash or SIGKILL loses what is not sent
+  yet (a signal or an exception flushes it), and a slack-time send of a longer batch takes longer:
+  4000 rows is what the real-time loop at 1 kHz sends within its overrun goal.
 - The robot comes from rerun's own URDF importer (``rr.urdf.UrdfTree``, the one behind
   ``log_file_from_path``). It resolves ``package://`` only through ``ROS_PACKAGE_PATH`` as
   ``root/<pkg>/<rest>``, so the URDF is rewritten with absolute mesh paths first (same resolution
@@ -69,7 +72,8 @@ APPLICATION_ID = "tether"
 STAGES: tuple[str, ...] = ("read", "policy", "safety", "write", "record")
 #: ticks per column batch with a live viewer, and seconds of ticks per batch for a file only
 LIVE_BATCH_TICKS = 1000
-FILE_BATCH_S = 4.0
+FILE_BATCH_S = 8.0
+FILE_BATCH_TICKS = 4000
 LOOPBACK_HOSTS = frozenset({"127.0.0.1", "localhost", "::1"})
 DEFAULT_STOP_STATES: tuple[str, ...] = ("running", "stopping", "stopped")
 
@@ -447,8 +451,8 @@ class Recorder:
     ``max_batches`` in all) takes the ticks, and only past that is the backlog sent at once
     (``inline_drains`` counts it), so nothing is lost and the tick is not stalled by a slow send.
     ``close`` sends what is left and finalises the file; it is idempotent. ``capacity`` (ticks per
-    batch) defaults to ``LIVE_BATCH_TICKS`` with a viewer and ``FILE_BATCH_S`` seconds of ticks
-    for a file only (a send costs about the same for 1000 rows or 4000).
+    batch) defaults to ``LIVE_BATCH_TICKS`` with a viewer and ``FILE_BATCH_S`` seconds of ticks, at
+    most ``FILE_BATCH_TICKS``, for a file only (a send costs about the same for 1000 rows or 4000).
     """
 
     def __init__(
@@ -478,7 +482,8 @@ class Recorder:
             # 500 Hz in 2000-tick batches). A viewer shows a batch once it is sent, so a live one
             # gets ~1 s batches.
             live = spawn or connect_url is not None
-            capacity = LIVE_BATCH_TICKS if live else max(LIVE_BATCH_TICKS, round(FILE_BATCH_S * rate_hz))
+            capacity = LIVE_BATCH_TICKS if live else max(LIVE_BATCH_TICKS,
+                                                          min(FILE_BATCH_TICKS, round(FILE_BATCH_S * rate_hz)))
         if capacity < 1:
             raise ValueError(f"capacity must be >= 1, got {capacity}")
         if len(set(constraint_names)) != len(constraint_names):

@@ -322,13 +322,15 @@ def test_compiled_append_refuses_wrong_lengths_itself_and_other_types_turn_it_of
 
 def test_batch_length_defaults_to_seconds_of_ticks_for_a_file_and_one_second_live(tmp_path: Path) -> None:
     """A send costs about the same for 1000 rows or 4000: a file-only recording batches FILE_BATCH_S
-    of ticks (never fewer than LIVE_BATCH_TICKS; a live viewer gets LIVE_BATCH_TICKS, see the
-    connect test); an explicit capacity is kept. A run of no whole number of batches is complete."""
-    from tether.runtime.recorder import FILE_BATCH_S
+    of ticks, at most FILE_BATCH_TICKS (never fewer than LIVE_BATCH_TICKS; a live viewer gets
+    LIVE_BATCH_TICKS, see the connect test); an explicit capacity is kept. A run of no whole number
+    of batches is complete."""
+    from tether.runtime.recorder import FILE_BATCH_S, FILE_BATCH_TICKS
 
     robot = urdf_robot("panda")
-    for rate, expected in ((100.0, LIVE_BATCH_TICKS), (500.0, round(FILE_BATCH_S * 500)),
-                           (1000.0, round(FILE_BATCH_S * 1000))):
+    assert LIVE_BATCH_TICKS < round(FILE_BATCH_S * 250) < FILE_BATCH_TICKS < round(FILE_BATCH_S * 1000)
+    for rate, expected in ((100.0, LIVE_BATCH_TICKS), (250.0, round(FILE_BATCH_S * 250)),
+                           (500.0, min(FILE_BATCH_TICKS, round(FILE_BATCH_S * 500))), (1000.0, FILE_BATCH_TICKS)):
         rec = Recorder(robot, rate_hz=rate, constraint_names=CONSTRAINTS, path=tmp_path / f"b{rate:g}.rrd",
                        log_robot=False)
         assert rec.capacity == expected
@@ -336,7 +338,7 @@ def test_batch_length_defaults_to_seconds_of_ticks_for_a_file_and_one_second_liv
     assert Recorder(robot, rate_hz=500, constraint_names=CONSTRAINTS, path=tmp_path / "c.rrd", capacity=300,
                     log_robot=False).capacity == 300
     path = tmp_path / "long.rrd"
-    run = synthetic_run(2 * round(FILE_BATCH_S * 500) + 123)
+    run = synthetic_run(2 * min(FILE_BATCH_TICKS, round(FILE_BATCH_S * 500)) + 123)
     rec = Recorder(robot, rate_hz=500, constraint_names=CONSTRAINTS, path=path, deferred_send=True)
     record(rec, run, service_every=5)
     rec.close()
