@@ -479,8 +479,8 @@ class Recorder:
         if capacity is None:
             # Each send costs ~60-150 us whatever its length (one Rerun chunk per entity and batch,
             # ~20 a batch for a Panda), so a tick's share falls with the batch's length (1.3 us at
-            # 500 Hz in 2000-tick batches). A viewer shows a batch once it is sent, so a live one
-            # gets ~1 s batches.
+            # 500 Hz in 2000-tick batches, about half that in 4000). A viewer shows a batch once it is
+            # sent, so a live one gets ~1 s batches.
             live = spawn or connect_url is not None
             capacity = LIVE_BATCH_TICKS if live else max(LIVE_BATCH_TICKS,
                                                           min(FILE_BATCH_TICKS, round(FILE_BATCH_S * rate_hz)))
@@ -774,6 +774,9 @@ class Recorder:
             for n in self._stage_lengths:
                 _write_tick(b.rows, b.active, 0, 0, 0.0, v, v, v, v, np.zeros(nc, dtype=bool), 0.0, 0.0, 0, 0,
                             (0.0,) * n)
+        except Exception as exc:  # noqa: BLE001 - numba could not build it: the numpy path, same rows
+            self._fast_append = False
+            log.warning("Recorder: compiled append unavailable (%s); appending with numpy", exc)
         finally:
             _write_tick.disable_compile()
 

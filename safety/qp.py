@@ -79,9 +79,9 @@ def solve(H: np.ndarray, f: np.ndarray, A: np.ndarray, bupper: np.ndarray, blowe
 
 
 def command_python(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray, Minv: np.ndarray, qdd_free: np.ndarray,
-            qlo: np.ndarray, qhi: np.ndarray, G: np.ndarray, h_rows: np.ndarray, weight: np.ndarray,
-            tau_max: np.ndarray, pos_lo: np.ndarray, pos_hi: np.ndarray, sense: np.ndarray, tau_out: np.ndarray,
-            codes_out: np.ndarray) -> tuple[bool, bool, int, float, int]:
+                   qlo: np.ndarray, qhi: np.ndarray, G: np.ndarray, h_rows: np.ndarray, weight: np.ndarray,
+                   tau_max: np.ndarray, pos_lo: np.ndarray, pos_hi: np.ndarray, sense: np.ndarray,
+                   tau_out: np.ndarray, codes_out: np.ndarray) -> tuple[bool, bool, int, float, int]:
     """A command's check: (passes, solved, number of active codes, |tau - tau_cmd|, exitflag); when
     solved, the QP's torque is in ``tau_out`` and its active codes in ``codes_out[:number]``.
     Through ``daqp.solve``, between compiled steps; where the binding is live, ``command`` is
