@@ -461,7 +461,6 @@ class ControlLoop:
         user_cat = layer.config.stop_category["user"]
         budget_ns = int(self.policy_budget_s * 1e9)
         nan_v = np.full(nv, np.nan)
-        positions_are_q = robot.positions_are_configuration  # joint_positions(q) is q itself
         mask: np.ndarray | None = None  # this tick's active constraints as a mask over the names
         set_masks: dict[tuple[str, ...], np.ndarray] = {}  # a tuple of active names -> its mask (read only)
         set_counts: dict[tuple[str, ...], int] = {}  # ... -> ticks it was the active set
@@ -649,8 +648,7 @@ class ControlLoop:
                            prev_record_ns * 1e-3) + (((t5 - t4) * 1e-3,) if mon is not None else ())  # self.stages
                 if not in_order:  # the recorder lists the stages in another order: by name
                     su = dict(zip(self.stages, su, strict=True))
-                rec.append(k, stamp, (q_last if positions_are_q else robot.joint_positions(q_last))
-                           if state is not None else nan_v, dq_last, tc,
+                rec.append(k, stamp, robot.joint_positions(q_last) if state is not None else nan_v, dq_last, tc,
                            cmd.tau, mask if active else None, rep.intervention, rep.nearest_pair,
                            rep.nearest_distance if math.isfinite(rep.nearest_distance) else None, su,
                            _MODE_TO_STOP_STATE.get(rep.mode, rep.mode))

@@ -377,8 +377,16 @@ def _time_columns(ticks: Sequence[int] | np.ndarray, sim_s: Sequence[float] | np
 
 
 def _scalar_column(values: pa.Array, offsets: np.ndarray) -> rr.ComponentColumn:
-    """One Scalars value per row."""
+    """Scalars, row r being ``values[offsets[r]:offsets[r + 1]]``."""
     return rr.ComponentColumn(_SCALARS, _ArrowBatch(values, _SCALARS), offsets=offsets)
+
+
+def _scalar_rows(values: np.ndarray, unit_offsets: np.ndarray) -> rr.ComponentColumn:
+    """A Scalars column of ``values``: (rows,) one value per row, or (rows, k) k values per row (k
+    named series); ``unit_offsets``: 0, 1, 2, ... (at least rows + 1 of them)."""
+    k = 1 if values.ndim == 1 else values.shape[1]
+    offsets = unit_offsets[: values.shape[0] + 1]
+    return _scalar_column(pa.array(values.ravel()), offsets if k == 1 else offsets * np.int32(k))
 
 
 class _Buffers:
@@ -923,17 +931,13 @@ class Recorder:
         if n == 0:
             return []
         indexes = _time_columns(b.tick[:n].copy(), b.sim[:n].copy())
-        offsets = self._unit_offsets[: n + 1]
-        rec = self._rec
+        rec, unit = self._rec, self._unit_offsets
 
         def scalars(ent: str, get: Callable[[], np.ndarray]) -> Callable[[], None]:
             """``get()``: (n,) one value per row or (n, k) k values per row (k named series)."""
             def send() -> None:
                 values = np.array(get(), dtype=np.float64)  # a copy: the buffer gets reused
-                k = 1 if values.ndim == 1 else values.shape[1]
-                row_offsets = offsets if k == 1 else offsets * np.int32(k)
-                rec.send_columns(ent, indexes=indexes,
-                                 columns=[_scalar_column(pa.array(values.ravel()), row_offsets)])
+                rec.send_columns(ent, indexes=indexes, columns=[_scalar_rows(values, unit)])
             return send
 
         # one send per entity: its cost is per entity, hardly per value (~0.4 ms for a batch of the
@@ -993,9 +997,8 @@ class Recorder:
         def send(ent: str, cols: np.ndarray) -> None:
             rows = np.flatnonzero(changed[:, cols].any(axis=1))
             values = a[np.ix_(rows, cols)].astype(np.float64)
-            offsets = self._unit_offsets[: len(rows) + 1] * np.int32(len(cols))
             self._rec.send_columns(ent, indexes=_time_columns(b.tick[rows], b.sim[rows]),
-                                   columns=[_scalar_column(pa.array(values.ravel()), offsets)])
+                                   columns=[_scalar_rows(values, self._unit_offsets)])
         any_changed = changed.any(axis=0)
         return [functools.partial(send, ent, cols) for ent, cols in self._activity_groups if any_changed[cols].any()]
 

@@ -411,21 +411,16 @@ class SelfCollisionBarrier:
             # no stale pair can be nearer than an exact one it competes with
             gm, gd, compute, mind = self.gm, self.gd, pin.computeDistance, self._min_distance
             computed = 0
-            if mind is not None:  # the results' distances through the view
-                while n:
-                    for i in idx_buf[:n].tolist():
-                        compute(gm, gd, i)
-                    computed += n
-                    n, k = kernels.stale_pairs(dist, moved, lp, d_inf, level, idx_buf, n, mind)
-            else:  # through the getters
-                while n:
-                    idx = idx_buf[:n].tolist()
-                    for i in idx:
-                        compute(gm, gd, i)
+            while n:
+                idx = idx_buf[:n].tolist()
+                for i in idx:
+                    compute(gm, gd, i)
+                if mind is None:  # through the getters
                     for i in idx:
                         dist[i] = results[i].min_distance
-                    computed += n
-                    n, k = kernels.stale_pairs(dist, moved, lp, d_inf, level, idx_buf, 0, dist)
+                computed += n
+                n, k = kernels.stale_pairs(dist, moved, lp, d_inf, level, idx_buf, 0 if mind is None else n,
+                                           dist if mind is None else mind)
             self.pairs_computed = computed
         self.nearest_index, self.nearest_distance = k, float(dist[k])
         return dist

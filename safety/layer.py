@@ -310,10 +310,11 @@ class SafetyLayer:
         now = time.monotonic() if now is None else float(now)
         self.tick += 1
         reason = None
-        # watchdog (as watchdog_expired, inline: this runs every tick)
-        timeout, last = self.config.watchdog_timeout, self.last_call
-        if timeout is not None and last is not None and now - last > timeout:
-            reason = f"watchdog: {(now - last) * 1e3:.1f} ms since the last command (timeout {timeout * 1e3:.1f} ms)"
+        # watchdog
+        if self.watchdog_expired(now):
+            late = (now - self.last_call) * 1e3  # type: ignore[operator]
+            limit = self.config.watchdog_timeout * 1e3  # type: ignore[operator]
+            reason = f"watchdog: {late:.1f} ms since the last command (timeout {limit:.1f} ms)"
             self.stop(self.config.stop_category["watchdog"], reason, "watchdog", now)
         self.last_call = now
         v_shape = self._v_shape
@@ -350,9 +351,9 @@ class SafetyLayer:
             problem = "invalid state: the mass matrix is not positive definite at q (a broken model?)"
             self.stop(self.config.stop_category["invalid_state"], problem, "invalid_state", now)
             return self._blind_stop(problem)
-        # outside the safe set? (a joint beyond a limit, or a pair in contact)
+        # outside the safe set?
         col = self.collision
-        if self.stop_state is None and (outside or (col is not None and col.nearest_distance < 0.0)):
+        if self.stop_state is None:
             problem = self._outside_safe_set(s, outside, where)
             if problem is not None:
                 reason = f"outside the safe set: {problem}"
