@@ -761,8 +761,12 @@ class Recorder:
                                       self._no_mask if active_mask is None else active_mask, intervention_norm,
                                       dist, pair, state, stage_us)
             except Exception as exc:  # noqa: BLE001 - e.g. lists, float32, a dict of stage times
-                self._fast_append = False
-                log.debug("Recorder: compiled append off (%s)", exc)
+                # A tuple of a length this recorder does not take is refused below whatever the
+                # dispatcher was compiled for (that depends on the other recorders of the process), so
+                # it leaves the fast path on; any other type turns it off.
+                if not (type(stage_us) is tuple and len(stage_us) not in self._stage_lengths):
+                    self._fast_append = False
+                    log.debug("Recorder: compiled append off (%s)", exc)
         if not written:
             self._write_slow(b, i, tick, sim_time_s, q, dq, tau_cmd, tau_safe, active_mask, intervention_norm,
                              dist, pair, state, stage_us)

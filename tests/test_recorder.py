@@ -292,16 +292,15 @@ def test_compiled_append_refuses_wrong_lengths_itself_and_other_types_turn_it_of
     robot = urdf_robot("panda")
     q = np.linspace(-1.0, 1.0, 7)
     stages = (1.0,) * len(STAGES)
-    path = tmp_path / "locked.rrd"
-    rec = Recorder(robot, rate_hz=100, constraint_names=CONSTRAINTS, path=path, capacity=100, log_robot=False)
-    # a recorder with one more stage: the compiled append now also takes its 6 and 7 stage times (and
-    # since rec exists, 5: the type of what a 5-stage recorder gives, refused by the length check)
+    # a recorder with one more stage: the compiled append now also takes its 6 and 7 stage times
     more = Recorder(robot, rate_hz=100, constraint_names=CONSTRAINTS, path=tmp_path / "more.rrd", capacity=100,
                     log_robot=False, stages=(*STAGES, "monitor"))
     with pytest.raises(ValueError):  # 5 stage times for 6 stages
         more.append(0, 0.0, q, q, q, q, None, 0.5, None, None, stages)
     assert more._fast_append
     more.close()
+    path = tmp_path / "locked.rrd"
+    rec = Recorder(robot, rate_hz=100, constraint_names=CONSTRAINTS, path=path, capacity=100, log_robot=False)
     rec.append(0, 0.0, q, q, q, q, None, 0.5, None, None, stages)
     for vec, tau, mask, su in ((q[:6], q, None, stages), (q, q[:6], None, stages),
                                (q, q, np.zeros(len(CONSTRAINTS) - 1, dtype=bool), stages),
