@@ -190,6 +190,36 @@ def test_q_ensemble_equals_separate_critics_in_values_and_gradients(member: int 
         assert all(float(g[1 - member].abs().max()) == 0.0 for g in grads[1:])
 
 
+def test_mlp_batched_forward_equals_sequential_in_values_and_gradients() -> None:
+    """MLP's batched path (x W^T, then + b in place) computes what nn.Sequential computes, for the
+    networks mlp() builds and for other modules in it (no bias, a Tanh, a ReLU that is not in place:
+    the caller's input is left alone); and the 1-D matrix-vector path agrees with the batched one."""
+    from tether.policies.agents.networks import MLP, mlp
+
+    torch.manual_seed(5)
+    nets = [mlp(6, (32, 32), 3).double(),
+            MLP(torch.nn.ReLU(), torch.nn.Linear(6, 8, bias=False), torch.nn.Tanh(), torch.nn.Linear(8, 2)).double()]
+    for net in nets:
+        x = torch.randn(9, 6, dtype=torch.float64, requires_grad=True)
+        x_before = x.detach().clone()
+        y = net(x)
+        assert torch.equal(x.detach(), x_before)  # nothing in place on the input
+        x_ref = x.detach().clone().requires_grad_()
+        y_ref = torch.nn.Sequential.forward(net, x_ref)
+        torch.testing.assert_close(y, y_ref, rtol=1e-12, atol=1e-12)
+        weights = torch.randn_like(y)
+        grads = torch.autograd.grad((y * weights).sum(), [x, *net.parameters()])
+        grads_ref = torch.autograd.grad((y_ref * weights).sum(), [x_ref, *net.parameters()])
+        for g, g_ref in zip(grads, grads_ref, strict=True):
+            torch.testing.assert_close(g, g_ref, rtol=1e-12, atol=1e-12)
+    with torch.no_grad():
+        for net in nets:
+            v = torch.randn(6, dtype=torch.float64)
+            v_before = v.clone()
+            torch.testing.assert_close(net(v), net(v.unsqueeze(0))[0], rtol=1e-12, atol=1e-12)
+            assert torch.equal(v, v_before)
+
+
 def test_fused_adam_steps_exactly_like_torch_adam_and_round_trips_its_state() -> None:
     """FusedAdam's direct kernel call is torch.optim.Adam(fused=True), bit for bit: the weights and the
     moments after several steps, after a state_dict round trip into a fresh optimiser, and where it

@@ -59,7 +59,10 @@ class MLP(nn.Sequential):
     def forward_vector(self, x: torch.Tensor) -> torch.Tensor:
         """``(in,) -> (out,)`` without per-layer module calls (callers may skip ``__call__`` too)."""
         for m in self:
-            x = torch.addmv(m.bias, m.weight, x) if isinstance(m, nn.Linear) else torch.relu_(x)
+            if isinstance(m, nn.Linear) and m.bias is not None:
+                x = torch.addmv(m.bias, m.weight, x)
+                continue
+            x = torch.relu_(x) if isinstance(m, nn.ReLU) and m.inplace else m(x)
         return x
 
 
