@@ -26,6 +26,8 @@ def test_bench_safety_json() -> None:
     b = r["baseline"]  # the direct CBF-QP prototype on the same states, same run
     assert b["prototype_us"]["calls"] == b["filter_us"]["calls"] > 0
     assert b["speedup_p50"] == b["prototype_us"]["p50"] / b["filter_us"]["p50"]
+    m = d["machine"]  # every benchmark says where it ran
+    assert m["cpus"] >= 1 and isinstance(m["cpu_model"], str) and m["cpu_model"] and m["python"]
 
 
 def test_the_benchmark_baseline_filters_within_the_box_and_the_rate_bound() -> None:

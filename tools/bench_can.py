@@ -21,8 +21,6 @@ costs GIL time on both sides; with vcan, ``tether can-sim`` in another process t
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import uuid
 from typing import Any
 
@@ -96,6 +94,7 @@ def _twin_run(robot: Any, rate: float, seconds: float, policy: str) -> dict[str,
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from tether.robots import load
     from tether.runtime.loop import check_rate
+    from tether.tools.bench_cmd import machine_info
 
     rates = [check_rate(float(r)) for r in str(args.rates).split(",") if r.strip()]
     robot = load("panda")
@@ -110,7 +109,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         x = out["500"]
         out["goals"] = {k: {"goal": f"<= {g:g} at 500 Hz", "value": x[k], "met": x[k] is not None and x[k] <= g}
                         for k, g in GOALS.items()}
-    out["machine"] = {"cpus": os.cpu_count(), "load_avg_1m": os.getloadavg()[0], "python": platform.python_version()}
+    out["machine"] = machine_info()
     return out
 
 

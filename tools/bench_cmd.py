@@ -1,13 +1,19 @@
 """`tether bench ...`: benchmarks that print JSON and compare against a baseline in the same run.
 
 Each benchmark lives in its own module ``tether.tools.bench_<name>`` with ``add_arguments(parser)``
-and ``run(args) -> dict``. Timings are measured, never asserted in tests.
+and ``run(args) -> dict``. Timings are measured, never asserted in tests. Every result carries
+``machine`` (:func:`machine_info`): figures from different CPUs are not comparable (the same code
+runs a TD3 update ~1.3x faster on one 2-core VM than on another), so each says where it was taken.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import platform
+from pathlib import Path
+from typing import Any
 
 from tether.tools.cli import EXIT_OK, emit_json
 
@@ -36,9 +42,28 @@ def register(sub: argparse._SubParsersAction) -> None:
         bp.set_defaults(func=_runner(mod))
 
 
+def _cpu_model() -> str:
+    """The CPU's model name (Linux: /proc/cpuinfo; elsewhere what ``platform`` knows)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def machine_info() -> dict[str, Any]:
+    """Where a benchmark ran: CPU count and model, the 1-minute load when it ended, Python, OS."""
+    return {"cpus": os.cpu_count(), "cpu_model": _cpu_model(),
+            "load_avg_1m": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+            "python": platform.python_version(), "platform": platform.platform()}
+
+
 def _runner(mod):
     def run(args: argparse.Namespace) -> int:
         result = mod.run(args)
+        result["machine"] = machine_info()
         if args.json:
             emit_json(result)
         else:

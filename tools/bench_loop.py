@@ -22,8 +22,6 @@ and overruns <= 0.1 % in real time at 1 kHz, simulated >= 20x real time at 500 H
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import tempfile
 import time
 from pathlib import Path
@@ -79,6 +77,7 @@ def _one(robot: Any, policy: str, rate: float, seconds: float, realtime: bool, l
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from tether.robots import load
     from tether.runtime.loop import check_rate
+    from tether.tools.bench_cmd import machine_info
 
     check_rate(args.rate)
     check_rate(args.sim_rate)
@@ -131,7 +130,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "logging_overhead_fraction": throughput, "logging_overhead_fraction_runs": pair_overheads,
         "logging_overhead_fraction_of_medians": of_medians, "logging_us_per_tick": direct,
         "goals": goals,
-        "machine": {"cpus": os.cpu_count(), "load_avg_1m": os.getloadavg()[0], "python": platform.python_version()},
+        "machine": machine_info(),
     }
 
 
@@ -142,7 +141,7 @@ def print_human(r: dict[str, Any]) -> None:
                 f"overruns {x['overrun_fraction'] * 100:6.3f} %   {x['realtime_factor']:.2f}x real time")
 
     print(f"loop benchmark: {r['robot']}, policy {r['policy']}, {r['seconds']:g} s per run "
-          f"(load {r['machine']['load_avg_1m']:.2f} on {r['machine']['cpus']} cpus)")
+          f"(load {r['machine']['load_avg_1m']:.2f} on {r['machine']['cpus']} cpus, {r['machine']['cpu_model']})")
     for key in ("realtime", "simulated"):
         x = r[key]
         print(line(f"{key} {x['rate_hz']:g} Hz, logging", x))
