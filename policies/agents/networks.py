@@ -38,10 +38,11 @@ _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
 class MLP(nn.Sequential):
-    """``nn.Sequential`` of ``Linear`` / ``ReLU`` with a fast path for one unbatched input.
+    """``nn.Sequential`` of ``Linear`` / ``ReLU`` (other modules are called as they are) with fast paths.
 
     A 1-D input ``(in,)`` goes through ``addmv`` (matrix-vector) instead of ``addmm`` on a ``(1, in)``
-    matrix: at batch 1 that halves the per-layer cost on CPU (~6 vs ~11 us for 256x256).
+    matrix: at batch 1 that halves the per-layer cost on CPU (~6 vs ~11 us for 256x256). A batch
+    ``(B, in)`` goes through ``mm`` and an in-place bias add (see ``forward``).
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
