@@ -94,7 +94,6 @@ def _twin_run(robot: Any, rate: float, seconds: float, policy: str) -> dict[str,
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from tether.robots import load
     from tether.runtime.loop import check_rate
-    from tether.tools.bench_cmd import machine_info
 
     rates = [check_rate(float(r)) for r in str(args.rates).split(",") if r.strip()]
     robot = load("panda")
@@ -109,7 +108,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         x = out["500"]
         out["goals"] = {k: {"goal": f"<= {g:g} at 500 Hz", "value": x[k], "met": x[k] is not None and x[k] <= g}
                         for k, g in GOALS.items()}
-    out["machine"] = machine_info()
     return out
 
 

@@ -63,7 +63,7 @@ def machine_info() -> dict[str, Any]:
 def _runner(mod):
     def run(args: argparse.Namespace) -> int:
         result = mod.run(args)
-        result["machine"] = machine_info()
+        result["machine"] = machine_info()  # every benchmark's, here (print_human reads it too)
         if args.json:
             emit_json(result)
         else:

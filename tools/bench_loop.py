@@ -77,7 +77,6 @@ def _one(robot: Any, policy: str, rate: float, seconds: float, realtime: bool, l
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from tether.robots import load
     from tether.runtime.loop import check_rate
-    from tether.tools.bench_cmd import machine_info
 
     check_rate(args.rate)
     check_rate(args.sim_rate)
@@ -130,7 +129,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "logging_overhead_fraction": throughput, "logging_overhead_fraction_runs": pair_overheads,
         "logging_overhead_fraction_of_medians": of_medians, "logging_us_per_tick": direct,
         "goals": goals,
-        "machine": machine_info(),
     }
 
 

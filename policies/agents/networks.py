@@ -10,7 +10,7 @@ to the environment's box with ``a = scale * tanh(.) + bias``, ``scale = (high - 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 
 import numpy as np
 import torch
@@ -46,25 +46,31 @@ class MLP(nn.Sequential):
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.ndim == 1:
-            return self.forward_vector(x)
-        for m in self:
-            if isinstance(m, nn.Linear) and m.bias is not None:
-                # x W^T, then + b in place: the same bits as nn.Linear's addmm, without writing the
-                # broadcast bias into a fresh (B, out) buffer first (see EnsembleLinear.forward)
-                x = torch.mm(x, m.weight.t()).add_(m.bias)
-                continue
-            x = torch.relu_(x) if isinstance(m, nn.ReLU) and m.inplace else m(x)  # as m(x), less overhead
-        return x
+        return self._layers(x, linear_vector if x.ndim == 1 else linear_batched)
 
     def forward_vector(self, x: torch.Tensor) -> torch.Tensor:
         """``(in,) -> (out,)`` without per-layer module calls (callers may skip ``__call__`` too)."""
+        return self._layers(x, linear_vector)
+
+    def _layers(self, x: torch.Tensor, linear: Callable[[nn.Linear, torch.Tensor], torch.Tensor]) -> torch.Tensor:
         for m in self:
             if isinstance(m, nn.Linear) and m.bias is not None:
-                x = torch.addmv(m.bias, m.weight, x)
-                continue
-            x = torch.relu_(x) if isinstance(m, nn.ReLU) and m.inplace else m(x)
+                x = linear(m, x)
+            else:  # as m(x), without the module call for an in-place ReLU
+                x = torch.relu_(x) if isinstance(m, nn.ReLU) and m.inplace else m(x)
         return x
+
+
+def linear_vector(m: nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    """``m(x)`` for one input ``(in,)``: matrix-vector (see :class:`MLP`)."""
+    return torch.addmv(m.bias, m.weight, x)
+
+
+def linear_batched(m: nn.Linear, x: torch.Tensor) -> torch.Tensor:
+    """``m(x)`` for a batch ``(B, in)``: ``x W^T``, then ``+ b`` in place. The same bits as
+    nn.Linear's addmm, without writing the broadcast bias into a fresh ``(B, out)`` buffer first
+    (see EnsembleLinear.forward)."""
+    return torch.mm(x, m.weight.t()).add_(m.bias)
 
 
 def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, *, activate_last: bool = False) -> MLP:
@@ -163,8 +169,8 @@ class SquashedGaussianActor(_ActionBox):
 
     def _head(self, obs: torch.Tensor) -> torch.Tensor:
         if obs.ndim == 1:
-            return torch.addmv(self.head.bias, self.head.weight, self.trunk.forward_vector(obs))
-        return torch.mm(self.trunk(obs), self.head.weight.t()).add_(self.head.bias)  # as MLP.forward
+            return linear_vector(self.head, self.trunk.forward_vector(obs))
+        return linear_batched(self.head, self.trunk(obs))
 
     def distribution_params(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(mean, log_std)`` of the pre-squash Gaussian, each ``(B, act_dim)``."""
