@@ -60,3 +60,19 @@ def test_bench_loop_json() -> None:
     assert d["logging_overhead_fraction"] == pytest.approx(float(np.median(pairs)))
     assert set(d["goals"]) == {"tick_p99_us", "overrun_fraction", "simulated_realtime_factor",
                                "logging_overhead_fraction"}
+    # the empty-tick loop on the same clock, next to the real-time runs, spinning for their median tick
+    b = d["realtime"]["machine_baseline"]
+    assert b["busy_us"] == pytest.approx(d["realtime"]["without_logging"]["tick_us"]["p50"])
+    assert b["ticks"] > 0 and 0.0 <= b["overrun_fraction"] <= 1.0
+    assert b["overruns"] == round(b["overrun_fraction"] * b["ticks"])
+    assert b["wake_late_us"]["p50"] >= 0.0 and b["wake_late_us"]["max"] >= b["wake_late_us"]["p99"]
+    assert d["goals"]["overrun_fraction"]["machine_baseline"] == b["overrun_fraction"]
+
+
+def test_machine_baseline_counts_every_tick_that_outlasts_its_period() -> None:
+    from tether.tools.bench_loop import machine_baseline
+
+    late = machine_baseline(1000.0, 0.05, busy_s=1.5e-3)  # each tick spins 1.5 periods: all overrun
+    assert late["ticks"] > 0 and late["overruns"] == late["ticks"] and late["overrun_fraction"] == 1.0
+    assert late["skipped_periods"] >= late["ticks"]  # each skips at least one whole period
+    assert late["ticks"] <= 0.05 * 1000 / 2 + 1  # two periods per tick at least: no catch-up burst

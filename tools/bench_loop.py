@@ -14,6 +14,11 @@ with logging, so that machine load affects both sides alike.
   every cost, the recorder's encoder thread competing for the cores included. ``logging_us_per_tick`` is the
   direct cost in real time: the mean append (in the tick) plus sends (in the slack, where they
   only matter if they make a tick late: compare the overruns).
+- ``realtime.machine_baseline``: the same real-time clock (same rate, same PM QoS request) with a
+  tick that only spins for the median tick compute of the run without logging, half before and
+  half after the run with logging: the overruns and wake-up delays any loop of that duty cycle gets
+  from this machine (a shared VM deschedules a vCPU for up to ~10 ms). Tether's overrun fraction
+  is judged against the goal; the baseline says how much of it the machine alone accounts for.
 
 Goals (reported, not asserted; the issue's, for Panda on the 2-core dev machine): tick p99 <= 300 us
 and overruns <= 0.1 % in real time at 1 kHz, simulated >= 20x real time at 500 Hz, logging <= 10 %.
@@ -74,6 +79,54 @@ def _one(robot: Any, policy: str, rate: float, seconds: float, realtime: bool, l
     }
 
 
+def machine_baseline(rate_hz: float, seconds: float, busy_s: float) -> dict[str, Any]:
+    """A real-time loop on :class:`~tether.runtime.loop.RealTimeClock` whose tick spins for
+    ``busy_s`` and does nothing else, for ``seconds`` of wall time: its overruns come from the
+    machine (preemption, wake-up latency), not from tether. ``wake_late_us``: how long after its
+    release each tick started."""
+    from tether.runtime.loop import RealTimeClock
+
+    clock = RealTimeClock(rate_hz)
+    busy_ns, end_ns = int(busy_s * 1e9), int(seconds * 1e9)
+    late_ns: list[int] = []
+    clock.start()
+    try:
+        t0, period = clock.t0_ns, clock.period_ns
+        while True:
+            start = time.perf_counter_ns()
+            if start - t0 >= end_ns:
+                break
+            late_ns.append(start - (t0 + clock.index * period))
+            while time.perf_counter_ns() - start < busy_ns:
+                pass
+            clock.wait()
+    finally:
+        clock.stop()
+    late = np.asarray(late_ns, dtype=float) * 1e-3
+    n = len(late_ns)
+    return {
+        "seconds": seconds, "busy_us": busy_s * 1e6, "ticks": n, "overruns": clock.overruns,
+        "overrun_fraction": clock.overruns / n if n else None, "skipped_periods": clock.skipped,
+        "wake_late_us": {"p50": float(np.percentile(late, 50)), "p99": float(np.percentile(late, 99)),
+                         "max": float(late.max())} if n else None,
+        "cpu_latency": clock.cpu_latency.status if clock.cpu_latency is not None else None,
+    }
+
+
+def _merge_baselines(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    """The two halves of the machine baseline as one run (percentiles of lateness: the worse half's)."""
+    n = a["ticks"] + b["ticks"]
+    over = a["overruns"] + b["overruns"]
+    late = [x["wake_late_us"] for x in (a, b) if x["wake_late_us"]]
+    return {
+        "seconds": a["seconds"] + b["seconds"], "busy_us": a["busy_us"], "ticks": n, "overruns": over,
+        "overrun_fraction": over / n if n else None, "skipped_periods": a["skipped_periods"] + b["skipped_periods"],
+        "wake_late_us": {k: max(x[k] for x in late) for k in ("p50", "p99", "max")} if late else None,
+        "halves_overrun_fraction": [a["overrun_fraction"], b["overrun_fraction"]],
+        "cpu_latency": a["cpu_latency"],
+    }
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from tether.robots import load
     from tether.runtime.loop import check_rate
@@ -84,7 +137,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="tether-bench-loop-") as d:
         tmp = Path(d)
         rt_off = _one(robot, args.policy, args.rate, args.seconds, True, False, tmp)
+        # the machine's own overruns next to the real-time runs, at their duty cycle (the median
+        # compute of a tick without logging)
+        busy_s = rt_off["tick_us"]["p50"] * 1e-6
+        base_a = machine_baseline(args.rate, args.seconds / 2, busy_s)
         rt_on = _one(robot, args.policy, args.rate, args.seconds, True, True, tmp)
+        base_b = machine_baseline(args.rate, args.seconds / 2, busy_s)
         # a simulated run takes a few wall seconds: machine noise moves one run by +-10 %, so the
         # runs alternate and the medians are compared
         offs, ons = [], []
@@ -107,8 +165,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     of_medians = 1.0 - sim_on["realtime_factor"] / sim_off["realtime_factor"]
     direct = {"append": m_on.get("record", 0.0), "sends_in_slack": m_on.get("service", 0.0),
               "tick_without_logging": m_off["tick"]}
+    baseline = _merge_baselines(base_a, base_b)
     realtime = {**rt_on, "without_logging": {k: rt_off[k] for k in ("tick_us", "overrun_fraction",
-                                                                       "realtime_factor", "stops")}}
+                                                                       "realtime_factor", "stops")},
+                "machine_baseline": baseline}
     simulated = {**sim_on, "without_logging": {k: sim_off[k] for k in ("tick_us", "overrun_fraction",
                                                                          "realtime_factor", "realtime_factor_runs",
                                                                          "stops")}}
@@ -116,7 +176,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "tick_p99_us": {"goal": f"<= {GOALS['tick_p99_us']:g}", "value": rt_on["tick_us"]["p99"],
                         "met": rt_on["tick_us"]["p99"] <= GOALS["tick_p99_us"]},
         "overrun_fraction": {"goal": f"<= {GOALS['overrun_fraction']:g}", "value": rt_on["overrun_fraction"],
-                             "met": rt_on["overrun_fraction"] <= GOALS["overrun_fraction"]},
+                             "met": rt_on["overrun_fraction"] <= GOALS["overrun_fraction"],
+                             # an empty loop of the same duty cycle on the same clock, same run
+                             "machine_baseline": baseline["overrun_fraction"]},
         "simulated_realtime_factor": {"goal": f">= {GOALS['simulated_realtime_factor']:g} at {args.sim_rate:g} Hz",
                                       "value": sim_on["realtime_factor"],
                                       "met": sim_on["realtime_factor"] >= GOALS["simulated_realtime_factor"]},
@@ -144,6 +206,10 @@ def print_human(r: dict[str, Any]) -> None:
         x = r[key]
         print(line(f"{key} {x['rate_hz']:g} Hz, logging", x))
         print(line(f"{key} {x['rate_hz']:g} Hz, no logging", x["without_logging"]))
+    b = r["realtime"]["machine_baseline"]
+    print(f"{'machine baseline (empty tick)':<26} busy {b['busy_us']:6.0f} us per tick, wake-up late p99 "
+          f"{b['wake_late_us']['p99']:5.0f} max {b['wake_late_us']['max']:7.0f} us   overruns "
+          f"{b['overrun_fraction'] * 100:6.3f} %   (what the machine alone gives a loop of this duty cycle)")
     d = r["logging_us_per_tick"]
     print(f"logging overhead: {r['logging_overhead_fraction'] * 100:.1f} % of the wall time per tick (simulated); "
           f"real time: append {d['append']:.1f} us in the tick + sends {d['sends_in_slack']:.1f} us in the slack "
