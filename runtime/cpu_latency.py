@@ -27,6 +27,10 @@ import struct
 DEVICE = "/dev/cpu_dma_latency"
 
 
+#: the largest bound the device takes: a signed 32-bit integer of us
+MAX_LATENCY_US = 2**31 - 1
+
+
 class CpuLatencyRequest:
     """A PM QoS CPU wake-up latency request (us), held from :meth:`acquire` to :meth:`release`.
 
@@ -35,8 +39,10 @@ class CpuLatencyRequest:
     """
 
     def __init__(self, max_latency_us: int = 0, path: str = DEVICE) -> None:
-        if isinstance(max_latency_us, bool) or not isinstance(max_latency_us, int) or max_latency_us < 0:
-            raise ValueError(f"CPU wake-up latency must be an integer >= 0 us, got {max_latency_us!r}")
+        if (isinstance(max_latency_us, bool) or not isinstance(max_latency_us, int)
+                or not 0 <= max_latency_us <= MAX_LATENCY_US):
+            raise ValueError(f"CPU wake-up latency must be an integer from 0 to {MAX_LATENCY_US} us, "
+                             f"got {max_latency_us!r}")
         self.max_latency_us = max_latency_us
         self.path = path
         self._fd: int | None = None
@@ -57,7 +63,7 @@ class CpuLatencyRequest:
             return False
         try:
             os.write(fd, struct.pack("=i", self.max_latency_us))
-        except OSError as exc:
+        except (OSError, struct.error) as exc:  # struct.error: a bound set after __init__ checked it
             os.close(fd)
             self.status = f"not held: cannot write {self.path} ({exc.strerror or exc})"
             return False

@@ -50,7 +50,7 @@ from tether.robots.errors import TetherError
 from .backend import Backend, BackendFault, PeriodicBackend
 from .cpu_latency import CpuLatencyRequest
 from .policies import Observation, Policy
-from .recorder import OVERRUN_PREFIX, STAGES
+from .recorder import OVERRUN_PREFIX, STAGES, format_unlogged_events
 
 if TYPE_CHECKING:
     from tether.robots import Robot
@@ -63,6 +63,9 @@ RATE_MIN_HZ, RATE_MAX_HZ = 100.0, 1000.0
 #: at most this many overrun / policy-error / fault events per run go to the recording (each is a send;
 #: a run that overruns every tick must not spend its slack logging that); the rest is counted in one event
 MAX_EVENTS_PER_KIND = 10_000
+#: the longest run (ticks, the stop phase included): the loop keeps every tick's stage times for the
+#: summary's percentiles, ~72 bytes a tick (50 M ticks: ~14 h at 1 kHz, 3.6 GB)
+MAX_RUN_TICKS = 50_000_000
 _MODE_TO_STOP_STATE = {"pass": "running", "filtered": "running", "stopping": "stopping", "stopped": "stopped"}
 
 
@@ -82,6 +85,20 @@ def check_rate(rate_hz: float) -> float:
 #: distinct tuples of active constraint names the loop keeps a mask and a count for (then it folds
 #: the counts into the per-name ones and starts over)
 ACTIVE_SETS_MAX = 4096
+
+
+def stop_phase_ticks(stop_timeout_s: float, rate_hz: float) -> int:
+    """Ticks a stop may take to reach rest: at least one, in which it is applied."""
+    return max(1, math.ceil(stop_timeout_s * rate_hz - 1e-9))
+
+
+def check_run_length(ticks: int, stop_ticks: int, rate_hz: float) -> None:
+    """LoopConfigError if a run of ``ticks`` plus a stop phase of ``stop_ticks`` exceeds
+    :data:`MAX_RUN_TICKS` (the loop preallocates every tick's timing)."""
+    if ticks + stop_ticks + 2 > MAX_RUN_TICKS:
+        raise LoopConfigError(
+            f"a run of {ticks} ticks and a stop phase of {stop_ticks} is longer than the loop's {MAX_RUN_TICKS} "
+            f"ticks ({MAX_RUN_TICKS / rate_hz / 3600:.1f} h at {rate_hz:g} Hz): it keeps every tick's timing")
 
 
 def _add_counts(counts: dict[str, int], set_counts: dict[tuple[str, ...], int]) -> None:
@@ -337,8 +354,8 @@ class ControlLoop:
             raise LoopConfigError(f"policy budget must be > 0 s, got {policy_budget_s!r}")
         if not (isinstance(policy_late_ticks, int) and policy_late_ticks >= 1):
             raise LoopConfigError(f"policy_late_ticks must be an integer >= 1, got {policy_late_ticks!r}")
-        if not (stop_timeout_s >= 0 and math.isfinite(stop_timeout_s)):
-            raise LoopConfigError(f"stop timeout must be >= 0 s, got {stop_timeout_s!r}")
+        if not (stop_timeout_s > 0 and math.isfinite(stop_timeout_s)):  # 0: a stop that never runs a tick
+            raise LoopConfigError(f"stop timeout must be > 0 s, got {stop_timeout_s!r}")
         if isinstance(backend, PeriodicBackend):
             if backend.control_dt is None:
                 backend.set_control_period(self.period_s)
@@ -351,6 +368,7 @@ class ControlLoop:
         self.policy_budget_s = budget
         self.policy_late_ticks = policy_late_ticks
         self.stop_timeout_s = float(stop_timeout_s)
+        self._stop_ticks = stop_phase_ticks(self.stop_timeout_s, self.rate_hz)
         self.stop_at_end = bool(stop_at_end)
         self.progress, self.progress_every_s = progress, float(progress_every_s)
         self.service_guard_s = 0.35 * self.period_s if service_guard_s is None else float(service_guard_s)
@@ -401,6 +419,10 @@ class ControlLoop:
             if not (isinstance(duration_s, int | float) and math.isfinite(duration_s) and duration_s > 0):
                 raise LoopConfigError(f"duration must be > 0 s, got {duration_s!r}")
             n_target, by_ticks = max(1, math.ceil(duration_s * self.rate_hz - 1e-9)), False
+        check_run_length(n_target, self._stop_ticks, self.rate_hz)
+        # a signal or request_stop from here on is acted on at the first tick (one from an earlier
+        # run of this loop is not)
+        self._signals.clear()
         with self._signal_handlers(), _gc_paused():
             try:
                 return self._run(n_target, by_ticks)
@@ -443,7 +465,7 @@ class ControlLoop:
                                                    self.monitor, self.clock)
         robot = self.robot
         nv = robot.nv
-        cap = n_target + int(math.ceil(self.stop_timeout_s * self.rate_hz)) + 2
+        cap = n_target + self._stop_ticks + 2
         n_st = len(self.stages)
         in_order = self._stages_in_order
         stage_ns = np.zeros((cap, n_st), dtype=np.int64)
@@ -480,8 +502,11 @@ class ControlLoop:
         if mon is not None and hasattr(backend, "on_substep"):
             backend.on_substep = lambda tw: mon.check_state(tw, self._tick)  # type: ignore[attr-defined]
         self._warm_up()
-        policy.reset()
-        self._signals.clear()
+        reset_problem = None
+        try:
+            policy.reset()
+        except Exception as exc:  # as a raising act: the stop handles it, from the first tick
+            reset_problem = f"policy reset raised {exc!r}"
         handled_signals = 0
         interrupted: str | None = None
         stopping = False  # an interrupt / end-of-run stop is running down
@@ -511,21 +536,21 @@ class ControlLoop:
         k = 0
         while k < cap:
             # ---------------------------------------------------------- end conditions, signals
-            if len(self._signals) > handled_signals:
+            while len(self._signals) > handled_signals:  # each one: a second escalates to category 0
                 signum = self._signals[handled_signals]
-                handled_signals = len(self._signals)
+                handled_signals += 1
                 name = signal.Signals(signum).name
                 if interrupted is None:
                     interrupted = name
                     layer.stop(user_cat, f"interrupted by {name}", "user", now=clock.now())
-                    stopping, stop_until = True, clock.index + int(math.ceil(self.stop_timeout_s * self.rate_hz))
+                    stopping, stop_until = True, clock.index + self._stop_ticks
                 else:
                     layer.stop(0, f"second {name}: immediate stop", "user", now=clock.now())
             if not stopping and (k >= n_target if by_ticks else clock.index >= n_target):
                 if not self.stop_at_end:
                     break
                 layer.stop(user_cat, "end of run", "user", now=clock.now())
-                stopping, stop_until = True, clock.index + int(math.ceil(self.stop_timeout_s * self.rate_hz))
+                stopping, stop_until = True, clock.index + self._stop_ticks
             if stopping and clock.index >= stop_until:
                 reached_rest = False
                 break
@@ -554,10 +579,18 @@ class ControlLoop:
                     layer.start(state.q, now=now)
                     started = True
                 c1 = cpu()
+                if reset_problem is not None:
+                    problem, reset_problem = reset_problem, None
+                # the policy gets copies: one that writes into its observation must not change the
+                # state the layer filters with and the recording shows
+                tau_m = state.tau_measured
+                obs = Observation(state.q.copy(), state.dq.copy(), None if tau_m is None else tau_m.copy(), now, k,
+                                  robot)
                 try:
-                    tau_cmd = policy.act(Observation(state.q, state.dq, state.tau_measured, now, k, robot))
+                    tau_cmd = policy.act(obs)
                 except Exception as exc:  # any policy bug: the stop handles it, the loop goes on
-                    problem = f"policy raised {exc!r}"
+                    if problem is None:
+                        problem = f"policy raised {exc!r}"
             t2 = pc()
             # CPU time <= wall time: the CPU clock (a system call, ~0.6-2 us) is read again only when
             # the wall time is over the budget
@@ -634,7 +667,7 @@ class ControlLoop:
                 set_counts[active] = seen + 1
                 mask = set_masks[active]
             # finite check of a 7-vector: ~0.5 us this way, ~1.4 us with np.isfinite(...).all()
-            if (isinstance(tau_cmd, np.ndarray) and tau_cmd.shape == (nv,)
+            if (isinstance(tau_cmd, np.ndarray) and tau_cmd.shape == (nv,) and tau_cmd.dtype == np.float64
                     and all(map(math.isfinite, tau_cmd.tolist()))):
                 prev_cmd = tau_cmd
                 tc = tau_cmd
@@ -648,7 +681,9 @@ class ControlLoop:
                            prev_record_ns * 1e-3) + (((t5 - t4) * 1e-3,) if mon is not None else ())  # self.stages
                 if not in_order:  # the recorder lists the stages in another order: by name
                     su = dict(zip(self.stages, su, strict=True))
-                rec.append(k, stamp, robot.joint_positions(q_last) if state is not None else nan_v, dq_last, tc,
+                # a tick without a state (read fault) records NaN for both, not the last tick's dq
+                rec.append(k, stamp, robot.joint_positions(q_last) if state is not None else nan_v,
+                           dq_last if state is not None else nan_v, tc,
                            cmd.tau, mask if active else None, rep.intervention, rep.nearest_pair,
                            rep.nearest_distance if math.isfinite(rep.nearest_distance) else None, su,
                            _MODE_TO_STOP_STATE.get(rep.mode, rep.mode))
@@ -700,7 +735,7 @@ class ControlLoop:
             rec.event(n - 1, stamp, "WARN", f"constraint names not in the recording's list: {sorted(unknown_names)}")
         for kind, c in events.items():
             if c > MAX_EVENTS_PER_KIND and rec is not None:
-                rec.event(n - 1, stamp, "WARN", f"{c - MAX_EVENTS_PER_KIND} more {kind} events not logged one by one")
+                rec.event(n - 1, stamp, "WARN", format_unlogged_events(c - MAX_EVENTS_PER_KIND, kind))
         wall = time.perf_counter() - wall0
         stage_us = {s: _percentiles_us(stage_ns[:n, i] * 1e-3) for i, s in enumerate(self.stages)}
         service = _percentiles_us(service_ns[:n] * 1e-3) if rec is not None else None

@@ -50,6 +50,12 @@ class BackendConfigError(TetherError, ValueError):
     """A backend argument that cannot work (a physics step not dividing the control period, ...)."""
 
 
+#: physics substeps per control period, at most (1 kHz control: a 1 us physics step)
+MAX_SUBSTEPS = 1000
+#: the longest command latency a perturbation may model (ticks): the twin keeps a FIFO of them
+MAX_LATENCY_TICKS = 10_000
+
+
 def check_physics_dt(physics_dt: float, control_dt: float) -> int:
     """Physics substeps per control period, or BackendConfigError unless the ratio is a whole number."""
     for name, v in (("physics dt", physics_dt), ("control period", control_dt)):
@@ -60,6 +66,9 @@ def check_physics_dt(physics_dt: float, control_dt: float) -> int:
     if k < 1 or abs(ratio - k) > 1e-9 * max(1.0, ratio):
         raise BackendConfigError(f"physics dt {physics_dt:g} s does not divide the control period {control_dt:g} s "
                                  f"({ratio:.4g} steps); use the period / N")
+    if k > MAX_SUBSTEPS:  # each is a MuJoCo step (~10-50 us): a tick would take seconds, or forever
+        raise BackendConfigError(f"physics dt {physics_dt:g} s is {ratio:.4g} steps per control period "
+                                 f"{control_dt:g} s; at most {MAX_SUBSTEPS}")
     return int(k)
 
 
@@ -103,6 +112,9 @@ class Perturbations:
             raise BackendConfigError(f"perturbation mass_scale must be > 0, got {self.mass_scale!r}")
         if not isinstance(self.latency_ticks, int):
             raise BackendConfigError(f"perturbation latency_ticks must be an integer, got {self.latency_ticks!r}")
+        if self.latency_ticks > MAX_LATENCY_TICKS:
+            raise BackendConfigError(f"perturbation latency_ticks must be <= {MAX_LATENCY_TICKS}, "
+                                     f"got {self.latency_ticks!r}")
 
     @property
     def any(self) -> bool:

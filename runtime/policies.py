@@ -235,9 +235,12 @@ def _pd_target(spec: str, robot: Robot) -> tuple[np.ndarray, str]:
         raise PolicySpecError(
             f"policy '{spec}': '{arg}' is neither a reference configuration of {robot.name} "
             f"({', '.join(['home', *refs])}) nor {robot.nv} comma-separated joint positions") from None
-    if len(values) != robot.nv or not all(math.isfinite(v) for v in values):
+    if len(values) != robot.nv:
         raise PolicySpecError(f"policy '{spec}': expected {robot.nv} finite joint positions (rad/m, "
                               f"{', '.join(robot.joint_names)}), got {len(values)}")
+    bad = [robot.joint_names[i] for i, v in enumerate(values) if not math.isfinite(v)]
+    if bad:
+        raise PolicySpecError(f"policy '{spec}': joint positions must be finite, not for {', '.join(bad)}")
     return np.array(values), "pd-custom"
 
 

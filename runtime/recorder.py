@@ -87,6 +87,14 @@ REGISTRY_ENTITY = "/meta/registry"
 _STOP_FORMAT = "stop category={category}: {reason}"
 STOP_EVENT_RE = re.compile(r"^stop category=(\d+): (.*)$", re.DOTALL)
 OVERRUN_PREFIX = "overrun"
+# past MAX_EVENTS_PER_KIND events of a kind the loop logs one line with the count of the rest
+_UNLOGGED_FORMAT = "{n} more {kind} events not logged one by one"
+UNLOGGED_EVENTS_RE = re.compile(r"^(\d+) more (\w+) events not logged one by one$")
+
+
+def format_unlogged_events(n: int, kind: str) -> str:
+    """The event line that counts ``n`` events of ``kind`` not logged one by one."""
+    return _UNLOGGED_FORMAT.format(n=n, kind=kind)
 
 _PALETTE = [
     (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import subprocess
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -28,6 +29,7 @@ from .recorder import (
     SAFETY_SERIES,
     STOP_EVENT_RE,
     TIMING_ENTITY,
+    UNLOGGED_EVENTS_RE,
     constraint_activity_entity,
     constraint_kind,
     joint_series_entity,
@@ -291,6 +293,18 @@ def read_recording(path: str | Path) -> RecordingData:
 # ------------------------------------------------------------------------ summary
 
 
+def _overrun_count(events: Sequence[Event]) -> int:
+    """Overruns the loop logged: one event each, plus the count in its line for those past its
+    per-kind limit."""
+    n = 0
+    for e in events:
+        if e.text.startswith(OVERRUN_PREFIX):
+            n += 1
+        elif (m := UNLOGGED_EVENTS_RE.match(e.text)) is not None and m.group(2) == OVERRUN_PREFIX:
+            n += int(m.group(1))
+    return n
+
+
 def _percentiles(x: np.ndarray) -> dict[str, float] | None:
     x = x[np.isfinite(x)]
     if not len(x):
@@ -348,7 +362,7 @@ def summarize(path_or_data: str | Path | RecordingData) -> dict[str, Any]:
         "interventions": interventions,
         "intervention_ticks": int(np.count_nonzero(data.safety("intervention_norm").values > 0)),
         "stops": [{"category": s.category, "reason": s.reason, "tick": s.tick, "time_s": s.time_s} for s in data.stops],
-        "overruns": sum(1 for e in data.events if e.text.startswith(OVERRUN_PREFIX)),
+        "overruns": _overrun_count(data.events),
         "events": {"count": len(data.events), "by_level": levels},
         "min_collision_distance_m": min_dist,
         "min_collision_pair": pair,

@@ -410,11 +410,9 @@ class SafetyLayer:
         return qp.solve(H, f, A, bu, bl, self._sense_hard[: len(bu)])
 
     def _state_problem(self, q: object, dq: object) -> str | None:
-        try:
-            qa = np.asarray(q, dtype=float)
-            dqa = np.asarray(dq, dtype=float)
-        except (TypeError, ValueError):
-            return "q or dq is not numeric"
+        qa, dqa = _real_vector(q), _real_vector(dq)
+        if isinstance(qa, str) or isinstance(dqa, str):
+            return f"q or dq is {qa if isinstance(qa, str) else dqa}"
         if qa.shape != (self.robot.nq,):
             return f"q has shape {qa.shape}, expected ({self.robot.nq},)"
         if dqa.shape != (self.nv,):
@@ -688,6 +686,18 @@ def _severity(category: int) -> int:
     return {0: 3, 1: 2, 2: 1}[category]
 
 
+def _real_vector(x: object) -> np.ndarray | str:
+    """``x`` as float64, or what is wrong with it: only integers and reals are numbers here (a
+    complex value would lose its imaginary part, a string or a bool would be read as a number)."""
+    try:
+        raw = np.asarray(x)
+    except (TypeError, ValueError):
+        return f"not a numeric vector ({type(x).__name__})"
+    if raw.dtype.kind not in "iuf":
+        return f"not a real numeric vector ({type(x).__name__} of {raw.dtype})"
+    return raw.astype(float, copy=False)
+
+
 def _as_command(tau: object, nv: int) -> np.ndarray | str:
     """The command as a float64 vector, or a string saying what is wrong with it."""
     if tau is None:
@@ -697,10 +707,9 @@ def _as_command(tau: object, nv: int) -> np.ndarray | str:
             return tau.copy()
         arr = tau
     else:
-        try:
-            arr = np.asarray(tau, dtype=float)
-        except (TypeError, ValueError):
-            return f"not a numeric vector ({type(tau).__name__})"
+        arr = _real_vector(tau)
+        if isinstance(arr, str):
+            return arr
     if arr.shape != (nv,):
         return f"shape {arr.shape}, expected ({nv},)"
     if not np.isfinite(arr).all():

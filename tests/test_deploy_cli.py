@@ -46,6 +46,14 @@ def tether(*argv: str) -> int:
     (["--safety-config", "missing.toml"], "no such file"),
     (["--cpu-latency-us", "-5"], "--cpu-latency-us must be >= 0"),
     (["--cpu-latency-us", "fast"], "--cpu-latency-us 'fast' is not a number"),
+    (["--cpu-latency-us", "3000000000"], "--cpu-latency-us must be <= 2147483647"),
+    (["--stop-timeout", "0"], "--stop-timeout must be > 0"),
+    (["--duration", "1e12"], "is longer than the loop's 50000000 ticks"),
+    (["--stop-timeout", "1e12"], "is longer than the loop's 50000000 ticks"),
+    (["--physics-dt", "1e-300"], "at most 1000"),
+    (["--latency", "100000000"], "--latency must be <= 10000"),
+    (["--seed", "18446744073709551615"], "--seed must be at most 9223372036854775807"),
+    (["--policy", "pd:0,0,0,0,nan,0,0"], "joint positions must be finite, not for panda_joint5"),
 ])
 def test_bad_arguments_exit_2_with_one_line_before_anything_moves(argv, message, tmp_path, monkeypatch,
                                                                   capsys) -> None:
@@ -204,3 +212,10 @@ def test_realtime_deploy_says_whether_it_holds_the_cpu_latency_request(tmp_path,
         "CPU wake-up latency request: not held: cannot open /dev/cpu_dma_latency" in out, out
     assert tether(*base, "--cpu-latency-us", "off") == 0
     assert "CPU wake-up latency request" not in capsys.readouterr().out
+
+
+def test_integer_flags_are_read_exactly() -> None:
+    from tether.tools.deploy_cmd import number
+
+    assert number("9007199254740993", "--seed", integer=True, nonneg=True) == 9007199254740993  # 2**53 + 1
+    assert number("1e3", "--seed", integer=True) == 1000 and number(" 7 ", "--seed", integer=True) == 7

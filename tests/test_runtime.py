@@ -73,6 +73,12 @@ class RaisesAt(Policy):
                 return np.full(self.nv, np.nan)
             if self.bad == "shape":
                 return np.zeros(self.nv + 1)
+            if self.bad == "complex":  # would be cast to its real part
+                return np.full(self.nv, 1.0 + 1.0j)
+            if self.bad == "str":  # would be parsed as numbers
+                return np.array(["1.0"] * self.nv)
+            if self.bad == "bool":
+                return np.ones(self.nv, dtype=bool)
             if self.bad.startswith("slow"):  # CPU-bound: the simulated clock's budget is CPU time
                 end = time.thread_time() + 3 * self.budget_s
                 while time.thread_time() < end:
@@ -170,6 +176,9 @@ def test_policy_raising_mid_run_is_a_logged_stop(panda, tmp_path) -> None:
 
 @pytest.mark.parametrize(("bad", "reason"), [("nan", "invalid command"),
                                              ("shape", "invalid command"),
+                                             ("complex", "invalid command: not a real numeric vector"),
+                                             ("str", "invalid command: not a real numeric vector"),
+                                             ("bool", "invalid command: not a real numeric vector"),
                                              ("slow3", "policy overran its budget on 3 ticks in a row")])
 def test_bad_policy_output_is_a_stop(panda, bad, reason) -> None:
     policy = RaisesAt(panda, 20, bad)
@@ -180,6 +189,93 @@ def test_bad_policy_output_is_a_stop(panda, bad, reason) -> None:
     assert summary.ticks == 60 and len(summary.stops) == 1
     assert summary.stops[0]["tick"] == stop_tick and summary.stops[0]["reason"].startswith(reason), summary.stops
     assert summary.policy_late == (3 if bad == "slow3" else 0)
+
+
+def test_a_policy_writing_into_its_observation_changes_nothing_the_layer_filters_with(panda, tmp_path) -> None:
+    """A policy gets copies of the state: one that writes into its q and dq in place (a common numpy
+    slip; here: home, at rest) and pushes every joint at full torque still meets the barriers of the
+    state the twin is in."""
+
+    class Scribbler(Policy):
+        name = "scribbler"
+
+        def act(self, obs: Observation) -> np.ndarray:
+            obs.q[:] = panda.home
+            obs.dq[:] = 0.0
+            return panda.limits.tau_max.copy()
+
+    path = tmp_path / "scribble.rrd"
+    loop = make_run(panda, Scribbler(), path=path)
+    summary = loop.run(duration_s=2.0)
+    assert summary.interventions["total"] > 0 and not any(summary.violations.values()), summary.violations
+    data = read_recording(path)
+    q = np.array([data.joint(j, "q").values for j in panda.joint_names])
+    assert np.abs(q - panda.home[:, None]).max() > 0.5  # the arm where it is, not where the policy wrote
+
+
+def test_a_policy_whose_reset_raises_is_stopped_from_the_first_tick(panda) -> None:
+    class BadReset(Policy):
+        name = "bad-reset"
+
+        def __init__(self) -> None:
+            self.inner = make_policy("hold", panda, RATE)
+
+        def reset(self) -> None:
+            raise RuntimeError("no weights")
+
+        def act(self, obs: Observation) -> np.ndarray:
+            return self.inner.act(obs)
+
+    summary = make_run(panda, BadReset(), monitor=False).run(ticks=50)
+    assert summary.ticks == 50 and summary.policy_errors == 1
+    assert summary.stops[0]["tick"] == 0
+    assert summary.stops[0]["reason"] == "policy reset raised RuntimeError('no weights')"
+
+
+def test_a_stop_asked_for_during_warm_up_is_not_lost(panda) -> None:
+    """SIGINT while the loop warms up (the policy's first call, a lazy load): a controlled stop from
+    the first tick, not a run to the end."""
+    import signal as _signal
+
+    class InterruptsWarmUp(Policy):
+        name = "interrupts-warm-up"
+
+        def __init__(self) -> None:
+            self.inner, self.calls = make_policy("hold", panda, RATE), 0
+
+        def act(self, obs: Observation) -> np.ndarray:
+            self.calls += 1
+            if self.calls == 1:  # the warm-up call
+                os.kill(os.getpid(), _signal.SIGINT)
+            return self.inner.act(obs)
+
+    loop = make_run(panda, InterruptsWarmUp(), monitor=False, stop_timeout_s=1.0)
+    summary = loop.run(duration_s=5.0)
+    assert summary.interrupted == "SIGINT" and summary.ticks < 5.0 * RATE
+    assert summary.stops[0] == {"category": loop.layer.config.stop_category["user"],
+                                "reason": "interrupted by SIGINT", "tick": 0}
+
+
+def test_two_signals_before_one_tick_escalate_to_an_immediate_stop(panda) -> None:
+    import signal as _signal
+
+    class TwoAt(Policy):
+        name = "two-at"
+
+        def __init__(self) -> None:
+            self.inner = make_policy("hold", panda, RATE)
+
+        def act(self, obs: Observation) -> np.ndarray:
+            if obs.tick == 40:
+                loop.request_stop(_signal.SIGINT)
+                loop.request_stop(_signal.SIGTERM)
+            return self.inner.act(obs)
+
+    loop = make_run(panda, TwoAt(), monitor=False)
+    summary = loop.run(duration_s=5.0)
+    assert summary.interrupted == "SIGINT"
+    assert summary.stops[-1]["category"] == 0 and summary.stops[-1]["tick"] == 41
+    assert summary.stops[-1]["reason"] == "second SIGTERM: immediate stop"
 
 
 def test_one_late_policy_answer_is_counted_not_a_stop(panda) -> None:
@@ -217,6 +313,17 @@ def test_backend_fault_becomes_a_fault_stop(panda) -> None:
     assert not any(summary.violations.values())
 
 
+def test_a_tick_without_a_state_records_no_state(panda, tmp_path) -> None:
+    """The read fault's tick: q and dq unknown (NaN), not the tick before's values."""
+    path = tmp_path / "fault.rrd"
+    make_run(panda, make_policy("hold", panda, RATE), backend=FaultyTwin(panda, 50), path=path).run(ticks=60)
+    data = read_recording(path)
+    for quantity in ("q", "dq"):
+        x = data.joint(panda.joint_names[0], quantity)
+        at = {int(t): v for t, v in zip(x.tick, x.values, strict=True)}
+        assert np.isnan(at[50]) and np.isfinite(at[49]) and np.isfinite(at[51]), quantity
+
+
 def test_request_stop_is_a_controlled_stop_that_reaches_rest(panda) -> None:
     """The SIGINT path without a signal: stop latched, ticks until at rest, interruption noted."""
 
@@ -240,6 +347,28 @@ def test_request_stop_is_a_controlled_stop_that_reaches_rest(panda) -> None:
 
 
 # --------------------------------------------------------------------------- clocks
+
+
+def test_inspect_counts_the_overruns_past_the_loops_per_kind_event_limit(panda, tmp_path, monkeypatch) -> None:
+    """Past MAX_EVENTS_PER_KIND the loop logs one line with the count of the rest: the summary read
+    back from the recording adds it (a clock whose every tick overruns, as on a loaded machine)."""
+    import tether.runtime.loop as loop_module
+
+    class LateClock(SimulatedClock):
+        def wait(self) -> int:
+            self.index += 2
+            self.overruns += 1
+            self.skipped += 1
+            return 1
+
+    monkeypatch.setattr(loop_module, "MAX_EVENTS_PER_KIND", 5)
+    path = tmp_path / "late.rrd"
+    loop = make_run(panda, make_policy("hold", panda, RATE), path=path, monitor=False, clock=LateClock(RATE))
+    summary = loop.run(ticks=23)
+    assert summary.overruns == 23
+    assert summarize(path)["overruns"] == 23
+    texts = [e.text for e in read_recording(path).events]
+    assert sum(t.startswith("overrun:") for t in texts) == 5 and "18 more overrun events not logged one by one" in texts
 
 
 def test_simulated_clock_does_not_drift() -> None:
@@ -283,7 +412,7 @@ def test_cpu_latency_request_is_refused_cleanly_and_validated(tmp_path: Path) ->
     assert missing.acquire() is False and not missing.held
     assert "no-such-device" in missing.status and missing.status.startswith("not held")
     missing.release()  # nothing held: a no-op
-    for bad in (-1, 1.5, True, "0"):
+    for bad in (-1, 1.5, True, "0", 2**31):  # the device takes a signed 32-bit integer
         with pytest.raises(ValueError, match="latency"):
             CpuLatencyRequest(bad)  # type: ignore[arg-type]
 
@@ -327,6 +456,10 @@ def test_backend_lifecycle_and_bad_config(panda) -> None:
         Perturbations(mass_scale=0.0)
     with pytest.raises(BackendConfigError, match="latency_ticks"):
         Perturbations(latency_ticks=-1)
+    with pytest.raises(BackendConfigError, match="latency_ticks must be <= 10000"):  # a FIFO of that many torques
+        Perturbations(latency_ticks=10**8)
+    with pytest.raises(BackendConfigError, match="at most 1000"):  # 2e297 MuJoCo steps a tick: a hang
+        MujocoTwin(panda, physics_dt=1e-300, control_dt=0.002)
     twin = MujocoTwin(panda, control_dt=0.002)
     assert twin.substeps == 2
     with pytest.raises(Exception, match="start"):
@@ -367,10 +500,16 @@ def test_loop_rejects_bad_configuration(panda) -> None:
     for late in (0, 1.5):
         with pytest.raises(LoopConfigError, match="policy_late_ticks"):
             ControlLoop(MujocoTwin(panda), policy, layer, RATE, policy_late_ticks=late)
+    for timeout in (0.0, -1.0, float("inf")):  # 0: the stop would never be applied
+        with pytest.raises(LoopConfigError, match="stop timeout"):
+            ControlLoop(MujocoTwin(panda), policy, layer, RATE, stop_timeout_s=timeout)
     loop = ControlLoop(MujocoTwin(panda), policy, layer, RATE)
     for kwargs in ({"duration_s": -1.0}, {"duration_s": 0.0}, {"ticks": 0}, {}):
         with pytest.raises(LoopConfigError):
             loop.run(**kwargs)
+    with pytest.raises(LoopConfigError, match="longer than the loop's"):  # before any allocation or motion
+        loop.run(duration_s=1e12)
+    assert not loop.backend.started
 
 
 def _hold_drift(robot, perturbations: Perturbations, tau_scale: float, ticks: int = 200) -> float:

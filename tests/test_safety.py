@@ -340,6 +340,10 @@ def test_stop_latches_and_reset_does_not_move_the_robot(panda):
     ("torque", "numeric"),
     (None, "None"),
     ([1, 2, "x", 4, 5, 6, 7], "numeric"),
+    (np.full(7, 1.0 + 1.0j), "real numeric"),  # not its real part
+    (np.array(["1.0"] * 7), "real numeric"),  # not parsed as numbers
+    (np.ones(7, dtype=bool), "real numeric"),
+    ([1.0] * 6 + [None], "real numeric"),
 ])
 def test_input_guard_never_forwards_bad_commands(bad, why, panda):
     layer = SafetyLayer(panda, dt=0.001)
@@ -362,6 +366,16 @@ def test_invalid_state_brakes_blind(panda):
     assert np.isfinite(cmd.tau).all()
     cmd = layer.filter(panda.home, np.zeros(3), np.zeros(7), now=0.001)
     assert "dq has shape" in cmd.report.reason
+    cmd = layer.filter(panda.home.astype(complex), np.zeros(7), np.zeros(7), now=0.002)
+    assert "q or dq is not a real numeric vector" in cmd.report.reason and cmd.report.brake
+
+
+def test_input_guard_takes_integer_and_float32_commands_as_numbers(panda):
+    for tau in ([0] * 7, np.zeros(7, dtype=np.int32), np.zeros(7, dtype=np.float32)):
+        layer = SafetyLayer(panda, dt=0.001)
+        layer.start(panda.home)
+        cmd = layer.filter(panda.home, np.zeros(7), tau, now=0.0)
+        assert not layer.stopped and cmd.tau.dtype == np.float64 and cmd.report.mode in ("pass", "filtered")
 
 
 def test_watchdog(panda):

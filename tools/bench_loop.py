@@ -207,9 +207,10 @@ def print_human(r: dict[str, Any]) -> None:
         print(line(f"{key} {x['rate_hz']:g} Hz, logging", x))
         print(line(f"{key} {x['rate_hz']:g} Hz, no logging", x["without_logging"]))
     b = r["realtime"]["machine_baseline"]
-    print(f"{'machine baseline (empty tick)':<26} busy {b['busy_us']:6.0f} us per tick, wake-up late p99 "
-          f"{b['wake_late_us']['p99']:5.0f} max {b['wake_late_us']['max']:7.0f} us   overruns "
-          f"{b['overrun_fraction'] * 100:6.3f} %   (what the machine alone gives a loop of this duty cycle)")
+    if b["ticks"]:
+        print(f"{'machine baseline (empty tick)':<26} busy {b['busy_us']:6.0f} us per tick, wake-up late p99 "
+              f"{b['wake_late_us']['p99']:5.0f} max {b['wake_late_us']['max']:7.0f} us   overruns "
+              f"{b['overrun_fraction'] * 100:6.3f} %   (what the machine alone gives a loop of this duty cycle)")
     d = r["logging_us_per_tick"]
     print(f"logging overhead: {r['logging_overhead_fraction'] * 100:.1f} % of the wall time per tick (simulated); "
           f"real time: append {d['append']:.1f} us in the tick + sends {d['sends_in_slack']:.1f} us in the slack "

@@ -8,6 +8,7 @@ controlled stop first, then the recording is closed complete).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as _dt
 import math
 import os
@@ -96,18 +97,31 @@ def cpu_latency_arg(value: str | None) -> int | None:
     """``--cpu-latency-us``: microseconds (an integer >= 0) or ``off`` (None)."""
     if value is None or value.strip().lower() == "off":
         return None
-    return number(value, "--cpu-latency-us", nonneg=True, integer=True)  # type: ignore[return-value]
+    from tether.runtime.cpu_latency import MAX_LATENCY_US
+
+    return number(value, "--cpu-latency-us", nonneg=True, integer=True,  # type: ignore[return-value]
+                  maximum=MAX_LATENCY_US)
+
+
+INT64_MAX = 2**63 - 1
 
 
 def number(value: str | None, flag: str, *, positive: bool = False, nonneg: bool = False,
-           integer: bool = False, fraction: bool = False) -> float | int | None:
-    """A flag's value as a finite number (``fraction``: in (0, 1]), or CommandError naming the flag."""
+           integer: bool = False, fraction: bool = False, maximum: float | None = None) -> float | int | None:
+    """A flag's value as a finite number (``fraction``: in (0, 1]; at most ``maximum`` if given), or
+    CommandError naming the flag."""
     if value is None:
         return None
+    exact: int | None = None
+    if integer:  # "9007199254740993" stays that integer (a float would round it to ...992)
+        with contextlib.suppress(TypeError, ValueError):
+            exact = int(str(value).strip())
     try:
-        x = float(value)
+        x = float(value) if exact is None else float(exact)
     except (TypeError, ValueError):
         raise CommandError(f"{flag} {value!r} is not a number") from None
+    except OverflowError:
+        raise CommandError(f"{flag} {value} is too large") from None
     if not math.isfinite(x):
         raise CommandError(f"{flag} must be finite, got {value}")
     if positive and x <= 0:
@@ -116,11 +130,27 @@ def number(value: str | None, flag: str, *, positive: bool = False, nonneg: bool
         raise CommandError(f"{flag} must be >= 0, got {value}")
     if fraction and not 0 < x <= 1:
         raise CommandError(f"{flag} must be in (0, 1], got {value}")
+    if maximum is not None and x > maximum:
+        raise CommandError(f"{flag} must be <= {int(maximum) if integer else format(maximum, 'g')}, got {value}")
     if integer:
         if x != int(x):
             raise CommandError(f"{flag} must be an integer, got {value}")
-        return int(x)
+        n = exact if exact is not None else int(x)
+        if abs(n) > INT64_MAX:  # seeds and counts go to torch / numpy as 64-bit integers
+            raise CommandError(f"{flag} must be at most {INT64_MAX}, got {value}")
+        return n
     return x
+
+
+def check_run_length_args(duration_s: float, stop_timeout_s: float, rate_hz: float) -> None:
+    """``--duration`` and ``--stop-timeout`` within the loop's longest run, before anything is built."""
+    from tether.runtime.loop import LoopConfigError, check_run_length, stop_phase_ticks
+
+    try:
+        check_run_length(max(1, math.ceil(duration_s * rate_hz - 1e-9)), stop_phase_ticks(stop_timeout_s, rate_hz),
+                         rate_hz)
+    except LoopConfigError as exc:
+        raise CommandError(f"--duration / --stop-timeout: {exc}") from None
 
 
 def check_log_path(path: str | os.PathLike[str]) -> Path:
@@ -164,12 +194,13 @@ def default_log_path(robot: str, policy_spec: str, root: Path = Path("runs")) ->
 
 
 def perturbations_from_args(args: argparse.Namespace) -> Perturbations:
-    from tether.runtime.mujoco_backend import Perturbations
+    from tether.runtime.mujoco_backend import MAX_LATENCY_TICKS, Perturbations
 
     values: dict[str, Any] = {}
     for flag in PERTURBATION_FLAGS:
         raw = getattr(args, flag)
-        x = number(raw, "--" + flag.replace("_", "-"), nonneg=True, integer=flag == "latency")
+        x = number(raw, "--" + flag.replace("_", "-"), nonneg=True, integer=flag == "latency",
+                   maximum=MAX_LATENCY_TICKS if flag == "latency" else None)
         if x is not None:
             values[_FIELD.get(flag, flag)] = x
     if values.get("mass_scale") == 0:
@@ -245,7 +276,8 @@ def run_deploy(args: argparse.Namespace) -> int:
         raise CommandError(f"--physics-dt: {exc}") from None
     seed = number(args.seed, "--seed", nonneg=True, integer=True)
     budget = number(args.policy_budget, "--policy-budget", positive=True)
-    stop_timeout = number(args.stop_timeout, "--stop-timeout", nonneg=True)
+    stop_timeout = number(args.stop_timeout, "--stop-timeout", positive=True)
+    check_run_length_args(duration, stop_timeout, rate)
     cpu_latency = cpu_latency_arg(args.cpu_latency_us)
     perturbations = perturbations_from_args(args)
     if args.no_log and args.log:
@@ -338,7 +370,8 @@ def run_deploy_can(args: argparse.Namespace) -> int:
     duration = number(args.duration, "--duration", positive=True)
     seed = number(args.seed, "--seed", nonneg=True, integer=True)
     budget = number(args.policy_budget, "--policy-budget", positive=True)
-    stop_timeout = number(args.stop_timeout, "--stop-timeout", nonneg=True)
+    stop_timeout = number(args.stop_timeout, "--stop-timeout", positive=True)
+    check_run_length_args(duration, stop_timeout, rate)
     stale = number(args.stale_ticks, "--stale-ticks", positive=True, integer=True)
     if args.no_log and args.log:
         raise CommandError("--log and --no-log contradict each other")

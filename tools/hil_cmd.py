@@ -344,19 +344,27 @@ def _common(args: argparse.Namespace, *, unique_virtual: bool) -> tuple[Robot, M
 
 
 def run_hil(args: argparse.Namespace) -> int:
-    from tether.tools.deploy_cmd import _progress_printer, check_log_path, cpu_latency_arg, number, print_summary
+    from tether.tools.deploy_cmd import (
+        _progress_printer,
+        check_log_path,
+        check_run_length_args,
+        cpu_latency_arg,
+        number,
+        print_summary,
+    )
 
     duration = number(args.duration, "--duration", positive=True)
     seed = number(args.seed, "--seed", nonneg=True, integer=True)
     stale = number(args.stale_ticks, "--stale-ticks", positive=True, integer=True)
     budget = number(args.policy_budget, "--policy-budget", positive=True)
-    stop_timeout = number(args.stop_timeout, "--stop-timeout", nonneg=True)
+    stop_timeout = number(args.stop_timeout, "--stop-timeout", positive=True)
     cpu_latency = cpu_latency_arg(args.cpu_latency_us)
     log_path = check_log_path(args.log) if args.log else None
     can_log = check_can_log(args.can_log)
     if args.safety_config and not Path(args.safety_config).is_file():
         raise CommandError(f"--safety-config {args.safety_config!r}: no such file")
     robot, mm, rate = _common(args, unique_virtual=True)
+    check_run_length_args(duration, stop_timeout, rate)
     faults = parse_faults(args.faults, mm)
     from tether.runtime.can.hil import HilSimulator
     from tether.runtime.policies import make_policy
