@@ -496,8 +496,10 @@ def load_artifact(
     data = wpath.read_bytes()
     try:
         tensors = safetensors.numpy.load(data)
-    except (safetensors.SafetensorError, ValueError, OSError) as e:
-        raise ArtifactError("corrupted_weights", f"{wname} is corrupted or truncated ({e})", root) from None
+    except (safetensors.SafetensorError, ValueError, OSError, KeyError, TypeError) as e:
+        # KeyError: a dtype numpy has no name for (bf16, fp8), as safetensors reports it
+        raise ArtifactError("corrupted_weights", f"{wname} is corrupted or truncated, or of a dtype numpy cannot "
+                            f"hold ({type(e).__name__}: {e})", root) from None
     got_sha = hashlib.sha256(data).hexdigest()
     if got_sha != want_sha:
         raise ArtifactError(
@@ -538,6 +540,11 @@ def load_artifact(
         eps = norm.get("eps", 1e-8)
         if not isinstance(eps, (int, float)) or (clip is not None and not isinstance(clip, (int, float))):
             raise ArtifactError("invalid_manifest", "normalization clip/eps must be numbers", root)
+        # (obs - mean) / sqrt(var + eps), clipped to +-clip: a negative eps gives NaN, clip <= 0 a constant
+        if isinstance(eps, bool) or not (math.isfinite(eps) and 0 < eps <= 1.0):
+            raise ArtifactError("invalid_manifest", f"normalization eps must be in (0, 1], got {eps!r}", root)
+        if clip is not None and (isinstance(clip, bool) or not (math.isfinite(clip) and clip > 0)):
+            raise ArtifactError("invalid_manifest", f"normalization clip must be > 0 and finite, got {clip!r}", root)
         policy = NumpyMLPPolicy(
             layers, tensors["obs_norm.mean"], tensors["obs_norm.var"], None if clip is None else float(clip), float(eps)
         )

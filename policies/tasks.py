@@ -276,6 +276,10 @@ class TaskConfig:
             raise TaskError(f"task physics_dt: {exc}") from None
         if self.episode_steps < 1:
             raise TaskError("task episode is shorter than one control period")
+        if self.task == "track" and round(self.track_acquire_s * self.control_hz) >= self.episode_steps:
+            # success counts only the steps after the acquisition time: none would be left
+            raise TaskError(f"task track: the episode ({self.episode_length_s:g} s) must be longer than "
+                            f"track_acquire_s ({self.track_acquire_s:g} s), or no step can count toward success")
         if not isinstance(self.safety, Mapping):
             raise TaskError("task safety must be a table of SafetyConfig fields")
         self.safety = dict(self.safety)

@@ -49,7 +49,8 @@ import torch
 from .agents.base import OffPolicyAgent
 from .replay import ReplayBuffer
 
-__all__ = ["CHECKPOINT_VERSION", "TrainConfig", "TrainResult", "Trainer", "evaluate", "train"]
+__all__ = ["CHECKPOINT_VERSION", "CheckpointError", "TrainConfig", "TrainResult", "Trainer", "check_checkpoint",
+           "evaluate", "train"]
 
 CHECKPOINT_VERSION = 1
 _TENSORS = "checkpoint.safetensors"
@@ -137,6 +138,45 @@ def evaluate(
         "lengths": lengths,
         "success_rate": float(np.mean(reported)) if reported else None,
     }
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be resumed by this agent: missing or unreadable files, another
+    version, algorithm, size or configuration. Says which."""
+
+
+def check_checkpoint(path: str | os.PathLike[str], agent: OffPolicyAgent) -> dict[str, Any]:
+    """The checkpoint's metadata if ``agent`` can continue it, else :class:`CheckpointError`: the
+    algorithm, the observation and action sizes and bounds and every setting of the agent's config
+    (a normaliser, the discount, the noise, ... changed in between would go unnoticed, or fail
+    half-way through the restore) must be those it was saved with."""
+    path = Path(path)
+    for name in (_META, _TENSORS):
+        if not (path / name).is_file():
+            raise CheckpointError(f"{path}: {name} is missing")
+    try:
+        meta = json.loads((path / _META).read_text())
+        hp = meta["hyperparameters"]
+        saved = {k: hp[k] for k in ("obs_dim", "act_dim", "action_low", "action_high")}
+        saved_config, algorithm = hp["config"], meta["algorithm"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise CheckpointError(f"{path}: unreadable {_META} ({type(exc).__name__}: {exc})") from None
+    if meta.get("format") != "tether.checkpoint" or meta.get("checkpoint_version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path}: not a tether checkpoint of version {CHECKPOINT_VERSION}")
+    if algorithm != agent.algorithm or (saved["obs_dim"], saved["act_dim"]) != (agent.obs_dim, agent.act_dim):
+        raise CheckpointError(
+            f"{path}: checkpoint is {algorithm} with dims ({saved['obs_dim']}, {saved['act_dim']}), "
+            f"the agent is {agent.algorithm} ({agent.obs_dim}, {agent.act_dim})"
+        )
+    now = json.loads(json.dumps(agent.hyperparameters()))  # the JSON form the checkpoint holds
+    for key in ("action_low", "action_high"):
+        if saved[key] != now[key]:
+            raise CheckpointError(f"{path}: checkpoint has {key} {saved[key]}, the agent {now[key]}")
+    for key in sorted(set(saved_config) | set(now["config"])):
+        a, b = saved_config.get(key), now["config"].get(key)
+        if a != b:
+            raise CheckpointError(f"{path}: the checkpoint's agent has {key}={a!r}, this agent {key}={b!r}")
+    return meta
 
 
 class Trainer:
@@ -362,18 +402,12 @@ class Trainer:
         return path
 
     def load_checkpoint(self, path: str | os.PathLike[str]) -> None:
-        """Restore everything :meth:`save_checkpoint` wrote; the next :meth:`run` continues from it."""
+        """Restore everything :meth:`save_checkpoint` wrote; the next :meth:`run` continues from it.
+        :class:`CheckpointError` (nothing restored) for one this agent cannot continue: see
+        :func:`check_checkpoint`."""
         path = Path(path)
-        meta = json.loads((path / _META).read_text())
-        if meta.get("format") != "tether.checkpoint" or meta.get("checkpoint_version") != CHECKPOINT_VERSION:
-            raise ValueError(f"{path}: not a tether checkpoint of version {CHECKPOINT_VERSION}")
+        meta = check_checkpoint(path, self.agent)
         agent = self.agent
-        hp = meta["hyperparameters"]
-        if meta["algorithm"] != agent.algorithm or (hp["obs_dim"], hp["act_dim"]) != (agent.obs_dim, agent.act_dim):
-            raise ValueError(
-                f"{path}: checkpoint is {meta['algorithm']} with dims ({hp['obs_dim']}, {hp['act_dim']}), "
-                f"the agent is {agent.algorithm} ({agent.obs_dim}, {agent.act_dim})"
-            )
         tensors = safetensors.torch.load_file(str(path / _TENSORS), device="cpu")
         agent.load_state_dict({k[len("agent.") :]: v for k, v in tensors.items() if k.startswith("agent.")})
         agent.load_json_state(meta["agent"])

@@ -237,7 +237,7 @@ def train_run(cfg: RunConfig, out_dir: str | os.PathLike[str], *, resume: bool =
     from tether.robots import load
 
     from .agents import make_agent
-    from .trainer import TrainConfig, Trainer
+    from .trainer import CheckpointError, TrainConfig, Trainer, check_checkpoint
 
     out = Path(out_dir)
     check_out_dir(out, resume)
@@ -273,8 +273,11 @@ def train_run(cfg: RunConfig, out_dir: str | os.PathLike[str], *, resume: bool =
     progress_rows: list[dict[str, Any]] = []
     eval_rows: list[dict[str, Any]] = []
     start_step = 0
-    if resume:
-        meta = json.loads((out / CHECKPOINT_DIR / "checkpoint.json").read_text())
+    if resume:  # before any file of the run is rewritten
+        try:
+            meta = check_checkpoint(out / CHECKPOINT_DIR, agent)
+        except CheckpointError as exc:
+            raise RunError(f"--resume: {exc}") from None
         start_step = int(meta["counters"]["step"])
         progress_rows = _read_csv(out / PROGRESS_CSV, start_step)
         eval_rows = _read_csv(out / EVAL_CSV, start_step)

@@ -24,7 +24,7 @@ from tether.policies.agents import ALGORITHMS, DDPG, SAC, TD3, make_agent
 from tether.policies.artifact import ArtifactError, load_artifact, save_artifact
 from tether.policies.normalize import RunningNormalizer
 from tether.policies.replay import ReplayBuffer
-from tether.policies.trainer import TrainConfig, Trainer, evaluate
+from tether.policies.trainer import CheckpointError, TrainConfig, Trainer, evaluate
 
 POLICIES_DIR = Path(__file__).resolve().parents[1] / "policies"
 TINY: dict[str, Any] = {"hidden_sizes": (32, 32), "batch_size": 32, "learning_starts": 100, "buffer_size": 5000}
@@ -420,6 +420,18 @@ def test_mid_episode_checkpoint_resumes_with_a_new_episode(tmp_path: Path) -> No
     with pytest.raises(ValueError, match="checkpoint is sac"):
         Trainer(gym.make("Pendulum-v1"), _agent("td3")).load_checkpoint(tmp_path / "ck")
 
+    # the same algorithm and sizes, another configuration: refused by name before anything is restored
+    # (a normaliser dropped silently, or a KeyError half-way through the restore, before)
+    for kw, name in (({"normalize_obs": False}, "normalize_obs"), ({"normalize_obs": True, "gamma": 0.9}, "gamma")):
+        other = Trainer(gym.make("Pendulum-v1"), _agent("sac", **kw))
+        before = {k: v.clone() for k, v in other.agent.state_dict().items()}
+        with pytest.raises(CheckpointError, match=f"checkpoint's agent has {name}="):
+            other.load_checkpoint(tmp_path / "ck")
+        assert all(torch.equal(before[k], v) for k, v in other.agent.state_dict().items()) and other.step == 0
+    (tmp_path / "ck" / "checkpoint.safetensors").unlink()
+    with pytest.raises(CheckpointError, match="checkpoint.safetensors is missing"):
+        Trainer(gym.make("Pendulum-v1"), _agent("sac", normalize_obs=True)).load_checkpoint(tmp_path / "ck")
+
 
 def test_callbacks_and_evaluation() -> None:
     env, eval_env = gym.make("Pendulum-v1"), gym.make("Pendulum-v1")
@@ -565,6 +577,23 @@ def _manifest(fn):
     return lambda p: _edit_manifest(p, fn)
 
 
+def _bf16_weights(path: Path) -> None:
+    """One tensor in bfloat16 (numpy has no such dtype), hash recorded: a tool that exports bf16."""
+    import hashlib
+
+    import safetensors.torch
+
+    t = safetensors.torch.load_file(str(path / "policy.safetensors"))
+    t["actor.layers.0.weight"] = t["actor.layers.0.weight"].bfloat16()
+    safetensors.torch.save_file(t, str(path / "policy.safetensors"))
+    sha = hashlib.sha256((path / "policy.safetensors").read_bytes()).hexdigest()
+    _edit_manifest(path, lambda m: m["weights"].__setitem__("sha256", sha))
+
+
+def _normalization(key: str, value: Any):
+    return _manifest(lambda m: m["observation"]["normalization"].__setitem__(key, value))
+
+
 def _weights(fn):
     return lambda p: _rewrite_weights(p, fn)
 
@@ -618,6 +647,10 @@ BROKEN = [
         "manifest version 2 is not supported",
     ),
     ("no_robot", _manifest(lambda m: m.pop("robot")), "invalid_manifest", "lacks 'robot'"),
+    ("bf16", _bf16_weights, "corrupted_weights", "dtype numpy cannot hold"),
+    ("negative_eps", _normalization("eps", -1000.0), "invalid_manifest", r"eps must be in \(0, 1\]"),
+    ("zero_clip", _normalization("clip", 0.0), "invalid_manifest", "clip must be > 0"),
+    ("huge_eps", _normalization("eps", 1e300), "invalid_manifest", "eps must be in"),
 ]
 
 

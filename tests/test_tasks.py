@@ -64,6 +64,9 @@ def test_gym_make_by_id_with_robot_kwarg_and_module_prefix(robot_factory) -> Non
         TaskConfig(task="push")
     with pytest.raises(TaskError, match="does not divide"):
         TaskConfig(control_hz=300.0)
+    with pytest.raises(TaskError, match="must be longer than track_acquire_s"):  # success could never count
+        TaskConfig(task="track", episode_s=0.5)
+    assert TaskConfig(task="reach", episode_s=0.5).episode_steps == 50  # reach has no acquisition time
 
 
 def test_reward_is_negative_distance_minus_effort(panda) -> None:

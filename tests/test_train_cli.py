@@ -59,6 +59,8 @@ def _one_line_error(capsys, command: str) -> str:
     (["--resume"], "holds no run to resume"),
     (["--device", "tpu"], "--device 'tpu' is not known"),
     (["--intervention-penalty", "0.1"], "--intervention-penalty needs --shielded"),
+    (["--seed", "1e20"], "--seed must be at most 9223372036854775807"),  # torch.manual_seed overflowed
+    (["--threads", "1e9"], "--threads must be <= 1024"),  # libgomp aborted
     *([(["--device", "cuda"], "torch sees no CUDA device")] if not _cuda() else []),
 ])
 def test_train_refuses_bad_input_with_exit_2_before_anything_is_written(argv, message, tmp_path, capsys) -> None:
@@ -146,6 +148,7 @@ def test_train_and_eval_track_with_ddpg_and_randomisation(tmp_path, capsys) -> N
     out = tmp_path / "track"
     argv = [a if a != "td3" else "ddpg" for a in TINY]
     argv[argv.index("reach")] = "track"
+    argv[argv.index("--episode-s") + 1] = "1.0"  # longer than track's 0.75 s acquisition, or success cannot count
     assert tether("train", *argv, "--steps", "150", "--randomize", "light", "--action-mode", "gravity_residual",
                   "--out", str(out)) == 0
     capsys.readouterr()

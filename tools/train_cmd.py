@@ -18,6 +18,7 @@ from typing import Any
 from tether.tools.cli import EXIT_OK, CommandError, emit_json, info
 
 TASKS = ("reach", "track")
+MAX_THREADS = 1024  # torch.set_num_threads: libgomp aborts allocating ~1e9
 ALGOS = ("ddpg", "td3", "sac")
 ACTION_MODES = ("torque", "gravity_residual", "joint_delta")
 RANDOMIZE = ("off", "light", "full")
@@ -82,10 +83,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 # ------------------------------------------------------------------------ argument checks
 
 def _number(value: str | None, flag: str, *, integer: bool = False, positive: bool = False,
-            nonneg: bool = False, fraction: bool = False) -> Any:
+            nonneg: bool = False, fraction: bool = False, maximum: float | None = None) -> Any:
     from tether.tools.deploy_cmd import number
 
-    return number(value, flag, integer=integer, positive=positive, nonneg=nonneg, fraction=fraction)
+    return number(value, flag, integer=integer, positive=positive, nonneg=nonneg, fraction=fraction,
+                  maximum=maximum)
 
 
 def _choice(value: str, flag: str, choices: tuple[str, ...]) -> str:
@@ -152,7 +154,7 @@ def build_run_config(args: argparse.Namespace) -> Any:
     starts = _number(args.learning_starts, "--learning-starts", integer=True, nonneg=True)
     ups = _number(args.updates_per_step, "--updates-per-step", positive=True)
     penalty = _number(args.intervention_penalty, "--intervention-penalty", nonneg=True)
-    threads = _number(args.threads, "--threads", integer=True, positive=True)
+    threads = _number(args.threads, "--threads", integer=True, positive=True, maximum=MAX_THREADS)
     randomize = _choice(args.randomize, "--randomize", RANDOMIZE)
     if (stop_success is not None or stop_return is not None or args.keep_best) and not eval_every:
         raise CommandError("--stop-success / --stop-return / --keep-best need evaluations (--eval-every > 0)")
