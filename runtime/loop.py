@@ -322,7 +322,8 @@ class ControlLoop:
             time (perf_counter) in real time, the policy's CPU time with the simulated clock.
         policy_late_ticks: this many late policy calls in a row stop the robot (default 3); each late
             call is counted (``RunSummary.policy_late``) and its answer still goes through the layer.
-        stop_timeout_s: after an interrupt, tick at most this long (s) for the stop to reach rest.
+        stop_timeout_s: after an interrupt, tick at most this long (s, > 0: at least the tick that
+            applies the stop) for the stop to reach rest.
         stop_at_end: at the end of the duration, stop (cause ``user``) and tick until at rest, instead
             of ending with the last command applied (a hardware backend wants this).
         progress: called about every ``progress_every_s`` of clock time, in the slack time.

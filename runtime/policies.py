@@ -62,7 +62,8 @@ class Observation:
     """What a policy sees at one tick: the state read this tick, in ``robot.joint_names`` order.
 
     q: configuration (nq; rad/m), dq: velocities (nv; rad/s), tau_measured: measured joint torques (Nm),
-    time: the loop clock's time (s since the run started), tick: the tick index.
+    time: the loop clock's time (s since the run started), tick: the tick index. The control loop
+    hands a policy copies of the state: writing into them changes nothing the safety layer sees.
     """
 
     q: np.ndarray
