@@ -195,11 +195,17 @@ def _num(x: str) -> float | None:
 
 def check_out_dir(out: Path, resume: bool) -> None:
     """Refuse an output directory that a fresh run would overwrite, or a resume without a checkpoint."""
+    started = (out / RUN_FILE).is_file() and not (out / CHECKPOINT_DIR).is_dir()  # stopped before a checkpoint
     if resume:
         if not (out / CHECKPOINT_DIR).is_dir() or not (out / RUN_FILE).is_file():
-            raise RunError(f"--resume: {out} holds no run to resume (no {CHECKPOINT_DIR}/ and {RUN_FILE})")
+            why = (f"its run stopped before its first checkpoint (no {CHECKPOINT_DIR}/): remove {out} and start "
+                   "again" if started else f"no {CHECKPOINT_DIR}/ and {RUN_FILE}")
+            raise RunError(f"--resume: {out} holds no run to resume ({why})")
         return
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        if started:
+            raise RunError(f"--out {out} exists and is not empty: it holds a run that stopped before its first "
+                           f"checkpoint, which cannot be resumed; remove it or choose another directory")
         raise RunError(f"--out {out} exists and is not empty (pass --resume to continue its run, or choose "
                        "another directory)")
     anc = out

@@ -618,6 +618,9 @@ class ControlLoop:
                     cmd = layer.filter(state.q, state.dq, tau_cmd, now=now)
             except Exception as exc:  # a bug in the layer: no safe torque exists, so torque off + brakes
                 self._fail_safe(f"safety layer raised {exc!r}", k, stamp)
+                for e in later:  # what led up to it (this tick's policy error, an overrun) is logged too
+                    with contextlib.suppress(Exception):
+                        event(*e)
                 raise
             rep = cmd.report
             t3 = pc()

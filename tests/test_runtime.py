@@ -313,6 +313,41 @@ def test_backend_fault_becomes_a_fault_stop(panda) -> None:
     assert not any(summary.violations.values())
 
 
+def test_a_safety_layer_that_raises_turns_torque_off_brakes_and_leaves_a_complete_recording(panda, tmp_path) -> None:
+    """No safe torque exists when the layer itself fails: zero torque with the brakes on, a category-0
+    stop and the tick's queued events in the recording, the file closed, the error raised."""
+
+    class BrokenLayer(SafetyLayer):
+        def filter(self, q, dq, tau_cmd, now=None):
+            if self.ticks_seen == 30:
+                raise RuntimeError("layer bug")
+            self.ticks_seen += 1
+            return super().filter(q, dq, tau_cmd, now=now)
+
+    class WatchedTwin(MujocoTwin):
+        def write(self, tau, brake=False):
+            self.last_write = (np.array(tau, dtype=float), brake)
+            return super().write(tau, brake=brake)
+
+    layer = BrokenLayer(panda, dt=1.0 / RATE)
+    layer.ticks_seen = 0
+    policy = RaisesAt(panda, 30)  # this tick's policy error is queued when the layer fails
+    path = tmp_path / "broken.rrd"
+    rec = Recorder(panda, rate_hz=RATE, constraint_names=constraint_names(panda), path=path, deferred_send=True,
+                   stages=make_recorder_stages(False), run_info={"policy": policy.name})
+    twin = WatchedTwin(panda)
+    loop = ControlLoop(twin, policy, layer, RATE, recorder=rec)
+    with pytest.raises(RuntimeError, match="layer bug"):
+        loop.run(ticks=100)
+    tau, brake = twin.last_write
+    assert brake and not np.any(tau)
+    assert verify_rrd(path)
+    data = read_recording(path)
+    assert [(s.category, s.tick) for s in data.stops] == [(0, 30)]
+    assert "safety layer raised RuntimeError('layer bug')" in data.stops[0].reason
+    assert any(e.level == "ERROR" and "policy raised RuntimeError('boom')" in e.text for e in data.events)
+
+
 def test_a_tick_without_a_state_records_no_state(panda, tmp_path) -> None:
     """The read fault's tick: q and dq unknown (NaN), not the tick before's values."""
     path = tmp_path / "fault.rrd"

@@ -85,6 +85,18 @@ def test_train_refuses_a_non_empty_out_dir(tmp_path, capsys) -> None:
     assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.txt"]
 
 
+def test_a_run_stopped_before_its_first_checkpoint_is_named_as_such(tmp_path, capsys) -> None:
+    """Killed before the first checkpoint, --out holds run.json and CSVs but nothing to resume: both
+    a fresh run and --resume say so, instead of each pointing at the other."""
+    (tmp_path / "run.json").write_text("{}")
+    (tmp_path / "progress.csv").write_text("step\n")
+    assert tether("train", "--robot", "panda", "--steps", "10", "--out", str(tmp_path)) == 2
+    assert "stopped before its first checkpoint, which cannot be resumed" in _one_line_error(capsys, "train")
+    assert tether("train", "--robot", "panda", "--steps", "10", "--out", str(tmp_path), "--resume") == 2
+    assert "its run stopped before its first checkpoint" in _one_line_error(capsys, "train")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["progress.csv", "run.json"]
+
+
 def _weights(d: Path) -> dict[str, np.ndarray]:
     import safetensors.numpy
 
