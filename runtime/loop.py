@@ -87,6 +87,11 @@ def check_rate(rate_hz: float) -> float:
 ACTIVE_SETS_MAX = 4096
 
 
+def duration_ticks(duration_s: float, rate_hz: float) -> int:
+    """Ticks of a run of ``duration_s`` at ``rate_hz``: at least one."""
+    return max(1, math.ceil(duration_s * rate_hz - 1e-9))
+
+
 def stop_phase_ticks(stop_timeout_s: float, rate_hz: float) -> int:
     """Ticks a stop may take to reach rest: at least one, in which it is applied."""
     return max(1, math.ceil(stop_timeout_s * rate_hz - 1e-9))
@@ -419,7 +424,7 @@ class ControlLoop:
         else:
             if not (isinstance(duration_s, int | float) and math.isfinite(duration_s) and duration_s > 0):
                 raise LoopConfigError(f"duration must be > 0 s, got {duration_s!r}")
-            n_target, by_ticks = max(1, math.ceil(duration_s * self.rate_hz - 1e-9)), False
+            n_target, by_ticks = duration_ticks(duration_s, self.rate_hz), False
         check_run_length(n_target, self._stop_ticks, self.rate_hz)
         # a signal or request_stop from here on is acted on at the first tick (one from an earlier
         # run of this loop is not)
@@ -584,9 +589,7 @@ class ControlLoop:
                     problem, reset_problem = reset_problem, None
                 # the policy gets copies: one that writes into its observation must not change the
                 # state the layer filters with and the recording shows
-                tau_m = state.tau_measured
-                obs = Observation(state.q.copy(), state.dq.copy(), None if tau_m is None else tau_m.copy(), now, k,
-                                  robot)
+                obs = Observation(state.q.copy(), state.dq.copy(), state.tau_measured.copy(), now, k, robot)
                 try:
                     tau_cmd = policy.act(obs)
                 except Exception as exc:  # any policy bug: the stop handles it, the loop goes on

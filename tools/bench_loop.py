@@ -30,7 +30,7 @@ import argparse
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -79,11 +79,17 @@ def _one(robot: Any, policy: str, rate: float, seconds: float, realtime: bool, l
     }
 
 
-def machine_baseline(rate_hz: float, seconds: float, busy_s: float) -> dict[str, Any]:
-    """A real-time loop on :class:`~tether.runtime.loop.RealTimeClock` whose tick spins for
-    ``busy_s`` and does nothing else, for ``seconds`` of wall time: its overruns come from the
-    machine (preemption, wake-up latency), not from tether. ``wake_late_us``: how long after its
-    release each tick started."""
+class _EmptyLoop(NamedTuple):
+    seconds: float
+    late_us: np.ndarray  # how long after its release each tick started
+    overruns: int
+    skipped: int
+    cpu_latency: str | None
+
+
+def _empty_loop(rate_hz: float, seconds: float, busy_s: float) -> _EmptyLoop:
+    """:class:`~tether.runtime.loop.RealTimeClock` ticking for ``seconds`` of wall time, each tick
+    spinning for ``busy_s`` and doing nothing else."""
     from tether.runtime.loop import RealTimeClock
 
     clock = RealTimeClock(rate_hz)
@@ -102,29 +108,30 @@ def machine_baseline(rate_hz: float, seconds: float, busy_s: float) -> dict[str,
             clock.wait()
     finally:
         clock.stop()
-    late = np.asarray(late_ns, dtype=float) * 1e-3
-    n = len(late_ns)
+    return _EmptyLoop(seconds, np.asarray(late_ns, dtype=float) * 1e-3, clock.overruns, clock.skipped,
+                      clock.cpu_latency.status if clock.cpu_latency is not None else None)
+
+
+def _baseline_summary(parts: list[_EmptyLoop], busy_s: float) -> dict[str, Any]:
+    """One summary of one or more empty-loop runs, as if they were one."""
+    from tether.runtime.loop import _percentiles_us
+
+    n = sum(len(x.late_us) for x in parts)
+    over = sum(x.overruns for x in parts)
     return {
-        "seconds": seconds, "busy_us": busy_s * 1e6, "ticks": n, "overruns": clock.overruns,
-        "overrun_fraction": clock.overruns / n if n else None, "skipped_periods": clock.skipped,
-        "wake_late_us": {"p50": float(np.percentile(late, 50)), "p99": float(np.percentile(late, 99)),
-                         "max": float(late.max())} if n else None,
-        "cpu_latency": clock.cpu_latency.status if clock.cpu_latency is not None else None,
+        "seconds": sum(x.seconds for x in parts), "busy_us": busy_s * 1e6, "ticks": n, "overruns": over,
+        "overrun_fraction": over / n if n else None, "skipped_periods": sum(x.skipped for x in parts),
+        "wake_late_us": _percentiles_us(np.concatenate([x.late_us for x in parts])),
+        "cpu_latency": parts[0].cpu_latency,
     }
 
 
-def _merge_baselines(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
-    """The two halves of the machine baseline as one run (percentiles of lateness: the worse half's)."""
-    n = a["ticks"] + b["ticks"]
-    over = a["overruns"] + b["overruns"]
-    late = [x["wake_late_us"] for x in (a, b) if x["wake_late_us"]]
-    return {
-        "seconds": a["seconds"] + b["seconds"], "busy_us": a["busy_us"], "ticks": n, "overruns": over,
-        "overrun_fraction": over / n if n else None, "skipped_periods": a["skipped_periods"] + b["skipped_periods"],
-        "wake_late_us": {k: max(x[k] for x in late) for k in ("p50", "p99", "max")} if late else None,
-        "halves_overrun_fraction": [a["overrun_fraction"], b["overrun_fraction"]],
-        "cpu_latency": a["cpu_latency"],
-    }
+def machine_baseline(rate_hz: float, seconds: float, busy_s: float) -> dict[str, Any]:
+    """A real-time loop on :class:`~tether.runtime.loop.RealTimeClock` whose tick spins for
+    ``busy_s`` and does nothing else, for ``seconds`` of wall time: its overruns come from the
+    machine (preemption, wake-up latency), not from tether. ``wake_late_us``: how long after its
+    release each tick started."""
+    return _baseline_summary([_empty_loop(rate_hz, seconds, busy_s)], busy_s)
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -140,9 +147,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         # the machine's own overruns next to the real-time runs, at their duty cycle (the median
         # compute of a tick without logging)
         busy_s = rt_off["tick_us"]["p50"] * 1e-6
-        base_a = machine_baseline(args.rate, args.seconds / 2, busy_s)
+        base_a = _empty_loop(args.rate, args.seconds / 2, busy_s)
         rt_on = _one(robot, args.policy, args.rate, args.seconds, True, True, tmp)
-        base_b = machine_baseline(args.rate, args.seconds / 2, busy_s)
+        base_b = _empty_loop(args.rate, args.seconds / 2, busy_s)
         # a simulated run takes a few wall seconds: machine noise moves one run by +-10 %, so the
         # runs alternate and the medians are compared
         offs, ons = [], []
@@ -165,7 +172,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     of_medians = 1.0 - sim_on["realtime_factor"] / sim_off["realtime_factor"]
     direct = {"append": m_on.get("record", 0.0), "sends_in_slack": m_on.get("service", 0.0),
               "tick_without_logging": m_off["tick"]}
-    baseline = _merge_baselines(base_a, base_b)
+    baseline = {**_baseline_summary([base_a, base_b], busy_s),
+                "halves_overrun_fraction": [x.overruns / len(x.late_us) if len(x.late_us) else None
+                                            for x in (base_a, base_b)]}
     realtime = {**rt_on, "without_logging": {k: rt_off[k] for k in ("tick_us", "overrun_fraction",
                                                                        "realtime_factor", "stops")},
                 "machine_baseline": baseline}

@@ -144,11 +144,10 @@ def number(value: str | None, flag: str, *, positive: bool = False, nonneg: bool
 
 def check_run_length_args(duration_s: float, stop_timeout_s: float, rate_hz: float) -> None:
     """``--duration`` and ``--stop-timeout`` within the loop's longest run, before anything is built."""
-    from tether.runtime.loop import LoopConfigError, check_run_length, stop_phase_ticks
+    from tether.runtime.loop import LoopConfigError, check_run_length, duration_ticks, stop_phase_ticks
 
     try:
-        check_run_length(max(1, math.ceil(duration_s * rate_hz - 1e-9)), stop_phase_ticks(stop_timeout_s, rate_hz),
-                         rate_hz)
+        check_run_length(duration_ticks(duration_s, rate_hz), stop_phase_ticks(stop_timeout_s, rate_hz), rate_hz)
     except LoopConfigError as exc:
         raise CommandError(f"--duration / --stop-timeout: {exc}") from None
 
