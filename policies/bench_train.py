@@ -24,7 +24,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from .agents import SAC, TD3, SACConfig, TD3Config
+from .agents import SAC, TD3, SACConfig, TD3Config, gemm
 from .agents.base import OffPolicyAgent
 from .trainer import TrainConfig, Trainer, evaluate
 
@@ -173,6 +173,7 @@ def throughput_vs_sb3(
         "warmup": warmup,
         "threads": torch.get_num_threads(),
         "device": device,
+        "gemm": gemm.backend(),  # tether's float32 CPU GEMM (SB3 runs torch's own: MKL)
         "tether": {},
         "sb3": {},
         "throughput_ratio_vs_sb3": {},
@@ -217,7 +218,8 @@ def learning_vs_sb3(
     """
     if threads:
         torch.set_num_threads(threads)
-    out: dict[str, Any] = {"env_id": env_id, "steps": steps, "seeds": list(seeds), "learning_starts": learning_starts}
+    out: dict[str, Any] = {"env_id": env_id, "steps": steps, "seeds": list(seeds), "learning_starts": learning_starts,
+                           "gemm": gemm.backend()}
     for algo in algos:
         res: dict[str, list[float]] = {"tether_returns": [], "sb3_returns": [], "tether_minutes": [], "sb3_minutes": []}
         for seed in seeds:

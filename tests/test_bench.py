@@ -28,6 +28,21 @@ def test_bench_safety_json() -> None:
     assert b["speedup_p50"] == b["prototype_us"]["p50"] / b["filter_us"]["p50"]
     m = d["machine"]  # every benchmark says where it ran
     assert m["cpus"] >= 1 and isinstance(m["cpu_model"], str) and m["cpu_model"] and m["python"]
+    if sys.platform.startswith("linux"):
+        assert m["cpu_vendor"] and m["cpu_family"] is not None
+
+
+def test_bench_train_throughput_json() -> None:
+    """Issue 5's throughput part: both algorithms against SB3, interleaved; the JSON names the GEMM
+    tether ran on (its figures depend on it: see policies/agents/gemm.py)."""
+    from tether.policies.agents import gemm
+
+    d = bench("train", "--quick", "--parts", "throughput", "--threads", "1")
+    tp = d["throughput"]
+    assert tp["gemm"] == gemm.backend() and tp["steps"] == 200 and tp["threads"] == 1
+    for algo in ("td3", "sac"):
+        assert d["throughput_ratio_vs_sb3"][algo] == tp["throughput_ratio_vs_sb3"][algo] > 0
+        assert tp["tether"][algo] > 0 and tp["sb3"][algo] > 0 and tp["chunk_ratio_median"][algo] > 0
 
 
 def test_the_benchmark_baseline_filters_within_the_box_and_the_rate_bound() -> None:

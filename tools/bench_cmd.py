@@ -42,20 +42,28 @@ def register(sub: argparse._SubParsersAction) -> None:
         bp.set_defaults(func=_runner(mod))
 
 
-def _cpu_model() -> str:
-    """The CPU's model name (Linux: /proc/cpuinfo; elsewhere what ``platform`` knows)."""
+def _cpu_fields() -> dict[str, str]:
+    """The first CPU's ``/proc/cpuinfo`` fields (Linux; empty elsewhere)."""
+    fields: dict[str, str] = {}
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
+            if not line.strip():
+                break
+            key, _, value = line.partition(":")
+            fields[key.strip()] = value.strip()
     except OSError:
         pass
-    return platform.processor() or platform.machine()
+    return fields
 
 
 def machine_info() -> dict[str, Any]:
-    """Where a benchmark ran: CPU count and model, the 1-minute load when it ended, Python, OS."""
-    return {"cpus": os.cpu_count(), "cpu_model": _cpu_model(),
+    """Where a benchmark ran: CPU count, model, vendor and family/model numbers (a VM may show only
+    "AMD EPYC" as the model: the family tells Zen 4 (25) from Zen 5 (26)), the 1-minute load when it
+    ended, Python, OS."""
+    cpu = _cpu_fields()
+    return {"cpus": os.cpu_count(), "cpu_model": cpu.get("model name") or platform.processor() or platform.machine(),
+            "cpu_vendor": cpu.get("vendor_id"), "cpu_family": cpu.get("cpu family"),
+            "cpu_model_number": cpu.get("model"),
             "load_avg_1m": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
             "python": platform.python_version(), "platform": platform.platform()}
 

@@ -104,7 +104,8 @@ def print_human(r: dict[str, Any]) -> None:
     if "throughput_ratio_vs_sb3" in r:
         tp = r["throughput_ratio_vs_sb3"]
         print("throughput vs SB3 (env steps/s with one update per step, same hyperparameters): "
-              + ", ".join(f"{a.upper()} {v:.2f}x" for a, v in tp.items()) + "  (goal >= 1.5x)")
+              + ", ".join(f"{a.upper()} {v:.2f}x" for a, v in tp.items())
+              + f"  (goal >= 1.5x; tether's GEMM: {r['throughput']['gemm']})")
     if "halfcheetah" in r:
         hc = r["halfcheetah"]
         for a in ("td3", "sac"):

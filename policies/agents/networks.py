@@ -17,6 +17,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from . import gemm
+
 __all__ = [
     "LOG_STD_MAX",
     "LOG_STD_MIN",
@@ -69,7 +71,9 @@ def linear_vector(m: nn.Linear, x: torch.Tensor) -> torch.Tensor:
 def linear_batched(m: nn.Linear, x: torch.Tensor) -> torch.Tensor:
     """``m(x)`` for a batch ``(B, in)``: ``x W^T``, then ``+ b`` in place. The same bits as
     nn.Linear's addmm, without writing the broadcast bias into a fresh ``(B, out)`` buffer first
-    (see EnsembleLinear.forward)."""
+    (see EnsembleLinear.forward). On oneDNN where :mod:`.gemm` says so."""
+    if gemm.uses_onednn(x, m.in_features, m.out_features):
+        return gemm.linear(x, m.weight, m.bias)
     return torch.mm(x, m.weight.t()).add_(m.bias)
 
 
@@ -244,6 +248,8 @@ class EnsembleLinear(nn.Module):
             # the same dot products as multiply + sum. Forward and backward, this takes ~6 % off a
             # TD3 or SAC update at 256x256 (alternating in-process A/B, 30 pairs of 50 updates).
             return (x * w.transpose(1, 2)).sum(dim=-1, keepdim=True) + b
+        if gemm.uses_onednn(x, self.in_features, self.out_features):  # oneDNN, member by member (see gemm)
+            return gemm.ensemble_linear(x, w, b)
         # x @ w, then + b in place on the product (still in cache). baddbmm(b, x, w) gives the same
         # bits but first writes the broadcast bias into the fresh (n, B, out) output, which GEMM then
         # reads back: a 512 KB pass over memory that is cold inside an update at 256x256. With the

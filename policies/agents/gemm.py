@@ -1,0 +1,165 @@
+"""The GEMM behind every batched linear layer of the agents: torch's default or oneDNN's.
+
+On CPU, torch multiplies float32 matrices with MKL's ``sgemm``. MKL picks its kernels by CPU vendor,
+and on AMD processors it does not run its AVX-512 kernels: on the 2-vCPU AMD EPYC (Zen 5) dev VM a
+256x256x256 product takes ~240 us in MKL and ~115 us in oneDNN (2 threads), which torch also ships and
+which picks its kernels by instruction set. Both are IEEE float32 GEMMs: the results differ only in
+rounding (summation order), as between any two BLAS libraries.
+
+``backend()`` says which one the agents use:
+
+* ``"onednn"``: the batched layers (forward and backward) call oneDNN's matmul through
+  ``torch.ops.mkldnn._linear_pointwise``, for float32 CPU tensors; anything else (float64, CUDA)
+  goes through torch as before;
+* ``"torch"``: ``torch.mm`` / ``torch.bmm`` everywhere (MKL on CPU).
+
+The default, ``"auto"``, is oneDNN on a CPU whose vendor is not Intel (where MKL is at its best and
+what every earlier figure of this project on Intel was measured with), when torch has oneDNN. The
+environment variable ``TETHER_GEMM`` (``auto``, ``onednn`` or ``torch``) or :func:`set_backend`
+chooses. A seeded CPU run is reproducible for one backend (and thread count); the two backends give
+runs that differ in the last bits and then diverge, as runs on two machines do.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+
+import torch
+from torch.autograd.function import once_differentiable
+
+__all__ = ["BACKENDS", "backend", "ensemble_linear", "linear", "set_backend", "uses_onednn"]
+
+BACKENDS = ("auto", "onednn", "torch")
+
+
+def _find_linear_pointwise() -> object | None:
+    try:
+        return torch.ops.mkldnn._linear_pointwise.default
+    except (AttributeError, RuntimeError):  # a torch built without oneDNN
+        return None
+
+
+_LINEAR_POINTWISE = _find_linear_pointwise()
+
+
+def _cpu_vendor() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("vendor_id"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _resolve(choice: str) -> str:
+    if choice not in BACKENDS:
+        raise ValueError(f"GEMM backend must be one of {', '.join(BACKENDS)}, got {choice!r}")
+    onednn_ok = _LINEAR_POINTWISE is not None and torch.backends.mkldnn.is_available()
+    if choice == "onednn" and not onednn_ok:
+        raise RuntimeError("GEMM backend 'onednn' requested but this torch has no oneDNN (mkldnn) linear")
+    if choice == "auto":
+        return "onednn" if onednn_ok and "intel" not in _cpu_vendor().lower() else "torch"
+    return choice
+
+
+_backend = _resolve(os.environ.get("TETHER_GEMM", "auto").strip().lower() or "auto")
+
+
+def backend() -> str:
+    """``"onednn"`` or ``"torch"``: the GEMM the agents' batched layers use on CPU float32."""
+    return _backend
+
+
+def set_backend(choice: str) -> str:
+    """Choose the GEMM (``"auto"``, ``"onednn"`` or ``"torch"``); returns the one in use. Applies
+    to every later forward pass (a backward pass runs with the GEMM of its forward pass)."""
+    global _backend
+    _backend = _resolve(choice)
+    return _backend
+
+
+#: the smallest batch and layer width that go to oneDNN. Below it oneDNN's fixed cost per call
+#: (~50 us) outweighs its faster kernel: a (256, 4) x (4, 256) product takes ~70 us there against ~15
+#: in MKL, and the first layer (a few observation inputs) and the Q head stay on torch.
+MIN_DIM = 64
+
+
+def uses_onednn(x: torch.Tensor, in_features: int, out_features: int) -> bool:
+    """Whether a batched layer ``in_features -> out_features`` on ``x (..., B, in)`` runs on oneDNN:
+    the backend says so, ``x`` is float32 on the CPU and every GEMM dimension is >= MIN_DIM."""
+    return (_backend == "onednn" and x.dtype == torch.float32 and x.device.type == "cpu"
+            and min(x.shape[-2], in_features, out_features) >= MIN_DIM)
+
+
+def _mm_t(a: torch.Tensor, b_t: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """``a @ b_t.T (+ bias)`` in oneDNN, ``a (M, K)``, ``b_t (N, K)``.
+
+    oneDNN takes ``b_t`` row- or column-major as it is, but a strided ``a`` runs ~2x slower than a
+    copy would, and a ``b_t`` with other strides (the transposed observations of a packed replay
+    batch, stride (1, 9)) takes a generic path that is ~40x slower: both are made contiguous first.
+    """
+    if not (b_t.is_contiguous() or b_t.t().is_contiguous()):
+        b_t = b_t.contiguous()
+    return _LINEAR_POINTWISE(a.contiguous(), b_t, bias, "none", [], "")  # type: ignore[operator]
+
+
+class _OneDnnLinear(torch.autograd.Function):
+    """``y = x W^T + b`` with oneDNN's GEMM in the forward and the backward pass:
+    ``dL/dx = g W``, ``dL/dW = g^T x``, ``dL/db = sum_B g`` for ``g = dL/dy``."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        ctx.save_for_backward(x, weight)
+        return _mm_t(x, weight, bias)
+
+    @staticmethod
+    @once_differentiable  # a second derivative would have to differentiate oneDNN: refused by name
+    def backward(ctx, grad_y: torch.Tensor) -> tuple[torch.Tensor | None, ...]:  # type: ignore[override]
+        x, weight = ctx.saved_tensors
+        need_x, need_w, need_b = ctx.needs_input_grad
+        grad_x = _mm_t(grad_y, weight.t()) if need_x else None  # g W
+        grad_w = _mm_t(grad_y.t(), x.t()) if need_w else None  # g^T x
+        grad_b = grad_y.sum(0) if need_b else None
+        return grad_x, grad_w, grad_b
+
+
+class _OneDnnEnsembleLinear(torch.autograd.Function):
+    """``y_i = x_i W_i + b_i`` for each member ``i`` of an ensemble (``W (n, in, out)``, ``b (n, 1,
+    out)``, ``x (n, B, in)``), one oneDNN GEMM per member in both passes; the gradients come back in
+    the parameters' own shapes (per-member views would make autograd zero-fill a full-size gradient
+    per member and add them up)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        ctx.save_for_backward(x, weight)
+        return torch.stack([_mm_t(x[i], weight[i].t(), bias[i, 0]) for i in range(weight.shape[0])])
+
+    @staticmethod
+    @once_differentiable  # a second derivative would have to differentiate oneDNN: refused by name
+    def backward(ctx, grad_y: torch.Tensor) -> tuple[torch.Tensor | None, ...]:  # type: ignore[override]
+        x, weight = ctx.saved_tensors
+        need_x, need_w, need_b = ctx.needs_input_grad
+        n = weight.shape[0]
+        grad_x = torch.stack([_mm_t(grad_y[i], weight[i]) for i in range(n)]) if need_x else None  # g_i W_i^T
+        grad_w = torch.stack([_mm_t(x[i].t(), grad_y[i].t()) for i in range(n)]) if need_w else None  # x_i^T g_i
+        grad_b = grad_y.sum(1, keepdim=True) if need_b else None
+        return grad_x, grad_w, grad_b
+
+
+def ensemble_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``x @ weight + bias`` member by member, ``x (n, B, in)``, ``weight (n, in, out)``, ``bias (n, 1,
+    out)``, in oneDNN; callers check :func:`uses_onednn` first."""
+    if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad or bias.requires_grad):
+        return _OneDnnEnsembleLinear.apply(x, weight, bias)  # type: ignore[no-any-return]
+    return torch.stack([_mm_t(x[i], weight[i].t(), bias[i, 0]) for i in range(weight.shape[0])])
+
+
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``x @ weight.T + bias`` for ``x (B, in)``, ``weight (out, in)`` (a transposed view is fine),
+    ``bias (out,)``, in oneDNN (see the module doc); callers check :func:`uses_onednn` first."""
+    if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad or bias.requires_grad):
+        return _OneDnnLinear.apply(x, weight, bias)  # type: ignore[no-any-return]
+    return _mm_t(x, weight, bias)

@@ -1,0 +1,199 @@
+"""The agents' GEMM backend (policies/agents/gemm.py): oneDNN's float32 layers compute what torch's
+compute (values and every gradient, within float32 rounding of a float64 reference), the choice of
+backend is explicit and checked, and a seeded run is reproducible on either backend."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import torch
+
+from tether.policies.agents import TD3, TD3Config, gemm
+from tether.policies.agents.networks import QEnsemble, mlp
+from tether.policies.replay import Batch
+
+pytestmark = pytest.mark.skipif(
+    gemm._LINEAR_POINTWISE is None or not torch.backends.mkldnn.is_available(), reason="torch without oneDNN"
+)
+
+# float32 against a float64 reference: sums of ~100 products of O(1) terms
+RTOL, ATOL = 2e-4, 2e-5
+
+
+@pytest.fixture
+def onednn() -> Iterator[None]:
+    before = gemm.backend()
+    gemm.set_backend("onednn")
+    yield
+    gemm.set_backend(before)
+
+
+def _graph_names(t: torch.Tensor) -> set[str]:
+    """Names of every autograd node behind ``t``."""
+    seen: set[str] = set()
+    stack = [t.grad_fn]
+    visited = set()
+    while stack:
+        fn = stack.pop()
+        if fn is None or id(fn) in visited:
+            continue
+        visited.add(id(fn))
+        seen.add(type(fn).__name__)
+        stack.extend(f for f, _ in fn.next_functions)
+    return seen
+
+
+def test_mlp_on_onednn_matches_float64_in_values_and_gradients(onednn: None) -> None:
+    """Hidden layers wide enough for oneDNN (96, 128) go through it, forward and backward; the narrow
+    first and last layers stay on torch; the input gradient (the actor's path) is right too. The input
+    is a column slice of a packed batch (strided, as replay batches are)."""
+    torch.manual_seed(0)
+    net = mlp(70, (96, 128), 3)
+    packed = torch.randn(80, 150)
+    x = packed[:, 10:80].clone().requires_grad_()
+    x_strided = packed.clone().requires_grad_()
+    for inp, leaf in ((x, x), (x_strided[:, 10:80], x_strided)):
+        assert gemm.uses_onednn(inp, 70, 96) and not gemm.uses_onednn(inp, 128, 3)
+        y = net(inp)
+        assert "_OneDnnLinearBackward" in _graph_names(y)
+        net64 = mlp(70, (96, 128), 3).double()
+        net64.load_state_dict({k: v.double() for k, v in net.state_dict().items()})
+        x64 = inp.detach().double().requires_grad_()
+        y64 = torch.nn.Sequential.forward(net64, x64)
+        torch.testing.assert_close(y.double(), y64, rtol=RTOL, atol=ATOL)
+        w = torch.randn_like(y64)
+        grads = torch.autograd.grad((y * w.float()).sum(), [leaf, *net.parameters()])
+        grads64 = torch.autograd.grad((y64 * w).sum(), [x64, *net64.parameters()])
+        g_in = grads[0] if leaf is inp else grads[0][:, 10:80]
+        assert leaf is inp or float(grads[0][:, :10].abs().max()) == 0.0
+        torch.testing.assert_close(g_in.double(), grads64[0], rtol=RTOL, atol=ATOL)
+        for g, g64 in zip(grads[1:], grads64[1:], strict=True):
+            torch.testing.assert_close(g.double(), g64, rtol=RTOL, atol=ATOL)
+    with torch.no_grad():  # no-grad (target networks, evaluation) takes the same kernel
+        torch.testing.assert_close(net(x).double(), y64, rtol=RTOL, atol=ATOL)
+
+
+@pytest.mark.parametrize("member", [None, 0, 1])
+@pytest.mark.parametrize("detach_params", [False, True])
+def test_q_ensemble_on_onednn_matches_float64(onednn: None, member: int | None, detach_params: bool) -> None:
+    """The twin critics' wide layer, member by member in oneDNN: values, the parameters' gradients
+    (in their (n, in, out) shape; a member left out gets exactly zero) and the action gradient."""
+    torch.manual_seed(1)
+    ens = QEnsemble(10, 3, (96, 96), n=2)
+    obs = torch.randn(72, 10)
+    act = torch.randn(72, 3, requires_grad=True)
+    q = ens(obs, act, detach_params=detach_params, member=member)
+    assert "_OneDnnEnsembleLinearBackward" in _graph_names(q)
+
+    ens64 = QEnsemble(10, 3, (96, 96), n=2).double()
+    ens64.load_state_dict({k: v.double() for k, v in ens.state_dict().items()})
+    act64 = act.detach().double().requires_grad_()
+    q64 = ens64(obs.double(), act64, detach_params=detach_params, member=member)  # float64: torch's bmm
+    torch.testing.assert_close(q.double(), q64, rtol=RTOL, atol=ATOL)
+
+    w = torch.randn_like(q64)
+    params = [] if detach_params else list(ens.parameters())
+    params64 = [] if detach_params else list(ens64.parameters())
+    grads = torch.autograd.grad((q * w.float()).sum(), [act, *params])
+    grads64 = torch.autograd.grad((q64 * w).sum(), [act64, *params64])
+    for g, g64 in zip(grads, grads64, strict=True):
+        assert g.shape == g64.shape
+        torch.testing.assert_close(g.double(), g64, rtol=RTOL, atol=ATOL)
+    if member is not None and not detach_params:
+        assert all(float(g[1 - member].abs().max()) == 0.0 for g in grads[1:])
+
+
+def _batch(n: int, obs_dim: int, act_dim: int, seed: int) -> Batch:
+    g = torch.Generator().manual_seed(seed)
+    packed = torch.randn(n, 2 * obs_dim + act_dim + 2, generator=g)  # column views, as the replay buffer's
+    return Batch(packed[:, :obs_dim], packed[:, obs_dim : obs_dim + act_dim].clamp(-1, 1),
+                 packed[:, -2], packed[:, obs_dim + act_dim : -2], (packed[:, -1] > 1.5).float())
+
+
+def _td3(seed: int) -> TD3:
+    cfg = TD3Config(hidden_sizes=(96, 96), batch_size=80, learning_starts=0, buffer_size=100, policy_delay=2)
+    return TD3(5, 2, -np.ones(2), np.ones(2), cfg, seed=seed)
+
+
+def test_td3_updates_agree_across_backends_and_repeat_bit_for_bit() -> None:
+    """The same TD3 updates with torch's GEMM and with oneDNN's land on the same weights within float32
+    rounding; two runs on oneDNN from one seed are identical to the bit."""
+    before = gemm.backend()
+    try:
+        runs = {}
+        for name in ("torch", "onednn", "onednn"):
+            gemm.set_backend(name)
+            agent = _td3(seed=4)
+            for k in range(6):
+                agent.update(_batch(80, 5, 2, seed=k), metrics=False)
+            runs.setdefault(name, []).append(agent.state_dict())
+    finally:
+        gemm.set_backend(before)
+    a, b = runs["onednn"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    ref = runs["torch"][0]
+    for k in ("actor.net.2.weight", "critic.layers.1.weight", "critic_target.layers.1.weight"):
+        torch.testing.assert_close(a[k], ref[k], rtol=1e-4, atol=1e-5)
+    # really another kernel: at width 256 (several of its K blocks) the same critic on the same batch
+    # gives values that differ in the last bits (at 96 the two happen to sum in the same order)
+    torch.manual_seed(0)
+    critic, batch = QEnsemble(5, 2, (256, 256)), _batch(80, 5, 2, seed=0)
+    q = {}
+    try:
+        for name in ("torch", "onednn"):
+            gemm.set_backend(name)
+            with torch.no_grad():
+                q[name] = critic(batch.obs, batch.actions)
+    finally:
+        gemm.set_backend(before)
+    torch.testing.assert_close(q["onednn"], q["torch"], rtol=1e-5, atol=1e-6)
+    assert not torch.equal(q["onednn"], q["torch"])
+
+
+def test_backend_choice_is_explicit_and_checked(onednn: None) -> None:
+    assert gemm.backend() == "onednn"
+    with pytest.raises(ValueError, match="auto, onednn, torch"):
+        gemm.set_backend("mkl")
+    assert gemm.backend() == "onednn"  # a refused choice changes nothing
+    assert gemm.set_backend("torch") == "torch"
+    net = mlp(4, (96,), 96)
+    assert not gemm.uses_onednn(torch.zeros(80, 96), 96, 96)
+    assert "_OneDnnLinearBackward" not in _graph_names(net(torch.randn(80, 4)))
+    gemm.set_backend("onednn")
+    # float64, narrow layers and small batches stay on torch
+    assert not gemm.uses_onednn(torch.zeros(80, 96, dtype=torch.float64), 96, 96)
+    assert not gemm.uses_onednn(torch.zeros(8, 96), 96, 96)
+    assert not gemm.uses_onednn(torch.zeros(80, 96), 96, 1)
+    vendor = gemm._cpu_vendor().lower()
+    assert gemm.set_backend("auto") == ("torch" if "intel" in vendor else "onednn")
+
+
+@pytest.mark.parametrize(("value", "expect"), [("torch", "torch"), (" OneDNN ", "onednn")])
+def test_environment_variable_picks_the_backend(value: str, expect: str) -> None:
+    env = {**os.environ, "TETHER_GEMM": value}
+    out = subprocess.run([sys.executable, "-c", "from tether.policies.agents import gemm; print(gemm.backend())"],
+                         env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == expect
+
+
+def test_unknown_environment_backend_is_refused_by_name() -> None:
+    env = {**os.environ, "TETHER_GEMM": "blas"}
+    out = subprocess.run([sys.executable, "-c", "import tether.policies.agents"], env=env, capture_output=True,
+                         text=True)
+    assert out.returncode != 0
+    assert "GEMM backend must be one of auto, onednn, torch, got 'blas'" in out.stderr
+
+
+def test_second_derivative_is_refused_not_wrong(onednn: None) -> None:
+    """The oneDNN layers' backward is not itself differentiable: create_graph asks for what it cannot
+    give, and torch says so instead of returning a wrong (zero) second derivative."""
+    net = mlp(4, (96,), 96)
+    x = torch.randn(80, 4, requires_grad=True)
+    (g,) = torch.autograd.grad(net(x).square().sum(), [x], create_graph=True)
+    with pytest.raises(RuntimeError, match="once_differentiable|not differentiable|double backward"):
+        g.sum().backward()
