@@ -49,19 +49,19 @@ def _graph_names(t: torch.Tensor) -> set[str]:
 
 
 def test_mlp_on_onednn_matches_float64_in_values_and_gradients(onednn: None) -> None:
-    """Hidden layers wide enough for oneDNN (96, 128) go through it, forward and backward; the narrow
-    first and last layers stay on torch; the input gradient (the actor's path) is right too. The input
+    """Layers wide enough for oneDNN (300 -> 256 -> 320) go through it, forward and backward; the narrow
+    last layer stays on torch; the input gradient (the actor's path) is right too. The input
     is a column slice of a packed batch (strided, as replay batches are)."""
     torch.manual_seed(0)
-    net = mlp(70, (96, 128), 3)
-    packed = torch.randn(80, 150)
-    x = packed[:, 10:80].clone().requires_grad_()
+    net = mlp(300, (256, 320), 3)
+    packed = torch.randn(80, 400)
+    x = packed[:, 10:310].clone().requires_grad_()
     x_strided = packed.clone().requires_grad_()
-    for inp, leaf in ((x, x), (x_strided[:, 10:80], x_strided)):
-        assert gemm.uses_onednn(inp, 70, 96) and not gemm.uses_onednn(inp, 128, 3)
+    for inp, leaf in ((x, x), (x_strided[:, 10:310], x_strided)):
+        assert gemm.uses_onednn(inp, 300, 256) and not gemm.uses_onednn(inp, 320, 3)
         y = net(inp)
         assert "_OneDnnLinearBackward" in _graph_names(y)
-        net64 = mlp(70, (96, 128), 3).double()
+        net64 = mlp(300, (256, 320), 3).double()
         net64.load_state_dict({k: v.double() for k, v in net.state_dict().items()})
         x64 = inp.detach().double().requires_grad_()
         y64 = torch.nn.Sequential.forward(net64, x64)
@@ -69,7 +69,7 @@ def test_mlp_on_onednn_matches_float64_in_values_and_gradients(onednn: None) -> 
         w = torch.randn_like(y64)
         grads = torch.autograd.grad((y * w.float()).sum(), [leaf, *net.parameters()])
         grads64 = torch.autograd.grad((y64 * w).sum(), [x64, *net64.parameters()])
-        g_in = grads[0] if leaf is inp else grads[0][:, 10:80]
+        g_in = grads[0] if leaf is inp else grads[0][:, 10:310]
         assert leaf is inp or float(grads[0][:, :10].abs().max()) == 0.0
         torch.testing.assert_close(g_in.double(), grads64[0], rtol=RTOL, atol=ATOL)
         for g, g64 in zip(grads[1:], grads64[1:], strict=True):
@@ -84,13 +84,13 @@ def test_q_ensemble_on_onednn_matches_float64(onednn: None, member: int | None, 
     """The twin critics' wide layer, member by member in oneDNN: values, the parameters' gradients
     (in their (n, in, out) shape; a member left out gets exactly zero) and the action gradient."""
     torch.manual_seed(1)
-    ens = QEnsemble(10, 3, (96, 96), n=2)
+    ens = QEnsemble(10, 3, (256, 256), n=2)
     obs = torch.randn(72, 10)
     act = torch.randn(72, 3, requires_grad=True)
     q = ens(obs, act, detach_params=detach_params, member=member)
     assert "_OneDnnEnsembleLinearBackward" in _graph_names(q)
 
-    ens64 = QEnsemble(10, 3, (96, 96), n=2).double()
+    ens64 = QEnsemble(10, 3, (256, 256), n=2).double()
     ens64.load_state_dict({k: v.double() for k, v in ens.state_dict().items()})
     act64 = act.detach().double().requires_grad_()
     q64 = ens64(obs.double(), act64, detach_params=detach_params, member=member)  # float64: torch's bmm
@@ -116,43 +116,42 @@ def _batch(n: int, obs_dim: int, act_dim: int, seed: int) -> Batch:
 
 
 def _td3(seed: int) -> TD3:
-    cfg = TD3Config(hidden_sizes=(96, 96), batch_size=80, learning_starts=0, buffer_size=100, policy_delay=2)
+    cfg = TD3Config(hidden_sizes=(256, 256), batch_size=80, learning_starts=0, buffer_size=100, policy_delay=2)
     return TD3(5, 2, -np.ones(2), np.ones(2), cfg, seed=seed)
 
 
-def test_td3_updates_agree_across_backends_and_repeat_bit_for_bit() -> None:
-    """The same TD3 updates with torch's GEMM and with oneDNN's land on the same weights within float32
-    rounding; two runs on oneDNN from one seed are identical to the bit."""
+def test_td3_losses_agree_across_backends_and_runs_repeat_bit_for_bit() -> None:
+    """On the same TD3 agent and batch, torch's GEMM and oneDNN's give the same critic and actor
+    gradients within float32 rounding (values that differ in the last bits: really another kernel);
+    two 6-update runs on oneDNN from one seed end on identical weights, optimiser moments included.
+    (Weights after Adam steps are not compared across backends: Adam moves a weight whose gradient is
+    ~0 by ~lr whatever the sign a rounding gives it.)"""
     before = gemm.backend()
-    try:
-        runs = {}
-        for name in ("torch", "onednn", "onednn"):
-            gemm.set_backend(name)
-            agent = _td3(seed=4)
-            for k in range(6):
-                agent.update(_batch(80, 5, 2, seed=k), metrics=False)
-            runs.setdefault(name, []).append(agent.state_dict())
-    finally:
-        gemm.set_backend(before)
-    a, b = runs["onednn"]
-    assert all(torch.equal(a[k], b[k]) for k in a)
-    ref = runs["torch"][0]
-    for k in ("actor.net.2.weight", "critic.layers.1.weight", "critic_target.layers.1.weight"):
-        torch.testing.assert_close(a[k], ref[k], rtol=1e-4, atol=1e-5)
-    # really another kernel: at width 256 (several of its K blocks) the same critic on the same batch
-    # gives values that differ in the last bits (at 96 the two happen to sum in the same order)
-    torch.manual_seed(0)
-    critic, batch = QEnsemble(5, 2, (256, 256)), _batch(80, 5, 2, seed=0)
-    q = {}
+    agent, batch = _td3(seed=4), _batch(80, 5, 2, seed=0)
+    y = torch.randn(80)
+    out: dict[str, list[torch.Tensor]] = {}
     try:
         for name in ("torch", "onednn"):
             gemm.set_backend(name)
-            with torch.no_grad():
-                q[name] = critic(batch.obs, batch.actions)
+            q = agent.critic(batch.obs, batch.actions)
+            critic_grads = torch.autograd.grad((q - y).square().mean(dim=1).sum(), list(agent.critic.parameters()))
+            actor_loss = -agent.critic(batch.obs, agent.actor(batch.obs), detach_params=True, member=0).mean()
+            actor_grads = torch.autograd.grad(actor_loss, list(agent.actor.parameters()))
+            out[name] = [q.detach(), *critic_grads, *actor_grads]
+        runs = []
+        gemm.set_backend("onednn")
+        for _ in range(2):
+            agent = _td3(seed=4)
+            for k in range(6):
+                agent.update(_batch(80, 5, 2, seed=k), metrics=False)
+            runs.append(agent.state_dict())
     finally:
         gemm.set_backend(before)
-    torch.testing.assert_close(q["onednn"], q["torch"], rtol=1e-5, atol=1e-6)
-    assert not torch.equal(q["onednn"], q["torch"])
+    assert not torch.equal(out["onednn"][0], out["torch"][0])
+    for a, b in zip(out["onednn"], out["torch"], strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5 * float(b.abs().max()))
+    assert runs[0].keys() == runs[1].keys()
+    assert all(torch.equal(runs[0][k], runs[1][k]) for k in runs[0])
 
 
 def test_backend_choice_is_explicit_and_checked(onednn: None) -> None:
@@ -161,14 +160,17 @@ def test_backend_choice_is_explicit_and_checked(onednn: None) -> None:
         gemm.set_backend("mkl")
     assert gemm.backend() == "onednn"  # a refused choice changes nothing
     assert gemm.set_backend("torch") == "torch"
-    net = mlp(4, (96,), 96)
-    assert not gemm.uses_onednn(torch.zeros(80, 96), 96, 96)
+    net = mlp(4, (256,), 256)
+    assert not gemm.uses_onednn(torch.zeros(80, 256), 256, 256)
     assert "_OneDnnLinearBackward" not in _graph_names(net(torch.randn(80, 4)))
     gemm.set_backend("onednn")
+    assert gemm.uses_onednn(torch.zeros(80, 256), 256, 256)
+    assert "_OneDnnLinearBackward" in _graph_names(net(torch.randn(80, 4)))
     # float64, narrow layers and small batches stay on torch
-    assert not gemm.uses_onednn(torch.zeros(80, 96, dtype=torch.float64), 96, 96)
-    assert not gemm.uses_onednn(torch.zeros(8, 96), 96, 96)
-    assert not gemm.uses_onednn(torch.zeros(80, 96), 96, 1)
+    assert not gemm.uses_onednn(torch.zeros(80, 256, dtype=torch.float64), 256, 256)
+    assert not gemm.uses_onednn(torch.zeros(8, 256), 256, 256)
+    assert not gemm.uses_onednn(torch.zeros(80, 256), 256, 1)
+    assert not gemm.uses_onednn(torch.zeros(80, 128), 128, 128)
     vendor = gemm._cpu_vendor().lower()
     assert gemm.set_backend("auto") == ("torch" if "intel" in vendor else "onednn")
 
@@ -192,7 +194,7 @@ def test_unknown_environment_backend_is_refused_by_name() -> None:
 def test_second_derivative_is_refused_not_wrong(onednn: None) -> None:
     """The oneDNN layers' backward is not itself differentiable: create_graph asks for what it cannot
     give, and torch says so instead of returning a wrong (zero) second derivative."""
-    net = mlp(4, (96,), 96)
+    net = mlp(4, (256,), 256)
     x = torch.randn(80, 4, requires_grad=True)
     (g,) = torch.autograd.grad(net(x).square().sum(), [x], create_graph=True)
     with pytest.raises(RuntimeError, match="once_differentiable|not differentiable|double backward"):

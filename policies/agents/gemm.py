@@ -81,17 +81,20 @@ def set_backend(choice: str) -> str:
     return _backend
 
 
-#: the smallest batch and layer width that go to oneDNN. Below it oneDNN's fixed cost per call
-#: (~50 us) outweighs its faster kernel: a (256, 4) x (4, 256) product takes ~70 us there against ~15
-#: in MKL, and the first layer (a few observation inputs) and the Q head stay on torch.
-MIN_DIM = 64
+#: the narrowest layer and the smallest batch that go to oneDNN. Narrower, the copies and the Python
+#: autograd node around each oneDNN call outweigh its faster kernel: forward + backward of a 2-layer
+#: MLP and twin critics at batch 256 took 0.6-0.9x torch's time at widths 64-128 and 1.2-1.4x less at
+#: 256 (this Zen 5 VM, 1 and 2 threads). So the first layer (a few observation inputs), the Q head and
+#: the 64-wide networks of the shipped Panda policy stay on torch.
+MIN_WIDTH = 256
+MIN_BATCH = 64
 
 
 def uses_onednn(x: torch.Tensor, in_features: int, out_features: int) -> bool:
     """Whether a batched layer ``in_features -> out_features`` on ``x (..., B, in)`` runs on oneDNN:
-    the backend says so, ``x`` is float32 on the CPU and every GEMM dimension is >= MIN_DIM."""
+    the backend says so, ``x`` is float32 on the CPU, both widths are >= MIN_WIDTH and ``B`` >= MIN_BATCH."""
     return (_backend == "onednn" and x.dtype == torch.float32 and x.device.type == "cpu"
-            and min(x.shape[-2], in_features, out_features) >= MIN_DIM)
+            and min(in_features, out_features) >= MIN_WIDTH and x.shape[-2] >= MIN_BATCH)
 
 
 def _mm_t(a: torch.Tensor, b_t: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
