@@ -407,11 +407,17 @@ def train_run(cfg: RunConfig, out_dir: str | os.PathLike[str], *, resume: bool =
 def export_artifact(out: Path, agent: Any, robot: Any, env: TetherEnv, cfg: RunConfig, summary: dict[str, Any],
                     command: Sequence[str] | None) -> None:
     """The artifact's two files into ``out`` (written next to it first, then moved in: weights, then manifest)."""
+    import torch
+
+    from .agents import gemm
+
     extra = {
         "task": cfg.task.to_dict(),
         "train": {"command": list(command) if command else None, "steps": summary["steps"],
                   "wall_s": round(summary["wall_s"], 1), "seed": cfg.seed, "stopped": summary["stopped"],
-                  "last_eval": _jsonable(summary["last_eval"])},
+                  "last_eval": _jsonable(summary["last_eval"]),
+                  # what a bit-for-bit rerun needs besides the seed (see policies/agents/gemm.py)
+                  "gemm": gemm.backend(), "torch_threads": torch.get_num_threads()},
     }
     out.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".artifact-", dir=out))

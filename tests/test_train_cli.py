@@ -153,7 +153,11 @@ def test_keep_best_ships_the_best_evaluation(tmp_path, capsys) -> None:
         evals = [(float(r["success_rate"]), float(r["mean_return"]), int(r["step"])) for r in csv.DictReader(f)]
     assert summary["artifact_step"] == max(evals)[2]
     assert (out / "policy.safetensors").read_bytes() == (out / "best" / "policy.safetensors").read_bytes()
-    assert load_artifact(out).manifest["extra"]["train"]["steps"] == max(evals)[2]
+    train_meta = load_artifact(out).manifest["extra"]["train"]
+    assert train_meta["steps"] == max(evals)[2]
+    from tether.policies.agents import gemm
+
+    assert train_meta["gemm"] == gemm.backend() and train_meta["torch_threads"] >= 1  # for a bit-for-bit rerun
 
 
 def test_train_and_eval_track_with_ddpg_and_randomisation(tmp_path, capsys) -> None:
