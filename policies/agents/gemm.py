@@ -129,6 +129,13 @@ class _OneDnnLinear(torch.autograd.Function):
         return grad_x, grad_w, grad_b
 
 
+def _stack_grads(members: list[torch.Tensor]) -> torch.Tensor:
+    """``torch.stack(members)`` for a backward pass's gradients; one member (TD3's actor loss through
+    Q1) is a view, not a copy. (Not for a forward output: the critics apply ReLU in place on it,
+    which autograd refuses on a view made inside a Function.)"""
+    return members[0].unsqueeze(0) if len(members) == 1 else torch.stack(members)
+
+
 class _OneDnnEnsembleLinear(torch.autograd.Function):
     """``y_i = x_i W_i + b_i`` for each member ``i`` of an ensemble (``W (n, in, out)``, ``b (n, 1,
     out)``, ``x (n, B, in)``), one oneDNN GEMM per member in both passes; the gradients come back in
@@ -146,8 +153,8 @@ class _OneDnnEnsembleLinear(torch.autograd.Function):
         x, weight = ctx.saved_tensors
         need_x, need_w, need_b = ctx.needs_input_grad
         n = weight.shape[0]
-        grad_x = torch.stack([_mm_t(grad_y[i], weight[i]) for i in range(n)]) if need_x else None  # g_i W_i^T
-        grad_w = torch.stack([_mm_t(x[i].t(), grad_y[i].t()) for i in range(n)]) if need_w else None  # x_i^T g_i
+        grad_x = _stack_grads([_mm_t(grad_y[i], weight[i]) for i in range(n)]) if need_x else None  # g_i W_i^T
+        grad_w = _stack_grads([_mm_t(x[i].t(), grad_y[i].t()) for i in range(n)]) if need_w else None  # x_i^T g_i
         grad_b = grad_y.sum(1, keepdim=True) if need_b else None
         return grad_x, grad_w, grad_b
 
