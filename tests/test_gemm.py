@@ -21,7 +21,7 @@ pytestmark = pytest.mark.skipif(
     gemm._LINEAR_POINTWISE is None or not torch.backends.mkldnn.is_available(), reason="torch without oneDNN"
 )
 
-# float32 against a float64 reference: sums of ~100 products of O(1) terms
+# float32 against a float64 reference: sums of ~300 products of O(1) terms
 RTOL, ATOL = 2e-4, 2e-5
 
 
