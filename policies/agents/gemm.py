@@ -129,6 +129,17 @@ class _OneDnnLinear(torch.autograd.Function):
         return grad_x, grad_w, grad_b
 
 
+def _member_products(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``stack_i (x_i W_i + b_i)``: the ensemble's forward pass, one oneDNN GEMM per member."""
+    return torch.stack([_mm_t(x[i], weight[i].t(), bias[i, 0]) for i in range(weight.shape[0])])
+
+
+def _tracks_grad(*tensors: torch.Tensor) -> bool:
+    """Whether autograd must see this call (else the layer calls oneDNN directly: target networks,
+    evaluation)."""
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
 def _stack_grads(members: list[torch.Tensor]) -> torch.Tensor:
     """``torch.stack(members)`` for a backward pass's gradients; one member (TD3's actor loss through
     Q1) is a view, not a copy. (Not for a forward output: the critics apply ReLU in place on it,
@@ -145,7 +156,7 @@ class _OneDnnEnsembleLinear(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
         ctx.save_for_backward(x, weight)
-        return torch.stack([_mm_t(x[i], weight[i].t(), bias[i, 0]) for i in range(weight.shape[0])])
+        return _member_products(x, weight, bias)
 
     @staticmethod
     @once_differentiable  # a second derivative would have to differentiate oneDNN: refused by name
@@ -162,14 +173,14 @@ class _OneDnnEnsembleLinear(torch.autograd.Function):
 def ensemble_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
     """``x @ weight + bias`` member by member, ``x (n, B, in)``, ``weight (n, in, out)``, ``bias (n, 1,
     out)``, in oneDNN; callers check :func:`uses_onednn` first."""
-    if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad or bias.requires_grad):
+    if _tracks_grad(x, weight, bias):
         return _OneDnnEnsembleLinear.apply(x, weight, bias)  # type: ignore[no-any-return]
-    return torch.stack([_mm_t(x[i], weight[i].t(), bias[i, 0]) for i in range(weight.shape[0])])
+    return _member_products(x, weight, bias)
 
 
 def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
     """``x @ weight.T + bias`` for ``x (B, in)``, ``weight (out, in)`` (a transposed view is fine),
     ``bias (out,)``, in oneDNN (see the module doc); callers check :func:`uses_onednn` first."""
-    if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad or bias.requires_grad):
+    if _tracks_grad(x, weight, bias):
         return _OneDnnLinear.apply(x, weight, bias)  # type: ignore[no-any-return]
     return _mm_t(x, weight, bias)
