@@ -8,10 +8,15 @@
 safety knows nothing about MuJoCo or CAN: it sees a Pinocchio model and states.
 """
 
-from .config import STOP_CAUSES, SafetyConfig
+from .cartesian import SafetyPlanes, TcpSpeedLimit
+from .config import STOP_CAUSES, SafetyConfig, SafetyPlane
 from .constraints import (
+    Bounds,
     CollisionRows,
+    JointConstraint,
     PositionBarrier,
+    RowConstraint,
+    Rows,
     SelfCollisionBarrier,
     TickState,
     TorqueLimit,
@@ -23,14 +28,21 @@ from .layer import SafeCommand, SafetyLayer, SafetyReport, StopState
 
 __all__ = [
     "STOP_CAUSES",
+    "Bounds",
     "CollisionRows",
+    "JointConstraint",
     "PositionBarrier",
+    "RowConstraint",
+    "Rows",
     "SafeCommand",
     "SafetyConfig",
     "SafetyLayer",
+    "SafetyPlane",
+    "SafetyPlanes",
     "SafetyReport",
     "SelfCollisionBarrier",
     "StopState",
+    "TcpSpeedLimit",
     "TickState",
     "TorqueLimit",
     "TorqueRateLimit",

@@ -24,6 +24,43 @@ STOP_CAUSES = ("invalid_command", "invalid_state", "watchdog", "infeasible", "ou
 
 
 @dataclass(frozen=True)
+class SafetyPlane:
+    """A Cartesian safety plane (base frame): the points ``frames`` (frame origins; empty: the
+    end-effector frame and the elbow and wrist links) stay ``margin`` m on the side of ``normal``
+    of the plane through ``point``."""
+
+    point: tuple[float, float, float]  # m
+    normal: tuple[float, float, float]  # toward the safe side (any length > 0)
+    name: str = "plane"
+    frames: tuple[str, ...] = ()
+    margin: float = 0.02  # m
+
+    def __post_init__(self) -> None:
+        key = f"safety.planes.{self.name}"
+        for what in ("point", "normal"):
+            v = getattr(self, what)
+            if (not isinstance(v, tuple | list) or len(v) != 3
+                    or not all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v)):
+                raise ConfigError(f"{key}.{what}", f"{v!r} must be 3 finite numbers (m)")
+            object.__setattr__(self, what, tuple(float(x) for x in v))
+        if math.hypot(*self.normal) < 1e-9:
+            raise ConfigError(f"{key}.normal", "must not be zero")
+        if not isinstance(self.name, str) or not self.name or ":" in self.name:
+            raise ConfigError("safety.planes.name", f"{self.name!r} must be a non-empty name without ':'")
+        if not isinstance(self.frames, tuple | list) or not all(isinstance(f, str) and f for f in self.frames):
+            raise ConfigError(f"{key}.frames", f"{self.frames!r} must be a list of frame names")
+        object.__setattr__(self, "frames", tuple(self.frames))
+        if (not isinstance(self.margin, int | float) or isinstance(self.margin, bool) or not math.isfinite(self.margin)
+                or self.margin < 0):
+            raise ConfigError(f"{key}.margin", f"{self.margin!r} must be a non-negative distance (m)")
+
+    @property
+    def unit_normal(self) -> tuple[float, float, float]:
+        n = math.hypot(*self.normal)
+        return (self.normal[0] / n, self.normal[1] / n, self.normal[2] / n)
+
+
+@dataclass(frozen=True)
 class SafetyConfig:
     """Parameters of :class:`tether.safety.SafetyLayer` (units in each comment)."""
 
@@ -73,6 +110,12 @@ class SafetyConfig:
     #: Tolerances before a state counts as outside the safe set (and the layer stops).
     position_tolerance: float = 1e-3  # rad (m)
     velocity_tolerance: float = 0.02  # fraction of v_max
+    #: Cartesian safety planes (``[[safety.planes]]`` tables: point, normal, name, frames, margin).
+    planes: tuple[SafetyPlane, ...] = ()
+    #: m/s: the end effector's linear speed limit (None = no limit).
+    tcp_speed_max: float | None = None
+    #: the frame whose speed ``tcp_speed_max`` limits (None = the robot's end-effector frame).
+    tcp_frame: str | None = None
     #: IEC 60204-1 stop category per cause (0 torque off + brakes, 1 brake then off, 2 brake then hold).
     stop_category: dict[str, int] = field(default_factory=lambda: {
         "invalid_command": 2, "invalid_state": 1, "watchdog": 1, "infeasible": 2,
@@ -111,6 +154,15 @@ class SafetyConfig:
                               "must be larger than collision_min_distance")
         if not isinstance(self.collision_max_pairs, int) or self.collision_max_pairs < 1:
             raise ConfigError("safety.collision_max_pairs", f"{self.collision_max_pairs!r} must be an integer >= 1")
+        nonneg("tcp_speed_max", self.tcp_speed_max, allow_none=True, positive=True)
+        if self.tcp_frame is not None and (not isinstance(self.tcp_frame, str) or not self.tcp_frame):
+            raise ConfigError("safety.tcp_frame", f"{self.tcp_frame!r} must be a frame name")
+        if not isinstance(self.planes, tuple | list) or not all(isinstance(p, SafetyPlane) for p in self.planes):
+            raise ConfigError("safety.planes", "expected a list of SafetyPlane")
+        object.__setattr__(self, "planes", tuple(self.planes))
+        plane_names = [p.name for p in self.planes]
+        if len(set(plane_names)) != len(plane_names):
+            raise ConfigError("safety.planes.name", f"plane names must differ, got {plane_names}")
         rate = self.torque_rate_max
         if rate is not None:
             vals = rate if isinstance(rate, tuple | list) else (rate,)
@@ -135,6 +187,8 @@ class SafetyConfig:
                 raise ConfigError(f"safety.{k}", f"unknown key (allowed: {', '.join(sorted(names))})", source)
         if isinstance(data.get("torque_rate_max"), list):
             data["torque_rate_max"] = tuple(data["torque_rate_max"])
+        if "planes" in data:
+            data["planes"] = _planes(data["planes"], source)
         if "stop_category" in data and not isinstance(data["stop_category"], dict):
             raise ConfigError("safety.stop_category", "expected a table cause = category", source)
         try:
@@ -157,3 +211,26 @@ class SafetyConfig:
 
     def with_(self, **changes: Any) -> SafetyConfig:
         return replace(self, **changes)
+
+
+def _planes(raw: object, source: str | None) -> tuple[SafetyPlane, ...]:
+    """``[[safety.planes]]`` tables as SafetyPlanes (named plane0, plane1, ... unless named)."""
+    if not isinstance(raw, list):
+        raise ConfigError("safety.planes", "expected a list of tables ([[safety.planes]])", source)
+    keys = {f.name for f in fields(SafetyPlane)}
+    out = []
+    for i, table in enumerate(raw):
+        if not isinstance(table, dict):
+            raise ConfigError(f"safety.planes[{i}]", "expected a table", source)
+        unknown = sorted(set(table) - keys)
+        if unknown:
+            raise ConfigError(f"safety.planes[{i}].{unknown[0]}", f"unknown key (allowed: {', '.join(sorted(keys))})",
+                              source)
+        missing = [k for k in ("point", "normal") if k not in table]
+        if missing:
+            raise ConfigError(f"safety.planes[{i}].{missing[0]}", "missing", source)
+        try:
+            out.append(SafetyPlane(**{"name": f"plane{i}", **table}))
+        except ConfigError as exc:
+            raise ConfigError(exc.key, exc.problem, source) from None
+    return tuple(out)

@@ -25,6 +25,7 @@ once (:func:`tether.safety.kernels.braking_parameters`).
 from __future__ import annotations
 
 import ctypes
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
@@ -57,78 +58,168 @@ class TickState:
     jump: np.ndarray  # most the acceleration can change in one tick within the rate box (rad/s^2)
     frac: float = 1.0  # the braking fraction a and jerk were planned with (a / frac: all the limits give)
     h_rigid: np.ndarray | None = None  # C dq + g alone (h without the joints' damping and friction)
+    qdd_unknown: np.ndarray | None = None  # rad/s^2 the model cannot predict (friction at rest), per joint
 
 
-class TorqueLimit:
+class Bounds:
+    """The bounds the joint constraints build at one tick: the box ``lo <= tau <= hi`` (Nm) and
+    ``qlo <= qdd <= qhi`` (rad/s^2), each side with the name id of the constraint that set it
+    (``ids`` rows: lo, hi, qlo, qhi; -1: none). Rewritten every tick (kernels.dynamics_terms
+    empties it, then each constraint tightens it)."""
+
+    def __init__(self, nv: int) -> None:
+        self.values = np.empty((4, nv))
+        self.ids = np.full((4, nv), -1, dtype=np.int64)
+        self.lo, self.hi, self.qlo, self.qhi = self.values
+
+
+class JointConstraint(ABC):
+    """A constraint that bounds each joint's torque (``acts_on = "torque"``) or acceleration
+    (``"acceleration"``) from both sides; named ``kind:joint:lower|upper``. ``name_base`` is the id of
+    its first name in the layer's list (set by the layer)."""
+
+    kind = ""
+    acts_on = "acceleration"
+    name_base = 0
+
+    def names(self, joint_names: tuple[str, ...]) -> tuple[str, ...]:
+        return tuple(f"{self.kind}:{j}:{side}" for j in joint_names for side in ("lower", "upper"))
+
+    @abstractmethod
+    def tighten(self, s: TickState, b: Bounds, full: bool = False) -> int:
+        """Intersect ``b`` with this constraint's bounds at ``s``; ``full``: with all the braking the
+        limits give (no planning headroom, no robust tightening: what must hold before a miss counts
+        as infeasible). Returns the first joint already outside the safe set (-1: none)."""
+
+    def outside_reason(self, s: TickState, joint: int, joint_names: tuple[str, ...]) -> str:
+        return f"{joint_names[joint]} outside {self.kind} limits"
+
+    def bounds(self, s: TickState) -> tuple[np.ndarray, np.ndarray]:
+        """This constraint's bounds alone at ``s`` (on tau or on qdd): :meth:`tighten` on an empty box."""
+        b = Bounds(len(s.dq))
+        b.values[0::2] = -np.inf
+        b.values[1::2] = np.inf
+        self.tighten(s, b)
+        return (b.lo, b.hi) if self.acts_on == "torque" else (b.qlo, b.qhi)
+
+
+class TorqueLimit(JointConstraint):
     """|tau| <= tau_max (Nm): the effort limits times derating, exactly."""
 
     kind = "torque"
+    acts_on = "torque"
 
     def __init__(self, tau_max: np.ndarray) -> None:
         self.tau_max = np.asarray(tau_max, dtype=float)
         self._lo = -self.tau_max
 
-    def bounds(self, s: TickState) -> tuple[np.ndarray, np.ndarray]:
-        return self._lo, self.tau_max
+    def tighten(self, s: TickState, b: Bounds, full: bool = False) -> int:
+        kernels.tighten_box(self._lo, self.tau_max, b.lo, b.hi, b.ids[0], b.ids[1], self.name_base)
+        return -1
 
 
-class TorqueRateLimit:
+class TorqueRateLimit(JointConstraint):
     """|tau - tau_prev| <= rate_max * dt (rate_max in Nm/s)."""
 
     kind = "torque_rate"
+    acts_on = "torque"
 
     def __init__(self, rate_max: np.ndarray) -> None:
         self.rate_max = np.asarray(rate_max, dtype=float)
 
-    def bounds(self, s: TickState) -> tuple[np.ndarray, np.ndarray]:
-        step = self.rate_max * s.dt
-        return s.tau_prev - step, s.tau_prev + step
+    def tighten(self, s: TickState, b: Bounds, full: bool = False) -> int:
+        kernels.tighten_rate_box(s.tau_prev, self.rate_max, s.dt, b.lo, b.hi, b.ids[0], b.ids[1], self.name_base)
+        return -1
 
 
-class PositionBarrier:
+class PositionBarrier(JointConstraint):
     """Keeps each bounded joint inside [q_min, q_max] (rad or m) by braking early enough, with the
-    deceleration the torque limits leave at the current state (so a fast joint starts in time)."""
+    deceleration the torque limits leave at the current state (so a fast joint starts in time).
+    A position more than ``tolerance`` past a limit is outside the safe set."""
 
     kind = "position"
 
-    def __init__(self, q_min: np.ndarray, q_max: np.ndarray) -> None:
+    def __init__(self, q_min: np.ndarray, q_max: np.ndarray, tolerance: float = 1e-3) -> None:
         self.q_min = np.asarray(q_min, dtype=float)
         self.q_max = np.asarray(q_max, dtype=float)
+        self.tolerance = float(tolerance)
+        self._no_unknown = np.zeros(len(self.q_min))
 
-    def bounds(self, s: TickState) -> tuple[np.ndarray, np.ndarray]:
-        return kernels.position_bounds(s.positions, s.dq, s.qdd_prev, self.q_min, self.q_max, s.a_brake,
-                                       s.jerk, s.jump, s.dt)
+    def tighten(self, s: TickState, b: Bounds, full: bool = False) -> int:
+        unknown = self._no_unknown if full or s.qdd_unknown is None else s.qdd_unknown
+        return kernels.tighten_position(s.positions, s.dq, s.qdd_prev, self.q_min, self.q_max, s.a_brake, s.jerk,
+                                        s.frac if full else 1.0, s.jump, s.dt, unknown, b.qlo, b.qhi, b.ids[2],
+                                        b.ids[3], self.name_base, self.tolerance)
+
+    def outside_reason(self, s: TickState, joint: int, joint_names: tuple[str, ...]) -> str:
+        return (f"{joint_names[joint]} at {s.positions[joint]:.4f} outside "
+                f"[{self.q_min[joint]:.4f}, {self.q_max[joint]:.4f}]")
 
 
-class VelocityBarrier:
+class VelocityBarrier(JointConstraint):
     """|dq| <= v_max (rad/s): the acceleration must be able to ramp to zero (at the planned jerk)
-    before the velocity reaches its limit (see :func:`tether.safety.kernels.velocity_bound`)."""
+    before the velocity reaches ``v_plan`` (<= v_max: a reserve for the one-tick prediction
+    error; see :func:`tether.safety.kernels.velocity_bound`). Faster than ``v_max (1 +
+    tolerance)`` is outside the safe set."""
 
     kind = "velocity"
 
-    def __init__(self, v_max: np.ndarray) -> None:
+    def __init__(self, v_max: np.ndarray, v_plan: np.ndarray | None = None, tolerance: float = 0.02) -> None:
         self.v_max = np.asarray(v_max, dtype=float)
+        self.v_plan = self.v_max if v_plan is None else np.asarray(v_plan, dtype=float)
+        self.tolerance = float(tolerance)
+        self._no_unknown = np.zeros(len(self.v_max))
 
-    def bounds(self, s: TickState) -> tuple[np.ndarray, np.ndarray]:
-        return kernels.velocity_bounds(s.dq, self.v_max, s.jerk, s.dt)
+    def tighten(self, s: TickState, b: Bounds, full: bool = False) -> int:
+        unknown = self._no_unknown if full or s.qdd_unknown is None else s.qdd_unknown
+        return kernels.tighten_velocity(s.dq, self.v_plan, self.v_max, s.jerk, s.frac if full else 1.0, s.dt,
+                                        unknown, b.qlo, b.qhi, b.ids[2], b.ids[3], self.name_base, self.tolerance)
+
+    def outside_reason(self, s: TickState, joint: int, joint_names: tuple[str, ...]) -> str:
+        return f"{joint_names[joint]} at {s.dq[joint]:.3f} rad/s beyond v_max {self.v_max[joint]:.3f}"
 
 
 @dataclass
-class CollisionRows:
-    """Rows G tau <= h of the self-collision barrier, one per constrained pair."""
+class Rows:
+    """Rows G tau <= h of a row constraint (self-collision, safety planes, TCP speed), one per
+    constrained distance or speed."""
 
     G: np.ndarray  # (m, nv)
     h: np.ndarray  # (m,)
-    pairs: np.ndarray  # (m,) pair indices into robot.collision.pairs
+    pairs: np.ndarray  # (m,) the constraint's own index of each row (a pair, a plane's frame, ...)
     scale: np.ndarray  # (m,) planned braking deceleration of each row (m/s^2), to measure a miss
-    # The same rows with all the braking the limits give (no planning headroom), keeping the pairs
-    # FULL_CLEARANCE_FRACTION x their clearance apart: what the layer checks before it calls a miss
-    # infeasible. h_full (m,), t_full: how long that braking takes to end each pair's approach (s),
-    # room: the distance each pair has left to the full rows' distance (m). (None: not computed,
-    # the rows have no full form: a miss of them is infeasible.)
+    # The same rows with all the braking the limits give (no planning headroom), keeping
+    # FULL_CLEARANCE_FRACTION x their clearance: what the layer checks before it calls a miss
+    # infeasible. h_full (m,), t_full: how long that braking takes to end each row's approach (s),
+    # room: the distance each row has left to the full rows' distance (m; 0: a miss always counts).
+    # (None: the rows have no full form: a miss of them is infeasible.)
     h_full: np.ndarray | None = None
     t_full: np.ndarray | None = None
     room: np.ndarray | None = None
+
+
+#: the self-collision barrier's rows (the name the layer's callers know them by)
+CollisionRows = Rows
+
+
+class RowConstraint(ABC):
+    """A constraint that returns rows G tau <= h (:class:`Rows`) at each tick. ``names`` lists
+    what it can report; ``row_name_ids[rows.pairs[r]] + name_base`` names row r."""
+
+    kind = ""
+    name_base = 0
+    names: tuple[str, ...] = ()
+    row_name_ids: np.ndarray = np.zeros(0, dtype=np.int64)
+
+    @abstractmethod
+    def rows(self, s: TickState, data: pin.Data) -> Rows:
+        """The rows at ``s``; ``data`` holds ``pin.computeAllTerms`` at (s.q, s.dq) (placements,
+        joint Jacobians and their time variation). Valid for this tick."""
+
+    def outside_reason(self, s: TickState) -> str | None:
+        """Why the state is already outside this constraint's safe set (None: inside), from the
+        last :meth:`rows` call's terms."""
+        return None
 
 
 #: a missed collision row is infeasible only if full braking cannot keep the pair this fraction of
@@ -243,7 +334,58 @@ def placement_block(model: pin.Model, gm: pin.GeometryModel, gd: pin.GeometryDat
     return block if _equals_getters(model, gm, gd, configurations, block, getters, distances=False) else None
 
 
-class SelfCollisionBarrier:
+def joint_placement_block(model: pin.Model, data: pin.Data,
+                          configurations: Iterable[np.ndarray]) -> np.ndarray | None:
+    """A read-only ``(joints, PLACEMENT_FIELDS)`` numpy view of ``data.oMi``, the joints' world
+    placements, in the memory Pinocchio writes them to (as :func:`placement_block` for the
+    geometries, and checked the same way: layout, then every entry equal to the getters' after
+    ``pin.forwardKinematics`` at each configuration given); None where it has another layout.
+    The view is valid while ``data`` lives."""
+    n = model.njoints
+    if n < 1 or len(data.oMi) != n:
+        return None
+    rot = [int(data.oMi[i].rotation.__array_interface__["data"][0]) for i in range(n)]
+    trans = [int(data.oMi[i].translation.__array_interface__["data"][0]) for i in range(n)]
+    stride = rot[1] - rot[0] if n > 1 else 8 * PLACEMENT_FIELDS
+    if (stride < 8 * PLACEMENT_FIELDS or stride % 8 or np.any(np.diff(rot) != stride)
+            or any(t - r != 72 for r, t in zip(rot, trans, strict=True))):
+        return None
+    block = _strided_view(rot[0], n, stride, PLACEMENT_FIELDS)
+    checked = 0
+    for q in configurations:
+        pin.forwardKinematics(model, data, q)
+        getters = np.array([[*data.oMi[i].rotation.ravel(order="F"), *data.oMi[i].translation] for i in range(n)])
+        if not np.array_equal(block, getters):
+            return None
+        checked += 1
+    return block if checked else None
+
+
+class JointPlacements:
+    """The joints' world placements of one Pinocchio ``Data`` as a ``(joints, PLACEMENT_FIELDS)``
+    array for compiled code: a view of the Data's memory (:func:`joint_placement_block`), or,
+    where that layout is not Pinocchio's, a buffer that :meth:`sync` fills from the getters."""
+
+    def __init__(self, robot: Robot, data: pin.Data) -> None:
+        rng = np.random.default_rng(0)
+        configurations = [robot.home, *(robot.random_configuration(rng) for _ in range(2))]
+        view = joint_placement_block(robot.model, data, configurations)
+        self._data = data
+        self.J, self.dJ = data.J, data.dJ  # views: Pinocchio writes the joint Jacobians in place
+        self.is_view = view is not None
+        self.block = view if view is not None else np.zeros((robot.model.njoints, PLACEMENT_FIELDS))
+
+    def sync(self) -> np.ndarray:
+        """The block, current after the Data's forward kinematics."""
+        if not self.is_view:
+            oMi = self._data.oMi
+            for i in range(len(self.block)):
+                self.block[i, :9] = oMi[i].rotation.ravel(order="F")
+                self.block[i, 9:] = oMi[i].translation
+        return self.block
+
+
+class SelfCollisionBarrier(RowConstraint):
     """Keeps every checked pair at least ``d_min`` (m) apart.
 
     For the nearest pairs within ``d_influence``: with unit normal n from a to b and closest points
@@ -282,8 +424,12 @@ class SelfCollisionBarrier:
         # seeded configurations; None: read them through the getters
         rng = np.random.default_rng(0)
         configurations = [robot.home, *(robot.random_configuration(rng) for _ in range(2))]
-        self._block = result_block(self.model, self.gm, self.gd, configurations)
-        self._min_distance = self._block[:, 0] if self._block is not None else None
+        block = result_block(self.model, self.gm, self.gd, configurations)
+        # where coal's memory has another layout, the same block is a buffer the getters fill (one
+        # path downstream: every reader reads the block)
+        self._block_is_view = block is not None
+        self._block = block if block is not None else np.zeros((len(self.pairs), RESULT_FIELDS))
+        self._min_distance = self._block[:, 0]
         # the geometries' placements (checked at the same configurations), for the tighter coherence
         # bound (see update_distances); with each pair's geometries and the bounding sphere of its
         # geometry b (in b's frame)
@@ -317,6 +463,9 @@ class SelfCollisionBarrier:
         self.nearest_index, self.nearest_distance = 0, np.inf
         link_pairs = {name: k for k, name in enumerate(dict.fromkeys(p.name for p in self.pairs))}
         self._link_pair_id = np.array([link_pairs[p.name] for p in self.pairs], dtype=np.int64)
+        # a link pair with several geometries is several pairs of one name
+        self.names = tuple(f"collision:{name}" for name in link_pairs)
+        self.row_name_ids = self._link_pair_id
         self._link_level = np.empty(len(link_pairs))  # per link pair: its nearest kept distance (scratch)
         self.distances = np.full(len(self.pairs), np.inf)
         self._views_of: pin.Data | None = None  # the Data whose J, dJ views inequalities keeps
@@ -391,7 +540,8 @@ class SelfCollisionBarrier:
         results, dist = self._results, self.distances
         if positions is None or self._prev_positions is None:
             pin.computeDistances(self.gm, self.gd)
-            dist[:] = self._min_distance if self._min_distance is not None else [r.min_distance for r in results]
+            self._sync_results(range(len(results)))
+            dist[:] = self._min_distance
             self._moved[:] = 0.0
             self.pairs_computed = len(results)
             k = int(dist.argmin())
@@ -415,12 +565,10 @@ class SelfCollisionBarrier:
                 idx = idx_buf[:n].tolist()
                 for i in idx:
                     compute(gm, gd, i)
-                if mind is None:  # through the getters
-                    for i in idx:
-                        dist[i] = results[i].min_distance
+                if not self._block_is_view:
+                    self._sync_results(idx)
                 computed += n
-                n, k = kernels.stale_pairs(dist, moved, lp, d_inf, level, idx_buf, 0 if mind is None else n,
-                                           dist if mind is None else mind)
+                n, k = kernels.stale_pairs(dist, moved, lp, d_inf, level, idx_buf, n, mind)
             self.pairs_computed = computed
         self.nearest_index, self.nearest_distance = k, float(dist[k])
         return dist
@@ -429,15 +577,17 @@ class SelfCollisionBarrier:
         """Closest points and unit normals (from a to b) of pairs ``near``, from the last distances."""
         n = len(near)
         Pa, Pb, N = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
-        if self._block is not None:
-            kernels.closest_from_results(self._block, near, Pa, Pb, N)
-        else:  # through the getters (one array per kind from a list: row by row costs ~1 us a row)
-            results = [self._results[i] for i in near.tolist()]
-            Pa[:] = np.array([r.getNearestPoint1() for r in results], dtype=float).reshape(-1, 3)
-            Pb[:] = np.array([r.getNearestPoint2() for r in results], dtype=float).reshape(-1, 3)
-            N[:] = np.array([r.normal for r in results], dtype=float).reshape(-1, 3)
-            kernels.unit_normals(Pa, Pb, N)
+        kernels.closest_from_results(self._block, near, Pa, Pb, N)
         return Pa, Pb, N
+
+    def _sync_results(self, pairs: Iterable[int]) -> None:
+        """Where the block is not coal's own memory, copy the results of ``pairs`` into it."""
+        if self._block_is_view:
+            return
+        block = self._block
+        for i in pairs:
+            r = self._results[i]
+            block[i] = [r.min_distance, *r.normal, *r.getNearestPoint1(), *r.getNearestPoint2()]
 
     def distance_terms(self, pairs: np.ndarray, data: pin.Data, s: TickState) -> tuple[np.ndarray, np.ndarray]:
         """(Jd, c) of ``pairs`` at the tick's state: d' = Jd dq, d'' = Jd qdd + c (see kernels);
@@ -445,6 +595,14 @@ class SelfCollisionBarrier:
         Pa, Pb, N = self.closest_points(pairs)
         return kernels.distance_terms(data.J, data.dJ, s.dq, self._support_a[pairs], self._support_b[pairs],
                                       Pa, Pb, N)
+
+    def outside_reason(self, s: TickState) -> str | None:
+        if self.nearest_distance < 0.0:
+            return f"{self.pairs[self.nearest_index].name} in contact ({self.nearest_distance * 1e3:.1f} mm)"
+        return None
+
+    def rows(self, s: TickState, data: pin.Data) -> Rows:
+        return self.inequalities(s, data)
 
     def inequalities(self, s: TickState, data: pin.Data) -> CollisionRows:
         """Rows for the pairs closer than d_influence (at most ``max_pairs``, nearest first).
@@ -476,22 +634,12 @@ class SelfCollisionBarrier:
         # The rows are written to the barrier's buffers: valid for this tick (the next call writes them;
         # the CollisionRows returned, views of them, is the same object for the same row count).
         # The pairs: nearest first, one per link pair (its nearest geometry pair).
-        if self._block is not None:  # pairs, closest points and rows in one compiled call
-            kept = kernels.near_rows_from_results(
-                self._block, dist, self.d_influence, self._link_pair_id, self._idx_buf, J, dJ, s.dq,
-                self._support_a, self._support_b, self.d_min, self._tau_max, self._rate_max, s.jump, s.qdd_prev,
-                s.Minv, s.qdd_free, self.braking_fraction, s.dt, s.tau_prev, self.min_row_deceleration,
-                self.max_pairs, FULL_CLEARANCE_FRACTION, *self._row_bufs)
-        else:
-            n_near = kernels.nearest_per_link_pair(dist, self.d_influence, self._link_pair_id, self._idx_buf)
-            if not n_near:
-                return self._empty
-            near = self._idx_buf[:n_near].copy()
-            Pa, Pb, N = self.closest_points(near)
-            kept = kernels.near_pair_rows(
-                J, dJ, s.dq, self._support_a, self._support_b, near, Pa, Pb, N, dist, self.d_min,
-                self._tau_max, self._rate_max, s.jump, s.qdd_prev, s.Minv, s.qdd_free, self.braking_fraction, s.dt,
-                s.tau_prev, self.min_row_deceleration, self.max_pairs, FULL_CLEARANCE_FRACTION, *self._row_bufs)
+        # pairs, closest points and rows in one compiled call
+        kept = kernels.near_rows_from_results(
+            self._block, dist, self.d_influence, self._link_pair_id, self._idx_buf, J, dJ, s.dq,
+            self._support_a, self._support_b, self.d_min, self._tau_max, self._rate_max, s.jump, s.qdd_prev,
+            s.Minv, s.qdd_free, self.braking_fraction, s.dt, s.tau_prev, self.min_row_deceleration,
+            self.max_pairs, FULL_CLEARANCE_FRACTION, *self._row_bufs)
         rows = self._rows_of.get(kept)
         if rows is None:  # the views of the buffers' first ``kept`` rows, built once per count
             G, pairs, h, scale, h_full, t_full, room = (b[:kept] for b in self._row_bufs)

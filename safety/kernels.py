@@ -130,37 +130,83 @@ def path_stop_scale(dq, jerk, T):  # noqa: ANN001,ANN201
     return 0.0 if lam == math.inf else lam
 
 
-# ---------------------------------------------------------------------------- per-constraint arrays
+# ---------------------------------------------------------------------------- the joint constraints' bounds
 
 
 @njit(cache=True)
-def position_bounds(positions, dq, qdd_prev, q_min, q_max, a, j, jump, T):  # noqa: ANN001,ANN201
-    """(lo, hi) on qdd (rad/s^2) from the position barrier; +-inf for unbounded joints."""
-    n = positions.shape[0]
-    lo = np.empty(n)
-    hi = np.empty(n)
-    for i in range(n):
+def tighten_box(new_lo, new_hi, lo, hi, lo_id, hi_id, base):  # noqa: ANN001,ANN201
+    """Intersect the torque box [lo, hi] with [new_lo, new_hi] in place; where a side gets tighter,
+    its name id becomes ``base + 2 i`` (lower) or ``base + 2 i + 1`` (upper). A tie keeps the
+    earlier constraint's name."""
+    for i in range(lo.shape[0]):
+        if new_lo[i] > lo[i]:
+            lo[i] = new_lo[i]
+            lo_id[i] = base + 2 * i
+        if new_hi[i] < hi[i]:
+            hi[i] = new_hi[i]
+            hi_id[i] = base + 2 * i + 1
+
+
+@njit(cache=True)
+def tighten_rate_box(tau_prev, rate_max, T, lo, hi, lo_id, hi_id, base):  # noqa: ANN001,ANN201
+    """The torque-rate box |tau - tau_prev| <= rate_max T, intersected as :func:`tighten_box` does."""
+    for i in range(lo.shape[0]):
+        step = rate_max[i] * T
+        if tau_prev[i] - step > lo[i]:
+            lo[i] = tau_prev[i] - step
+            lo_id[i] = base + 2 * i
+        if tau_prev[i] + step < hi[i]:
+            hi[i] = tau_prev[i] + step
+            hi_id[i] = base + 2 * i + 1
+
+
+@njit(cache=True)
+def tighten_position(positions, dq, qdd_prev, q_min, q_max, a, jerk, frac, jump, T, unknown, qlo, qhi, qlo_id,
+                     qhi_id, base, tolerance):  # noqa: ANN001,ANN201
+    """The position barrier's bounds on qdd (rad/s^2), intersected with [qlo, qhi] in place as
+    :func:`tighten_box` does: each boundary approached with :func:`approach_bound` at braking
+    ``a / frac`` and jerk ``jerk / frac``, then tightened by ``unknown`` (the acceleration the
+    model cannot predict). Returns the first joint beyond a limit by more than ``tolerance``
+    (-1: none)."""
+    outside = -1
+    for i in range(positions.shape[0]):
+        a_i = a[i] / frac
+        j_i = jerk[i] / frac
         if math.isfinite(q_max[i]):
-            hi[i] = approach_bound(q_max[i] - positions[i], dq[i], qdd_prev[i], a[i], j[i], T, jump[i])
-        else:
-            hi[i] = math.inf
+            b = approach_bound(q_max[i] - positions[i], dq[i], qdd_prev[i], a_i, j_i, T, jump[i]) - unknown[i]
+            if b < qhi[i]:
+                qhi[i] = b
+                qhi_id[i] = base + 2 * i + 1
         if math.isfinite(q_min[i]):
-            lo[i] = -approach_bound(positions[i] - q_min[i], -dq[i], -qdd_prev[i], a[i], j[i], T, jump[i])
-        else:
-            lo[i] = -math.inf
-    return lo, hi
+            b = -approach_bound(positions[i] - q_min[i], -dq[i], -qdd_prev[i], a_i, j_i, T, jump[i]) + unknown[i]
+            if b > qlo[i]:
+                qlo[i] = b
+                qlo_id[i] = base + 2 * i
+        if outside < 0 and (positions[i] > q_max[i] + tolerance or positions[i] < q_min[i] - tolerance):
+            outside = i
+    return outside
 
 
 @njit(cache=True)
-def velocity_bounds(dq, v_max, j, T):  # noqa: ANN001,ANN201
-    """(lo, hi) on qdd (rad/s^2) from the velocity barrier."""
-    n = dq.shape[0]
-    lo = np.empty(n)
-    hi = np.empty(n)
-    for i in range(n):
-        hi[i] = velocity_bound(v_max[i] - dq[i], j[i], T)
-        lo[i] = -velocity_bound(v_max[i] + dq[i], j[i], T)
-    return lo, hi
+def tighten_velocity(dq, v_plan, v_max, jerk, frac, T, unknown, qlo, qhi, qlo_id, qhi_id, base,
+                     tolerance):  # noqa: ANN001,ANN201
+    """The velocity barrier's bounds on qdd (:func:`velocity_bound` toward ``v_plan`` at jerk
+    ``jerk / frac``), intersected as :func:`tighten_position` does. Returns the first joint faster
+    than ``v_max (1 + tolerance)`` (-1: none)."""
+    outside = -1
+    for i in range(dq.shape[0]):
+        j_i = jerk[i] / frac
+        b = velocity_bound(v_plan[i] - dq[i], j_i, T) - unknown[i]
+        if b < qhi[i]:
+            qhi[i] = b
+            qhi_id[i] = base + 2 * i + 1
+        b = -velocity_bound(v_plan[i] + dq[i], j_i, T) + unknown[i]
+        if b > qlo[i]:
+            qlo[i] = b
+            qlo_id[i] = base + 2 * i
+        if outside < 0 and abs(dq[i]) > v_max[i] * (1.0 + tolerance):
+            outside = i
+    return outside
 
 
 # ---------------------------------------------------------------------------- dynamics of one tick
@@ -404,9 +450,19 @@ def collision_rows(J, dJ, dq, support_a, support_b, Pa, Pb, N, dist, d_min, tau_
     then braking the approach speed, ``(max(u_now, 0) + a) / j + max(v, 0) / a`` (what a miss of
     the row can cost). Returns (G, h, scale, h_full, t_full).
     """
+    Jd_all, c_all = distance_terms(J, dJ, dq, support_a, support_b, Pa, Pb, N)
+    return approach_rows(Jd_all, c_all, dist, d_min, dq, tau_max, rate_max, jump, qdd_prev, Minv, qdd_free, frac, T,
+                         d_full)
+
+
+@njit(cache=True)
+def approach_rows(Jd_all, c_all, dist, d_min, dq, tau_max, rate_max, jump, qdd_prev, Minv, qdd_free, frac, T,
+                  d_full):  # noqa: ANN001,ANN201
+    """Rows G tau <= h keeping distances ``dist`` (m) above ``d_min``, from their rate Jacobians ``Jd_all``
+    and velocity-product terms ``c_all`` (d' = Jd dq, d'' = Jd qdd + c): :func:`collision_rows`' maths, for
+    any distance the model gives (pairs, safety planes). Returns (G, h, scale, h_full, t_full)."""
     m = dist.shape[0]
     n = dq.shape[0]
-    Jd_all, c_all = distance_terms(J, dJ, dq, support_a, support_b, Pa, Pb, N)
     G = np.empty((m, n))
     h = np.empty(m)
     scale = np.empty(m)
@@ -449,49 +505,6 @@ def collision_rows(J, dJ, dq, support_a, support_b, Pa, Pb, N, dist, d_min, tau_
 
 
 @njit(cache=True)
-def tick_bounds(positions, dq, qdd_prev, q_min, q_max, v_plan, v_max, a, jerk, jump, T, tau_prev, rate_max,
-                tau_max, position_tolerance, velocity_tolerance):  # noqa: ANN001,ANN201
-    """The box on tau (torque limit and rate limit), the bounds on qdd (position and velocity
-    barriers), which barrier is the tighter one, and whether the state is outside the safe set.
-
-    Returns lo, hi, qlo, qhi, position_is_lo, position_is_hi, outside (0 inside, 1 a position
-    beyond its limit by more than the tolerance, 2 a velocity beyond v_max (1 + tolerance)) and the
-    joint concerned.
-    """
-    n = positions.shape[0]
-    lo = np.empty(n)
-    hi = np.empty(n)
-    qlo = np.empty(n)
-    qhi = np.empty(n)
-    pos_lo = np.zeros(n, dtype=np.bool_)
-    pos_hi = np.zeros(n, dtype=np.bool_)
-    outside = 0
-    where = -1
-    for i in range(n):
-        step = rate_max[i] * T
-        lo[i] = max(-tau_max[i], tau_prev[i] - step)
-        hi[i] = min(tau_max[i], tau_prev[i] + step)
-        p_hi = math.inf
-        p_lo = -math.inf
-        if math.isfinite(q_max[i]):
-            p_hi = approach_bound(q_max[i] - positions[i], dq[i], qdd_prev[i], a[i], jerk[i], T, jump[i])
-        if math.isfinite(q_min[i]):
-            p_lo = -approach_bound(positions[i] - q_min[i], -dq[i], -qdd_prev[i], a[i], jerk[i], T, jump[i])
-        v_hi = velocity_bound(v_plan[i] - dq[i], jerk[i], T)
-        v_lo = -velocity_bound(v_plan[i] + dq[i], jerk[i], T)
-        pos_hi[i] = p_hi <= v_hi
-        pos_lo[i] = p_lo >= v_lo
-        qhi[i] = min(p_hi, v_hi)
-        qlo[i] = max(p_lo, v_lo)
-        if outside == 0:
-            if positions[i] > q_max[i] + position_tolerance or positions[i] < q_min[i] - position_tolerance:
-                outside, where = 1, i
-            elif abs(dq[i]) > v_max[i] * (1.0 + velocity_tolerance):
-                outside, where = 2, i
-    return lo, hi, qlo, qhi, pos_lo, pos_hi, outside, where
-
-
-@njit(cache=True)
 def all_finite(a, b):  # noqa: ANN001,ANN201
     for x in a:
         if not math.isfinite(x):
@@ -509,19 +522,20 @@ def all_finite3(a, b, c):  # noqa: ANN001,ANN201
 
 
 @njit(cache=True)
-def active_codes(tau, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, pos_lo, pos_hi, G, h_rows):  # noqa: ANN001,ANN201
-    """Binding constraints at tau, as codes: kind * 2n + side * n + joint (kinds: 0 torque,
-    1 torque_rate, 2 position, 3 velocity; side 0 lower, 1 upper), then 8n + row for collision rows."""
+def active_codes(tau, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, ids, G, h_rows, row_base):  # noqa: ANN001,ANN201
+    """Binding constraints at tau, as name ids: a box or acceleration bound that binds gives the
+    id of the constraint that set it (``ids``: rows lo, hi, qlo, qhi), collision-style row r gives
+    ``row_base + r``."""
     n = tau.shape[0]
     out = np.empty(2 * n + h_rows.shape[0], dtype=np.int64)
     k = 0
     for i in range(n):
         tol = 1e-7 * tau_max[i]
         if tau[i] >= hi[i] - tol:
-            out[k] = (0 if hi[i] >= tau_max[i] else 1) * 2 * n + n + i
+            out[k] = ids[1, i]
             k += 1
         elif tau[i] <= lo[i] + tol:
-            out[k] = (0 if lo[i] <= -tau_max[i] else 1) * 2 * n + i
+            out[k] = ids[0, i]
             k += 1
     for i in range(n):
         qdd = qdd_free[i]
@@ -529,83 +543,73 @@ def active_codes(tau, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, pos_lo, pos_hi,
             qdd += Minv[i, c] * tau[c]
         tol = 1e-6 * (1.0 + abs(qhi[i] - qlo[i]))
         if qdd >= qhi[i] - tol:
-            out[k] = (2 if pos_hi[i] else 3) * 2 * n + n + i
+            out[k] = ids[3, i]
             k += 1
         elif qdd <= qlo[i] + tol:
-            out[k] = (2 if pos_lo[i] else 3) * 2 * n + i
+            out[k] = ids[2, i]
             k += 1
     for r in range(h_rows.shape[0]):
         s = 0.0
         for c in range(n):
             s += G[r, c] * tau[c]
         if s >= h_rows[r] - 1e-6 * (1.0 + abs(h_rows[r])):
-            out[k] = 8 * n + r
+            out[k] = row_base + r
             k += 1
     return out[:k]
 
 
-#: rows of tick_terms' work buffer
-W_A, W_J, W_JUMP, W_FREE, W_PREV, W_LO, W_HI, W_QLO, W_QHI, W_POS_LO, W_POS_HI, W_H = range(12)
-#: rows of the limits matrix and entries of the parameter vector tick_terms takes
-L_QMIN, L_QMAX, L_VPLAN, L_VMAX, L_TAUMAX, L_RATE, L_DAMPING, L_FRICTION = range(8)
+#: rows of dynamics_terms' work buffer
+W_A, W_J, W_JUMP, W_FREE, W_PREV, W_H, W_UNKNOWN = range(7)
 #: joint speed (rad/s) over which dry friction builds up (tanh), as MuJoCo's regularised friction loss
 FRICTION_SPEED = 0.01
-P_FRAC, P_DT, P_ACAP, P_POSTOL, P_VELTOL = range(5)
 
 
 @njit(cache=True)
-def tick_terms(Mu, h, g, tau_prev, positions, dq, limits, params, M, Minv, work, h_rigid):  # noqa: ANN001,ANN201
-    """M, M^-1, :func:`braking_parameters`, :func:`accelerations` and :func:`tick_bounds` in one call,
-    written into preallocated buffers (M, Minv, the rows W_* of ``work``, and ``h_rigid``: ``h`` as
-    Pinocchio gives it, without the friction terms below). Returns
-    (outside, joint) as :func:`tick_bounds` does, or (3, -1) when M is not positive definite (a
-    broken model: nothing can be controlled). M^-1 comes from M's Cholesky factor (in this call:
-    a second pass of Pinocchio over the model, computeMinverse, costs several times more).
+def dynamics_terms(Mu, h, g, tau_prev, dq, damping, friction, tau_max, rate_max, frac, T, a_cap, M, Minv, work,
+                   h_rigid, bounds, ids):  # noqa: ANN001,ANN201
+    """What every constraint needs at one tick, in one call, into preallocated buffers: M, M^-1
+    (from M's Cholesky factor), ``h_rigid`` (``h`` as Pinocchio gives it), the rows W_* of ``work``
+    (:func:`braking_parameters`, :func:`accelerations`, ``h`` with the joints' damping and friction,
+    and the acceleration that friction at rest leaves unknown); and the empty problem the
+    constraints then tighten (``bounds``: lo, hi, qlo, qhi = -inf, inf, -inf, inf; ``ids`` -1).
+    False when M is not positive definite (a broken model: nothing can be controlled).
 
     ``h`` is Pinocchio's C dq + g; the joints' own viscous damping and dry friction (from the robot
     description, which the twin and the hardware have too) are added: h + b dq + f tanh(dq / v_f).
     A joint (nearly) at rest holds with any friction torque in [-f, f], which no model predicts;
-    through M^-1 it moves every joint's acceleration by up to sum_k |M^-1_ik| f_k (1 - |tanh|), so
-    the joint-acceleration bounds are tightened by that much (a robust constraint).
+    through M^-1 it moves every joint's acceleration by up to sum_k |M^-1_ik| f_k (1 - |tanh|)
+    (``work[W_UNKNOWN]``), by which the acceleration bounds are tightened (a robust constraint).
     """
     n = h.shape[0]
     h_full = work[W_H]  # h with the joints' damping and friction
     for i in range(n):
         h_rigid[i] = h[i]
-        h_full[i] = h[i] + (limits[L_DAMPING, i] * dq[i] + limits[L_FRICTION, i] * math.tanh(dq[i] / FRICTION_SPEED))
-    h = h_full
+        h_full[i] = h[i] + (damping[i] * dq[i] + friction[i] * math.tanh(dq[i] / FRICTION_SPEED))
+        bounds[0, i] = -math.inf
+        bounds[1, i] = math.inf
+        bounds[2, i] = -math.inf
+        bounds[3, i] = math.inf
+        for r in range(4):
+            ids[r, i] = -1
     for i in range(n):
         for k in range(n):
             M[i, k] = Mu[i, k] if k >= i else Mu[k, i]
     if not spd_inverse(M, Minv):
-        return 3, -1
-    q_min, q_max, v_plan, v_max = limits[L_QMIN], limits[L_QMAX], limits[L_VPLAN], limits[L_VMAX]
-    tau_max, rate_max = limits[L_TAUMAX], limits[L_RATE]
-    a, jerk, jump = braking_parameters(M, Minv, g, tau_max, rate_max, params[P_FRAC], params[P_DT], params[P_ACAP])
-    free, prev = accelerations(Minv, h, tau_prev)
-    lo, hi, qlo, qhi, pos_lo, pos_hi, outside, where = tick_bounds(
-        positions, dq, prev, q_min, q_max, v_plan, v_max, a, jerk, jump, params[P_DT], tau_prev, rate_max, tau_max,
-        params[P_POSTOL], params[P_VELTOL])
-    for i in range(n):  # friction held by joints at rest: an unknown torque in [-f, f]
+        return False
+    a, jerk, jump = braking_parameters(M, Minv, g, tau_max, rate_max, frac, T, a_cap)
+    free, prev = accelerations(Minv, h_full, tau_prev)
+    for i in range(n):
         delta = 0.0
         for k in range(n):
-            f_unknown = limits[L_FRICTION, k] * (1.0 - abs(math.tanh(dq[k] / FRICTION_SPEED)))
+            f_unknown = friction[k] * (1.0 - abs(math.tanh(dq[k] / FRICTION_SPEED)))
             delta += abs(Minv[i, k]) * f_unknown
-        qlo[i] += delta
-        qhi[i] -= delta
-    for i in range(n):
         work[W_A, i] = a[i]
         work[W_J, i] = jerk[i]
         work[W_JUMP, i] = jump[i]
         work[W_FREE, i] = free[i]
         work[W_PREV, i] = prev[i]
-        work[W_LO, i] = lo[i]
-        work[W_HI, i] = hi[i]
-        work[W_QLO, i] = qlo[i]
-        work[W_QHI, i] = qhi[i]
-        work[W_POS_LO, i] = 1.0 if pos_lo[i] else 0.0
-        work[W_POS_HI, i] = 1.0 if pos_hi[i] else 0.0
-    return outside, where
+        work[W_UNKNOWN, i] = delta
+    return True
 
 
 @njit(cache=True)
@@ -825,18 +829,12 @@ def motion_cost(Minv, weight, target):  # noqa: ANN001,ANN201
 
 
 @njit(cache=True)
-def least_miss_problem(H, f, G, bu_rows, bl_rows, lo, hi, positions, dq, qdd_prev, q_min, q_max, v_plan, v_max,
-                       a_brake, jerk, frac, jump, T, tau_prev, rate_max, tau_max, qdd_free, h_full,
+def least_miss_problem(H, f, G, bu_rows, bl_rows, lo, hi, flo, fhi, v_max, qdd_free, h_full,
                        slack_weight):  # noqa: ANN001,ANN201
-    """SafetyLayer._solve's least-miss QP in one call: the full bounds (:func:`tick_bounds` with
-    all the braking, ``a_brake / frac`` and ``jerk / frac``; the pair rows' ``h_full``) as bounds
-    on ``G tau``, then :func:`least_miss_qp`. Returns (Hs, fs, A, bu, bl, the full qdd bounds
-    flo, fhi, the full braking deceleration a_full)."""
-    n = positions.shape[0]
-    a_full = a_brake / frac
-    j_full = jerk / frac
-    _, _, flo, fhi, _, _, _, _ = tick_bounds(positions, dq, qdd_prev, q_min, q_max, v_plan, v_max, a_full, j_full,
-                                             jump, T, tau_prev, rate_max, tau_max, 1.0, 1.0)
+    """SafetyLayer._solve's least-miss QP in one call: the full bounds (``flo``, ``fhi`` on qdd:
+    the joint constraints' bounds with all the braking; the rows' ``h_full``) as bounds on
+    ``G tau``, then :func:`least_miss_qp`. Returns (Hs, fs, A, bu, bl)."""
+    n = flo.shape[0]
     m = h_full.shape[0]
     full_lo = np.empty(n + m)
     full_hi = np.empty(n + m)
@@ -846,8 +844,7 @@ def least_miss_problem(H, f, G, bu_rows, bl_rows, lo, hi, positions, dq, qdd_pre
     for j in range(m):
         full_lo[n + j] = -1e30
         full_hi[n + j] = h_full[j]
-    Hs, fs, A, bu, bl = least_miss_qp(H, f, G, bu_rows, bl_rows, lo, hi, full_lo, full_hi, v_max, slack_weight)
-    return Hs, fs, A, bu, bl, flo, fhi, a_full
+    return least_miss_qp(H, f, G, bu_rows, bl_rows, lo, hi, full_lo, full_hi, v_max, slack_weight)
 
 
 @njit(cache=True)
@@ -1037,7 +1034,7 @@ def pass_or_qp(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight):  # noq
 
 
 @njit(cache=True)
-def solution_terms(x, tau_cmd, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, pos_lo, pos_hi, G, h_rows, A, bu,
+def solution_terms(x, tau_cmd, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, ids, G, h_rows, row_base, A, bu,
                    bl):  # noqa: ANN001,ANN201
     """The QP's answer made exact on the box, with what the report needs, in one call:
     (valid, tau, :func:`active_codes` at tau, |tau - tau_cmd|). Not valid: not finite, or a row
@@ -1055,8 +1052,7 @@ def solution_terms(x, tau_cmd, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, pos_lo
     change = 0.0
     for i in range(n):
         change += (tau[i] - tau_cmd[i]) ** 2
-    # pos_lo / pos_hi: the work buffer's 0/1 rows
-    codes = active_codes(tau, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, pos_lo > 0.5, pos_hi > 0.5, G, h_rows)
+    codes = active_codes(tau, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, ids, G, h_rows, row_base)
     return True, tau, codes, math.sqrt(change)
 
 
@@ -1174,23 +1170,180 @@ def daqp_solve(H, f, A, bupper, blower, sense, settings):  # noqa: ANN001,ANN201
 
 
 @njit(cache=True, nogil=True)
-def command_qp(settings, tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight, tau_max, pos_lo, pos_hi, sense,
+def command_qp(settings, tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight, tau_max, ids, row_base, sense,
                tau_out, codes_out):  # noqa: ANN001,ANN201
     """A command's whole check in one call: :func:`pass_or_qp`, its QP (:func:`daqp_solve`, every
     row hard) and :func:`solution_terms`. Returns (passes, solved, number of codes, change, exitflag):
     passes: ``tau`` meets every constraint as it is; solved: the QP's answer, checked, is in
-    ``tau_out`` and its active codes in ``codes_out[:number]`` (``codes_out``: at least 2 n + rows).
-    Results go to the caller's buffers rather than out as arrays: each array a compiled function
-    returns costs ~0.7 us of boxing (numba unpickles the array's Python type for it, every call)."""
+    ``tau_out`` and its active name ids in ``codes_out[:number]`` (``codes_out``: at least 2 n +
+    rows). Results go to the caller's buffers: each array a compiled function returns costs a
+    boxing of its Python type, every call."""
     passes, H, f, A, bu, bl = pass_or_qp(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight)
     if passes:
         return True, False, 0, 0.0, 1
     x, exitflag = daqp_solve(H, f, A, bu, bl, sense[: bu.shape[0]], settings)
     if exitflag != 1:
         return False, False, 0, 0.0, exitflag
-    solved, tau_safe, codes, change = solution_terms(x, tau, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, pos_lo,
-                                                     pos_hi, G, h_rows, A, bu, bl)
+    solved, tau_safe, codes, change = solution_terms(x, tau, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, ids, G,
+                                                     h_rows, row_base, A, bu, bl)
     tau_out[:] = tau_safe
     n_codes = codes.shape[0]
     codes_out[:n_codes] = codes
     return False, solved, n_codes, change, exitflag
+
+# ---------------------------------------------------------------------------- Cartesian points
+
+
+@njit(cache=True)
+def frame_points(placements, joints, offsets):  # noqa: ANN001,ANN201
+    """World positions (k, 3) of points ``offsets[k]`` (m) in the frames of joints ``joints[k]``,
+    from the joints' world placements ``placements`` (one row per joint: the rotation column-major,
+    then the translation; see tether.safety.constraints.joint_placement_block)."""
+    k = joints.shape[0]
+    P = np.empty((k, 3))
+    for r in range(k):
+        row = placements[joints[r]]
+        o0, o1, o2 = offsets[r, 0], offsets[r, 1], offsets[r, 2]
+        for a in range(3):
+            P[r, a] = row[a] * o0 + row[3 + a] * o1 + row[6 + a] * o2 + row[9 + a]
+    return P
+
+
+@njit(cache=True)
+def point_terms(J, dJ, dq, support, P):  # noqa: ANN001,ANN201
+    """Jacobians (k, 3, n), velocities (k, 3) and velocity-product accelerations (k, 3, at qdd = 0)
+    of body-fixed points P (world, m): v_p = J_p dq, a_p = J_p qdd + c_p, with (as in
+    :func:`distance_terms`) v_p = v_o + w x p and c_p = dv_o + dw x p + w x v_p, from the joint
+    Jacobians ``J`` and their time variation ``dJ`` (WORLD frame, at the origin); ``support[k, i]``
+    is 1 when DOF i moves point k."""
+    k = P.shape[0]
+    n = dq.shape[0]
+    Jp = np.zeros((k, 3, n))
+    V = np.zeros((k, 3))
+    C = np.zeros((k, 3))
+    for r in range(k):
+        p0, p1, p2 = P[r, 0], P[r, 1], P[r, 2]
+        v0 = v1 = v2 = w0 = w1 = w2 = 0.0
+        av0 = av1 = av2 = aw0 = aw1 = aw2 = 0.0
+        for i in range(n):
+            if support[r, i] == 0:
+                continue
+            c0, c1, c2 = _cross(J[3, i], J[4, i], J[5, i], p0, p1, p2)
+            Jp[r, 0, i] = J[0, i] + c0
+            Jp[r, 1, i] = J[1, i] + c1
+            Jp[r, 2, i] = J[2, i] + c2
+            qi = dq[i]
+            v0 += J[0, i] * qi
+            v1 += J[1, i] * qi
+            v2 += J[2, i] * qi
+            w0 += J[3, i] * qi
+            w1 += J[4, i] * qi
+            w2 += J[5, i] * qi
+            av0 += dJ[0, i] * qi
+            av1 += dJ[1, i] * qi
+            av2 += dJ[2, i] * qi
+            aw0 += dJ[3, i] * qi
+            aw1 += dJ[4, i] * qi
+            aw2 += dJ[5, i] * qi
+        c0, c1, c2 = _cross(w0, w1, w2, p0, p1, p2)
+        vp0, vp1, vp2 = v0 + c0, v1 + c1, v2 + c2
+        e0, e1, e2 = _cross(aw0, aw1, aw2, p0, p1, p2)
+        f0, f1, f2 = _cross(w0, w1, w2, vp0, vp1, vp2)
+        V[r, 0], V[r, 1], V[r, 2] = vp0, vp1, vp2
+        C[r, 0], C[r, 1], C[r, 2] = av0 + e0 + f0, av1 + e1 + f1, av2 + e2 + f2
+    return Jp, V, C
+
+
+@njit(cache=True)
+def plane_rows(placements, joints, offsets, support, row_point, normals, plane_offsets, margins, d_full, J, dJ, dq,
+               tau_max, rate_max, jump, qdd_prev, Minv, qdd_free, frac, T, tau_prev, min_scale, distances_out, G_out,
+               idx_out, h_out, scale_out, h_full_out, t_full_out, room_out):  # noqa: ANN001,ANN201
+    """The safety planes' rows of a tick in one call. Row r keeps point ``row_point[r]`` at least
+    ``margins[r]`` on the side of ``normals[r]`` of the plane n . p = ``plane_offsets[r]``: distance
+    d = n . p - offset, d' = n . v_p, d'' = n . (J_p qdd + c_p) (the plane does not move), bounded by
+    :func:`approach_rows`; then :func:`binding_rows`. Every row's distance goes to ``distances_out``;
+    the rows that can bind this tick, most urgent first, to the other buffers. Returns how many."""
+    P = frame_points(placements, joints, offsets)
+    Jp, V, C = point_terms(J, dJ, dq, support, P)
+    m = row_point.shape[0]
+    n = dq.shape[0]
+    Jd = np.zeros((m, n))
+    c = np.zeros(m)
+    for r in range(m):
+        k = row_point[r]
+        n0, n1, n2 = normals[r, 0], normals[r, 1], normals[r, 2]
+        distances_out[r] = n0 * P[k, 0] + n1 * P[k, 1] + n2 * P[k, 2] - plane_offsets[r]
+        for i in range(n):
+            Jd[r, i] = n0 * Jp[k, 0, i] + n1 * Jp[k, 1, i] + n2 * Jp[k, 2, i]
+        c[r] = n0 * C[k, 0] + n1 * C[k, 1] + n2 * C[k, 2]
+    G, h, scale, h_full, t_full = approach_rows(Jd, c, distances_out, margins, dq, tau_max, rate_max, jump,
+                                                qdd_prev, Minv, qdd_free, frac, T, d_full)
+    keep = np.empty(m, dtype=np.int64)
+    kept = binding_rows(G, h, scale, tau_prev, rate_max * T, min_scale, m, keep)
+    for a in range(kept):
+        r = keep[a]
+        G_out[a, :] = G[r, :]
+        idx_out[a] = r
+        h_out[a] = h[r]
+        scale_out[a] = scale[r]
+        h_full_out[a] = h_full[r]
+        t_full_out[a] = t_full[r]
+        room_out[a] = distances_out[r] - d_full[r]
+    return kept
+
+
+@njit(cache=True)
+def tcp_speed_row(placements, joints, offsets, support, J, dJ, dq, speed_plan, speed_max, tau_max, rate_max,
+                  qdd_prev, Minv, qdd_free, frac, T, tau_prev, rest_speed, speed_out, G_out, idx_out, h_out, scale_out,
+                  h_full_out, t_full_out, room_out):  # noqa: ANN001,ANN201
+    """The TCP speed row of a tick: with u = v / |v| (the point's direction of motion), the speed's
+    rate is |v|' = u . (J_p qdd + c_p), bounded as a joint's velocity (:func:`velocity_bound` toward
+    ``speed_plan``, at the jerk the rate limits give along u, times ``frac``): (u' J_p M^-1) tau <=
+    bound - u . (J_p qdd_free + c_p). The full form plans toward ``speed_max`` with all the jerk.
+    Writes the speed to ``speed_out[0]``; returns 1 when the row can bind this tick
+    (:func:`binding_rows`), else 0 (and at rest, where u is undefined and no speed is near the limit)."""
+    P = frame_points(placements, joints, offsets)
+    Jp, V, C = point_terms(J, dJ, dq, support, P)
+    n = dq.shape[0]
+    v0, v1, v2 = V[0, 0], V[0, 1], V[0, 2]
+    speed = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    speed_out[0] = speed
+    if speed < rest_speed:
+        return 0
+    u0, u1, u2 = v0 / speed, v1 / speed, v2 / speed
+    Jt = np.empty(n)
+    for i in range(n):
+        Jt[i] = u0 * Jp[0, 0, i] + u1 * Jp[0, 1, i] + u2 * Jp[0, 2, i]
+    c = u0 * C[0, 0] + u1 * C[0, 1] + u2 * C[0, 2]
+    hold = 0.0
+    u_now = c
+    for i in range(n):
+        hold += Jt[i] * qdd_free[i]
+        u_now += Jt[i] * qdd_prev[i]
+    G = np.empty((1, n))
+    a_t = 0.0
+    j_t = 0.0
+    for k in range(n):
+        w = 0.0
+        for i in range(n):
+            w += Jt[i] * Minv[i, k]
+        G[0, k] = w
+        a_t += abs(w) * tau_max[k]
+        j_t += abs(w) * rate_max[k]
+    j_all = max(j_t, 1e-6)
+    j_plan = max(frac * j_t, 1e-6)
+    h = np.empty(1)
+    h[0] = velocity_bound(speed_plan - speed, j_plan, T) - c - hold
+    scale = np.empty(1)
+    scale[0] = max(frac * (a_t - abs(hold)), 1e-6)
+    keep = np.empty(1, dtype=np.int64)
+    if binding_rows(G, h, scale, tau_prev, rate_max * T, 0.0, 1, keep) == 0:
+        return 0
+    G_out[0, :] = G[0, :]
+    idx_out[0] = 0
+    h_out[0] = h[0]
+    scale_out[0] = scale[0]
+    h_full_out[0] = velocity_bound(speed_max - speed, j_all, T) - c - hold
+    t_full_out[0] = max(u_now, 0.0) / j_all
+    room_out[0] = 0.0
+    return 1

@@ -38,11 +38,15 @@ import pinocchio as pin
 from tether.robots import Robot
 
 from . import kernels, qp
+from .cartesian import cartesian_constraints
 from .config import SafetyConfig
 from .constraints import (
     NEGLIGIBLE_MISS_FRACTION,
-    CollisionRows,
+    Bounds,
+    JointConstraint,
     PositionBarrier,
+    RowConstraint,
+    Rows,
     SelfCollisionBarrier,
     TickState,
     TorqueLimit,
@@ -129,64 +133,72 @@ class SafetyLayer:
             if isinstance(cfg.torque_rate_max, tuple) and len(cfg.torque_rate_max) != nv:
                 raise ValueError(f"torque_rate_max has {len(cfg.torque_rate_max)} values, robot has {nv} joints")
         self.rate_max = rate
+        vm = cfg.velocity_margin if cfg.velocity_margin is not None else 10.0 * self.dt
+        self._v_plan = self.v_max * (1.0 - min(vm, 0.2))
+        self._data = robot.model.createData()
+        # The constraints, in the order of their names (the recorder's columns): each computes its
+        # own bounds or rows at a tick; filter stacks what they return and solves one QP.
         self.torque = TorqueLimit(self.tau_max)
         self.torque_rate = TorqueRateLimit(self.rate_max)
-        self.position = PositionBarrier(self.q_min, self.q_max)
-        vm = cfg.velocity_margin if cfg.velocity_margin is not None else 10.0 * self.dt
-        self.velocity = VelocityBarrier(self.v_max * (1.0 - min(vm, 0.2)))
-        self._v_plan = self.velocity.v_max
-        self._limits = np.vstack([self.q_min, self.q_max, self._v_plan, self.v_max, self.tau_max, self.rate_max,
-                                  robot.damping, robot.friction])
-        cap = cfg.braking_deceleration_max
-        self._params = np.array([cfg.braking_fraction, self.dt, float(cap) if cap is not None else 0.0,
-                                 cfg.position_tolerance, cfg.velocity_tolerance])
+        self.position = PositionBarrier(self.q_min, self.q_max, cfg.position_tolerance)
+        self.velocity = VelocityBarrier(self.v_max, self._v_plan, cfg.velocity_tolerance)
         self.collision: SelfCollisionBarrier | None = None
         if cfg.self_collision and robot.collision.pairs:
             self.collision = SelfCollisionBarrier(robot, cfg.collision_min_distance,
                                                   cfg.collision_influence_distance,
                                                   cfg.collision_braking_fraction, cfg.collision_max_pairs,
                                                   self.tau_max, self.rate_max)
+        cartesian = cartesian_constraints(robot, self._data, cfg.planes, cfg.tcp_speed_max, cfg.tcp_frame,
+                                          min(vm, 0.2), self.tau_max, self.rate_max, cfg.braking_fraction,
+                                          cfg.position_tolerance, cfg.velocity_tolerance)
+        self.constraints: tuple[JointConstraint | RowConstraint, ...] = (
+            self.position, self.velocity, self.torque, self.torque_rate,
+            *((self.collision,) if self.collision is not None else ()), *cartesian)
+        names: list[str] = []
+        for c in self.constraints:
+            c.name_base = len(names)
+            names.extend(c.names(robot.joint_names) if isinstance(c, JointConstraint) else c.names)
+        #: every name a report can give, the constraints' own (``kind:...``), in their order
+        self.constraint_names: tuple[str, ...] = tuple(names)
+        self._row_base = len(names)  # kernels.active_codes: row r of a tick is code _row_base + r
+        self._joint_constraints = tuple(c for c in self.constraints if isinstance(c, JointConstraint))
+        self._acceleration_constraints = tuple(c for c in self._joint_constraints if c.acts_on == "acceleration")
+        self._row_constraints = tuple(c for c in self.constraints if isinstance(c, RowConstraint))
+        cap = cfg.braking_deceleration_max
+        self._a_cap = float(cap) if cap is not None else 0.0
         self._pairs = robot.collision.pairs
         self._qdd_unbounded_lo = np.full(nv, -1e30)
         self._qdd_unbounded_hi = np.full(nv, 1e30)
-        self._no_rows_G = np.zeros((0, nv))
-        self._no_rows_h = np.zeros(0)
-        self._data = robot.model.createData()
+        self._no_rows = Rows(np.zeros((0, nv)), np.zeros(0), np.zeros(0, dtype=np.int64), np.ones(0), np.zeros(0),
+                             np.zeros(0), np.zeros(0))
+        self._no_rows_G, self._no_rows_h = self._no_rows.G, self._no_rows.h
         # numpy views of the Data's M (upper triangle), h = C dq + g and g: Pinocchio's algorithms
-        # write them in place, and each attribute access builds a new view (~0.2-0.4 us)
+        # write them in place, and each attribute access builds a new view
         self._M_upper, self._h, self._g = self._data.M, self._data.nle, self._data.g
-        # M, M^-1 and the per-joint work rows of a tick (kernels.W_*), rewritten every tick, with the
-        # rows' views built once (each indexing builds a new view, ~0.2 us): the per-joint bounds
-        # (lo, hi, qlo, qhi, pos_lo, pos_hi) and one TickState whose arrays they are. A TickState
-        # lives for one filter call (what outlives it, a stop's state or the torque, is copied); a
-        # tick sets only what is new in it (q, positions, dq, tau_prev, h_rigid)
-        self._tick_bufs = (np.empty((nv, nv)), np.empty((nv, nv)), np.empty((12, nv)))
-        M, Minv, w = self._tick_bufs
-        self._bound_rows = tuple(w[k] for k in (kernels.W_LO, kernels.W_HI, kernels.W_QLO, kernels.W_QHI,
-                                                kernels.W_POS_LO, kernels.W_POS_HI))  # pos_*: 1.0 = position binds
-        self._tick_state_buf = TickState(np.zeros(robot.nq), np.zeros(nv), np.zeros(nv), self.dt, M, Minv,
-                                w[kernels.W_H], w[kernels.W_FREE], np.zeros(nv), w[kernels.W_PREV],
-                                w[kernels.W_A], w[kernels.W_J], w[kernels.W_JUMP], cfg.braking_fraction,
-                                np.empty(nv))
+        # M, M^-1, the work rows of a tick (kernels.W_*) and the joint bounds, rewritten every tick,
+        # and one TickState whose arrays they are. A TickState lives for one filter call (what
+        # outlives it, a stop's state or the torque, is copied); a tick sets only what is new in it
+        self._M, self._Minv, self._work = np.empty((nv, nv)), np.empty((nv, nv)), np.empty((7, nv))
+        self._joint_bounds = Bounds(nv)
+        self._full_bounds = Bounds(nv)  # the same with all the braking (the least-miss QP's hard bounds)
+        w = self._work
+        self._tick_state_buf = TickState(np.zeros(robot.nq), np.zeros(nv), np.zeros(nv), self.dt, self._M,
+                                         self._Minv, w[kernels.W_H], w[kernels.W_FREE], np.zeros(nv),
+                                         w[kernels.W_PREV], w[kernels.W_A], w[kernels.W_J], w[kernels.W_JUMP],
+                                         cfg.braking_fraction, np.empty(nv), w[kernels.W_UNKNOWN])
+        self._rows: Rows = self._no_rows  # the tick's rows, all row constraints' stacked
+        # (constraint, its first row) per part of the stacked rows, and the same as a cache key
+        self._row_owners: tuple[tuple[RowConstraint, int], ...] = tuple((c, 0) for c in self._row_constraints[:1])
+        self._row_owner_key: tuple[int, ...] = (0,)
         self._inv_v2 = 1.0 / self.v_max**2
-        cap = cfg.braking_deceleration_max
-        self._a_cap = float(cap) if cap is not None else 0.0
-        # daqp's sense flags, all 0 (hard); long enough for the least-miss QP: nv + 4 (nv + pairs) entries
-        self._sense_hard = np.zeros(5 * nv + 4 * cfg.collision_max_pairs, dtype=np.int32)
+        n_rows = sum(cfg.collision_max_pairs if c is self.collision else len(c.row_name_ids)
+                     for c in self._row_constraints)
+        # daqp's sense flags, all 0 (hard); long enough for the least-miss QP: nv + 4 (nv + rows) entries
+        self._sense_hard = np.zeros(5 * nv + 4 * n_rows, dtype=np.int32)
         self._all_joints = np.arange(nv, dtype=np.int64)
-        # qp.command's active codes: at most one per joint bound side and one per pair row
-        self._codes_buf = np.empty(2 * nv + max(len(robot.collision.pairs), cfg.collision_max_pairs), dtype=np.int64)
-        names = robot.joint_names
-        self._names = {
-            (kind, side): tuple(f"{kind}:{n}:{side}" for n in names)
-            for kind in ("torque", "torque_rate", "position", "velocity") for side in ("lower", "upper")
-        }
-        self._pair_names = tuple(f"collision:{p.name}" for p in self._pairs)
-        # kernels.active_codes numbering: kind * 2n + side * n + joint
-        self._names_cache: dict[bytes | tuple[bytes, bytes], tuple[str, ...]] = {}  # see _names_of
-        self._code_names = tuple(self._names[(kind, side)][i]
-                                 for kind in ("torque", "torque_rate", "position", "velocity")
-                                 for side in ("lower", "upper") for i in range(nv))
+        # the command check's active codes: at most one per joint bound side and one per row
+        self._codes_buf = np.empty(2 * nv + max(len(robot.collision.pairs), n_rows), dtype=np.int64)
+        self._names_cache: dict[bytes | tuple[bytes, ...], tuple[str, ...]] = {}  # see _names_of
         self._q_shape = (robot.nq,)
         self._v_shape = (nv,)
         self.tick = 0
@@ -257,8 +269,8 @@ class SafetyLayer:
                 q = q_near
         # the least-miss QP: contradictory bounds on every joint's acceleration
         s = spare._tick_state(q, moving)
-        lo, hi = spare._bounds[0], spare._bounds[1]
-        rows = spare.collision.inequalities(s, spare._data) if spare.collision is not None else None
+        spare._constrain(s)
+        lo, hi, rows = spare._joint_bounds.lo, spare._joint_bounds.hi, spare._rows
         _, x, _ = spare._solve(s, g, lo, hi, np.full(self.nv, 1e3), np.full(self.nv, -1e3), rows)
         # and the report terms of a least-miss answer (outside the command's compiled call,
         # qp.command, which has its own copy of solution_terms)
@@ -346,22 +358,20 @@ class SafetyLayer:
             else:
                 tau = checked
         s = self._tick_state(q, dq)
-        lo, hi, qlo, qhi, pos_lo, pos_hi, outside, where = self._bounds
-        if outside == 3:  # no dynamics at this q: nothing can be planned
+        if s is None:  # no dynamics at this q: nothing can be planned
             problem = "invalid state: the mass matrix is not positive definite at q (a broken model?)"
             self.stop(self.config.stop_category["invalid_state"], problem, "invalid_state", now)
             return self._blind_stop(problem)
-        # outside the safe set?
-        col = self.collision
-        if self.stop_state is None:
-            problem = self._outside_safe_set(s, outside, where)
-            if problem is not None:
-                reason = f"outside the safe set: {problem}"
-                self.stop(self.config.stop_category["outside_safe_set"], reason, "outside_safe_set", now)
+        outside = self._constrain(s)
+        b = self._joint_bounds
+        lo, hi, qlo, qhi = b.lo, b.hi, b.qlo, b.qhi
+        if self.stop_state is None and outside is not None:
+            reason = f"outside the safe set: {outside}"
+            self.stop(self.config.stop_category["outside_safe_set"], reason, "outside_safe_set", now)
         if self.stop_state is not None:
             return self._stop_tick(s, tau, now, reason, lo, hi, qlo, qhi)
-        rows = col.inequalities(s, self._data) if col is not None else None
-        G, hrows = (rows.G, rows.h) if rows is not None else (self._no_rows_G, self._no_rows_h)
+        rows = self._rows
+        G, hrows = rows.G, rows.h
         # fast path: the command already satisfies everything; else the torque whose motion is
         # closest to the command's, every row hard (see _solve), in the same compiled call. The QP's
         # answer is checked, not trusted: one that misses a row falls back to _solve (daqp 0.11's
@@ -369,7 +379,7 @@ class SafetyLayer:
         # check costs less than a microsecond)
         tau_safe = np.empty(self.nv)  # a fresh array each tick: the command and tau_prev keep it
         passes, solved, n_codes, change, exitflag = qp.command(
-            tau, lo, hi, s.Minv, s.qdd_free, qlo, qhi, G, hrows, self._inv_v2, self.tau_max, pos_lo, pos_hi,
+            tau, lo, hi, s.Minv, s.qdd_free, qlo, qhi, G, hrows, self._inv_v2, self.tau_max, b.ids, self._row_base,
             self._sense_hard, tau_safe, self._codes_buf)
         if passes:
             self.tau_prev = tau
@@ -386,7 +396,7 @@ class SafetyLayer:
             tau_safe, codes, change = self._least_miss_terms(tau_safe, tau, s, rows)
         else:
             codes = self._codes_buf[:n_codes]
-        active = self._names_of(codes, rows)
+        active = self._names_of(codes)
         if self.brake_engaged and not any(a.startswith("torque_rate:") for a in active):
             self.brake_engaged = False  # after a reset: torque no longer ramping, the brakes may open
         self.tau_prev = tau_safe
@@ -394,14 +404,14 @@ class SafetyLayer:
 
     # ------------------------------------------------------------------ pieces
     def _least_miss_terms(self, tau: np.ndarray, tau_cmd: np.ndarray, s: TickState,
-                          rows: CollisionRows | None) -> tuple[np.ndarray, np.ndarray, float]:
+                          rows: Rows | None) -> tuple[np.ndarray, np.ndarray, float]:
         """kernels.solution_terms of a least-miss torque at this tick's bounds, its rows not checked
         (it may miss them by design): (tau exact on the box, active codes, |tau - tau_cmd|)."""
-        lo, hi, qlo, qhi, pos_lo, pos_hi = self._bounds[:6]
+        b = self._joint_bounds
         G, h = (rows.G, rows.h) if rows is not None else (self._no_rows_G, self._no_rows_h)
-        _, tau, codes, change = kernels.solution_terms(tau, tau_cmd, lo, hi, self.tau_max, s.Minv, s.qdd_free, qlo,
-                                                       qhi, pos_lo, pos_hi, G, h, self._no_rows_G, self._no_rows_h,
-                                                       self._no_rows_h)
+        _, tau, codes, change = kernels.solution_terms(tau, tau_cmd, b.lo, b.hi, self.tau_max, s.Minv, s.qdd_free,
+                                                       b.qlo, b.qhi, b.ids, G, h, self._row_base, self._no_rows_G,
+                                                       self._no_rows_h, self._no_rows_h)
         return tau, codes, change
 
     def _solve_hard_qp(self, H: np.ndarray, f: np.ndarray, A: np.ndarray, bu: np.ndarray,
@@ -421,38 +431,67 @@ class SafetyLayer:
             return "q or dq contains NaN or Inf"
         return None
 
-    def _tick_state(self, q: np.ndarray, dq: np.ndarray) -> TickState:
-        """Dynamics and every per-joint bound at (q, dq); the bounds are kept on ``self._bounds``."""
+    def _tick_state(self, q: np.ndarray, dq: np.ndarray) -> TickState | None:
+        """The dynamics every constraint needs at (q, dq), and the joint bounds emptied for them;
+        None when M(q) is not positive definite."""
         m, d = self.robot.model, self._data
-        # M, h = C dq + g, g, the joint Jacobians and placements in one pass (M^-1: in tick_terms)
+        # M, h = C dq + g, g, the joint placements, Jacobians and their time variation in one pass
         pin.computeAllTerms(m, d, q, dq)
         positions = self.robot.joint_positions(q)
-        M, Minv, w = self._tick_bufs  # rewritten: the previous tick's TickState is gone
-        s = self._tick_state_buf  # its arrays are the buffers tick_terms rewrites
-        outside, where = kernels.tick_terms(self._M_upper, self._h, self._g, self.tau_prev, positions, dq, self._limits,
-                                            self._params, M, Minv, w, s.h_rigid)
-        self._bounds = self._bound_rows + (outside, where)
+        s = self._tick_state_buf  # its arrays are the buffers dynamics_terms rewrites
+        b = self._joint_bounds
+        if not kernels.dynamics_terms(self._M_upper, self._h, self._g, self.tau_prev, dq, self.robot.damping,
+                                      self.robot.friction, self.tau_max, self.rate_max, self.config.braking_fraction,
+                                      self.dt, self._a_cap, self._M, self._Minv, self._work, s.h_rigid, b.values,
+                                      b.ids):
+            return None
         s.q, s.positions, s.dq, s.tau_prev = q, positions, dq, self.tau_prev  # type: ignore[assignment]
-        s.frac = self.config.braking_fraction
         if self.collision is not None:
             self.collision.update_distances(d, positions)
         return s
 
-    def _outside_safe_set(self, s: TickState, outside: int, i: int) -> str | None:
-        """Why the state is already outside the safe set (None: inside), from tick_bounds' verdict
-        and the pair distances."""
-        if outside == 1:
-            return (f"{self.robot.joint_names[i]} at {s.positions[i]:.4f} outside "
-                    f"[{self.q_min[i]:.4f}, {self.q_max[i]:.4f}]")
-        if outside == 2:
-            return f"{self.robot.joint_names[i]} at {s.dq[i]:.3f} rad/s beyond v_max {self.v_max[i]:.3f}"
-        if self.collision is not None and self.collision.nearest_distance < 0.0:
-            k = self.collision.nearest_index
-            return f"{self._pairs[k].name} in contact ({self.collision.distances[k] * 1e3:.1f} mm)"
-        return None
+    def _constrain(self, s: TickState) -> str | None:
+        """Every constraint at ``s``: the joint constraints tighten the tick's bounds, the row
+        constraints' rows are stacked (``self._rows``). Returns why the state is already outside
+        the safe set (None: inside)."""
+        b = self._joint_bounds
+        outside = None
+        for c in self._joint_constraints:
+            joint = c.tighten(s, b)
+            if joint >= 0 and outside is None:
+                outside = c.outside_reason(s, joint, self.robot.joint_names)
+        row_constraints = self._row_constraints
+        if len(row_constraints) == 1:  # one part (the usual self-collision alone): its rows as they are
+            c = row_constraints[0]
+            self._rows = c.rows(s, self._data)
+        elif row_constraints:
+            self._stack_rows(s)
+        if outside is None:
+            for c in row_constraints:
+                outside = c.outside_reason(s)
+                if outside is not None:
+                    break
+        return outside
+
+    def _stack_rows(self, s: TickState) -> None:
+        """The row constraints' rows as one :class:`Rows` (``self._rows``, ``self._row_owners``)."""
+        parts, owners, start = [], [], 0
+        for c in self._row_constraints:
+            r = c.rows(s, self._data)
+            if len(r.h):
+                parts.append(r)
+                owners.append((c, start))
+                start += len(r.h)
+        if len(parts) <= 1:
+            self._rows = parts[0] if parts else self._no_rows
+        else:
+            self._rows = Rows(*(np.concatenate([getattr(r, f) for r in parts])
+                                for f in ("G", "h", "pairs", "scale", "h_full", "t_full", "room")))
+        self._row_owners = tuple(owners)
+        self._row_owner_key = tuple(self._row_constraints.index(c) * 1_000_000 + k for c, k in owners)
 
     def _solve(self, s: TickState, target: np.ndarray, lo: np.ndarray, hi: np.ndarray, qlo: np.ndarray,
-               qhi: np.ndarray, rows: CollisionRows | None, qdd_target: np.ndarray | None = None,
+               qhi: np.ndarray, rows: Rows | None, qdd_target: np.ndarray | None = None,
                qdd_weight: np.ndarray | None = None, hard_infeasible: bool = False) -> tuple[bool, np.ndarray, float]:
         """The torque whose motion is closest to the target's, s.t. the box (hard) and the barrier
         rows (hard if they can all be met, else missed as little as possible).
@@ -499,10 +538,14 @@ class SafetyLayer:
             return False, target, math.inf
         h_full, t_full, room = ((rows.h_full, rows.t_full, rows.room) if has_rows  # type: ignore[union-attr]
                                 else (self._no_rows_h,) * 3)
-        Hs, fs, As, bu, bl, flo, fhi, a_full = kernels.least_miss_problem(
-            H, f, G, bu_all[nv:], bl_all[nv:], lo, hi, s.positions, s.dq, s.qdd_prev, self.q_min, self.q_max,
-            self._v_plan, self.v_max, s.a_brake, s.jerk, s.frac, s.jump, s.dt, s.tau_prev, self.rate_max,
-            self.tau_max, s.qdd_free, h_full, _SLACK_WEIGHT)
+        full = self._full_bounds  # the joint constraints' bounds with all the braking
+        full.values[2] = -np.inf
+        full.values[3] = np.inf
+        for c in self._acceleration_constraints:
+            c.tighten(s, full, full=True)
+        flo, fhi, a_full = full.qlo, full.qhi, s.a_brake / s.frac
+        Hs, fs, As, bu, bl = kernels.least_miss_problem(H, f, G, bu_all[nv:], bl_all[nv:], lo, hi, flo, fhi,
+                                                        self.v_max, s.qdd_free, h_full, _SLACK_WEIGHT)
         r = nv + len(h_full)
         xs, exitflag = qp.solve(Hs, fs, As, bu, bl, self._sense_hard[: nv + 4 * r])
         if exitflag == 1:
@@ -532,25 +575,33 @@ class SafetyLayer:
             viol = max(viol, float(np.max(np.where(negligible, 0.0, miss))))
         return True, x, max(viol, 0.0)
 
-    def _names_of(self, codes: np.ndarray, rows: CollisionRows | None) -> tuple[str, ...]:
-        """Constraint names of kernels.active_codes' codes. The same limits tend to stay active
-        tick after tick: the names of a set of codes are kept (a pair code names the pair of that
-        row of the tick's rows, so a set with one is kept with the rows' pairs)."""
-        n = self.nv
-        key: bytes | tuple[bytes, bytes] = codes.tobytes()
-        if rows is not None and len(rows.h) and len(codes) and codes[-1] >= 8 * n:  # pair codes come last
-            key = (key, rows.pairs.tobytes())  # type: ignore[union-attr]
+    def _names_of(self, codes: np.ndarray) -> tuple[str, ...]:
+        """Constraint names of kernels.active_codes' codes: a code below ``_row_base`` is a name id
+        (an index of ``constraint_names``), ``_row_base + r`` row r of the tick's rows, named by the
+        constraint that gave it. The same limits tend to stay active tick after tick: the names of
+        a set of codes are kept (a set with rows, with the rows' owners and indices)."""
+        key: bytes | tuple[bytes, ...] = codes.tobytes()
+        base = self._row_base
+        has_rows = len(codes) and codes[-1] >= base  # row codes come last
+        if has_rows:
+            key = (key, self._rows.pairs.tobytes(), self._row_owner_key)
         names = self._names_cache.get(key)
         if names is not None:
             return names
+        all_names = self.constraint_names
         out = []
-        for c in codes.tolist():
-            if c >= 8 * n:
-                out.append(self._pair_names[int(rows.pairs[c - 8 * n])])  # type: ignore[union-attr]
-            else:
-                out.append(self._code_names[c])
+        for code in codes.tolist():
+            if code < base:
+                out.append(all_names[code])
+                continue
+            r = code - base
+            owner = self._row_owners[0][0]
+            for c, first in self._row_owners:
+                if first <= r:
+                    owner = c
+            out.append(all_names[owner.name_base + int(owner.row_name_ids[self._rows.pairs[r]])])
         names = tuple(out)
-        if len(self._names_cache) >= 4096:  # bounded: at most 4096 sets (~1 MB)
+        if len(self._names_cache) >= 4096:  # bounded: at most 4096 sets
             self._names_cache.clear()
         self._names_cache[key] = names
         return names
@@ -647,7 +698,7 @@ class SafetyLayer:
         # The pair rows are taken only with every barrier held (at least to its full bound): where
         # they cannot all be, a least miss would trade the joint limits for the rows' clearance
         # margin, so the stop keeps the joint barriers alone, as without the rows.
-        rows = self.collision.inequalities(s, self._data) if self.collision is not None else None
+        rows = self._rows
         qdd = s.Minv @ tau + s.qdd_free
         breaks_joints = bool(np.any(qdd < qlo) or np.any(qdd > qhi))
         kept = False

@@ -9,8 +9,8 @@ command's pass test, QP and check run in one compiled call (:func:`command`).
 
 The C structs are daqp's ABI, not its API: their layouts (``kernels.DAQPProblem`` and the others)
 are copied from daqp 0.11.0's ``csrc/include/types.h`` and ``api.h`` (its sdist), and pyproject
-pins that release. Any other release takes ``daqp.solve`` (same answers, slower); ``BINDING`` says
-which path is live.
+pins that release; with another release tether.safety does not import (one path for the QPs,
+not a slower second one beside it).
 """
 
 from __future__ import annotations
@@ -61,9 +61,12 @@ def _load_binding() -> np.ndarray | None:
     return np.frombuffer(bytes(settings), np.uint8).copy()
 
 
-_settings = _load_binding()
-#: which path the layer's QPs take: "c" (daqp_quadprog from compiled code) or "python" (daqp.solve)
-BINDING = "c" if _settings is not None else "python"
+_loaded = _load_binding()
+if _loaded is None:  # one path: the layer's QPs run in compiled code or not at all
+    raise ImportError(f"tether.safety needs daqp {' or '.join(_LAYOUT_VERSIONS)} (its C entry point, whose struct "
+                      f"layouts tether copies); found daqp {_daqp_version()}: "
+                      f"pip install 'daqp=={_LAYOUT_VERSIONS[0]}'")
+_settings: np.ndarray = _loaded
 
 
 def solve(H: np.ndarray, f: np.ndarray, A: np.ndarray, bupper: np.ndarray, blower: np.ndarray,
@@ -72,34 +75,10 @@ def solve(H: np.ndarray, f: np.ndarray, A: np.ndarray, bupper: np.ndarray, blowe
     daqp's problem and conventions (``sense`` int32, 0 = hard inequality). Returns (x, exitflag);
     exitflag 1 is optimal, -1 infeasible. Arrays must be float64 (sense int32) and C-contiguous
     (else TypeError), and of matching sizes (else ValueError): nothing is handed to C otherwise."""
-    if _settings is None:
-        x, _fval, exitflag, _info = daqp.solve(H, f, A, bupper, blower, sense)
-        return x, int(exitflag)
     return kernels.daqp_solve(H, f, A, bupper, blower, sense, _settings)
 
 
-def command_python(tau: np.ndarray, lo: np.ndarray, hi: np.ndarray, Minv: np.ndarray, qdd_free: np.ndarray,
-                   qlo: np.ndarray, qhi: np.ndarray, G: np.ndarray, h_rows: np.ndarray, weight: np.ndarray,
-                   tau_max: np.ndarray, pos_lo: np.ndarray, pos_hi: np.ndarray, sense: np.ndarray,
-                   tau_out: np.ndarray, codes_out: np.ndarray) -> tuple[bool, bool, int, float, int]:
-    """A command's check: (passes, solved, number of active codes, |tau - tau_cmd|, exitflag); when
-    solved, the QP's torque is in ``tau_out`` and its active codes in ``codes_out[:number]``.
-    Through ``daqp.solve``, between compiled steps; where the binding is live, ``command`` is
-    :func:`kernels.command_qp` itself with the settings bound (the same check in one compiled
-    call, with no Python frame in between: that frame cost ~0.3 us a tick)."""
-    passes, H, f, A, bu, bl = kernels.pass_or_qp(tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight)
-    if passes:
-        return True, False, 0, 0.0, 1
-    x, exitflag = solve(H, f, A, bu, bl, sense[: len(bu)])
-    if exitflag != 1:
-        return False, False, 0, 0.0, exitflag
-    solved, tau_safe, codes, change = kernels.solution_terms(x, tau, lo, hi, tau_max, Minv, qdd_free, qlo, qhi,
-                                                             pos_lo, pos_hi, G, h_rows, A, bu, bl)
-    tau_out[:] = tau_safe
-    codes_out[: len(codes)] = codes
-    return False, solved, len(codes), change, exitflag
-
-
 #: the layer's check of a command, (tau, lo, hi, Minv, qdd_free, qlo, qhi, G, h_rows, weight, tau_max,
-#: pos_lo, pos_hi, sense, tau_out, codes_out) -> (passes, solved, codes, change, exitflag): see command_python
-command = functools.partial(kernels.command_qp, _settings) if _settings is not None else command_python
+#: bound ids, row base, sense, tau_out, codes_out) -> (passes, solved, codes, change, exitflag):
+#: :func:`kernels.command_qp` with daqp's settings bound
+command = functools.partial(kernels.command_qp, _settings)

@@ -100,12 +100,22 @@ def test_barrier_classes_match_the_layer(panda):
     dq = rng.uniform(-1, 1, panda.nv)
     layer.start(q)
     s = layer._tick_state(q, dq)
-    _lo, _hi, qlo, qhi, _, _, _, _ = layer._bounds
+    layer._constrain(s)
+    b = layer._joint_bounds
     plo, phi = PositionBarrier(layer.q_min, layer.q_max).bounds(s)
     vlo, vhi = layer.velocity.bounds(s)
-    np.testing.assert_allclose(qlo, np.maximum(plo, vlo))
-    np.testing.assert_allclose(qhi, np.minimum(phi, vhi))
+    assert np.array_equal(b.qlo, np.maximum(plo, vlo)) and np.array_equal(b.qhi, np.minimum(phi, vhi))
+    tlo, thi = layer.torque.bounds(s)
+    rlo, rhi = layer.torque_rate.bounds(s)
+    assert np.array_equal(b.lo, np.maximum(tlo, rlo)) and np.array_equal(b.hi, np.minimum(thi, rhi))
     assert isinstance(layer.velocity, VelocityBarrier)
+    # each side names the constraint that set it
+    names = layer.constraint_names
+    for i, joint in enumerate(panda.joint_names):
+        kind = "position" if phi[i] <= vhi[i] else "velocity"
+        assert names[b.ids[3, i]] == f"{kind}:{joint}:upper"
+        kind = "torque" if thi[i] <= rhi[i] else "torque_rate"
+        assert names[b.ids[1, i]] == f"{kind}:{joint}:upper"
 
 
 def test_distance_derivatives(panda):
@@ -585,7 +595,8 @@ def test_a_solver_answer_that_misses_a_row_is_not_taken(panda):
     assert SafetyLayer(panda, dt=0.001)._solve_hard_qp(H, f, A, bu, bl_bad)[1] != 1
     zeros = np.zeros(n)
     valid = kernels.solution_terms(x, zeros, -np.ones(n), np.ones(n), np.ones(n), np.eye(n), zeros, zeros - 9,
-                                   zeros + 9, zeros, zeros, np.zeros((0, n)), np.zeros(0), A, bu, bl_bad)[0]
+                                   zeros + 9, np.zeros((4, n), dtype=np.int64), np.zeros((0, n)), np.zeros(0), 0, A,
+                                   bu, bl_bad)[0]
     assert flag != 1 or not valid
 
 
@@ -619,7 +630,6 @@ def test_the_compiled_daqp_call_answers_bit_for_bit_like_daqp_solve():
     from tether.safety import qp
 
     assert qp._daqp_version() in qp._LAYOUT_VERSIONS, "pyproject pins a daqp whose C layout qp.py knows"
-    assert qp.BINDING == "c"
     rng = np.random.default_rng(11)
     flags = {1: 0, -1: 0}
     for k in range(2000):
@@ -643,28 +653,6 @@ def test_the_compiled_daqp_call_answers_bit_for_bit_like_daqp_solve():
             qp.solve(*bad)
 
 
-@pytest.mark.parametrize("name", ["panda", "double_pendulum"])
-def test_fuzz_campaigns_are_the_same_with_daqp_solve_as_with_the_compiled_call(name, monkeypatch):
-    """The layer's two QP paths (tether.safety.qp: one compiled call through daqp_quadprog, or
-    daqp.solve between compiled steps where that binding is not live) filter alike: a seeded fuzz
-    campaign (every attack: QPs, least misses, stops) ends in the same interventions, stops and
-    smallest margins to every limit, which a single differing torque would change."""
-    from tether.robots import load
-    from tether.safety import qp
-
-    robot = load(name)
-
-    def outcome() -> dict:
-        res = run_campaign(robot, "all", ticks=1500, rate_hz=1000.0, seed=5).as_dict()
-        return {k: v for k, v in res.items() if k not in ("ticks_per_s", "filter_us")}
-
-    compiled = outcome()
-    monkeypatch.setattr(qp, "_settings", None)
-    monkeypatch.setattr(qp, "command", qp.command_python)
-    assert outcome() == compiled
-    assert compiled["interventions"] > 300, compiled
-
-
 def test_constraint_names_kept_for_joint_codes_are_never_served_for_pair_rows(panda):
     """SafetyLayer._names_of keeps the names of sets of codes (the same limits stay active tick
     after tick); a set with a pair code names the pair of *that* tick's rows, kept per rows' pairs."""
@@ -672,15 +660,18 @@ def test_constraint_names_kept_for_joint_codes_are_never_served_for_pair_rows(pa
 
     layer = SafetyLayer(panda, dt=0.001)
     n = panda.nv
-    joint_codes = np.array([0, 2 * n + 3, 7 * n + 6])  # torque j1 lower, rate j4 lower, velocity j7 upper
-    first = layer._names_of(joint_codes, None)
+    names = layer.constraint_names
+    ids = [names.index(c) for c in ("torque:panda_joint1:lower", "torque_rate:panda_joint4:lower",
+                                    "velocity:panda_joint7:upper")]
+    joint_codes = np.array(ids)
+    first = layer._names_of(joint_codes)
     assert first == ("torque:panda_joint1:lower", "torque_rate:panda_joint4:lower", "velocity:panda_joint7:upper")
-    assert layer._names_of(joint_codes.copy(), None) == first
-    pair_codes = np.array([3, 8 * n + 1])  # torque j4 lower, then the tick's second row
+    assert layer._names_of(joint_codes.copy()) == first
+    pair_codes = np.array([names.index("torque:panda_joint4:lower"), layer._row_base + 1])  # then the second row
     for pairs in ([3, 10], [5, 20], [3, 10], [3, 20], [5, 20]):
-        rows = CollisionRows(np.zeros((2, n)), np.zeros(2), np.array(pairs), np.ones(2))
-        names = layer._names_of(pair_codes, rows)
-        assert names == ("torque:panda_joint4:lower", f"collision:{panda.collision.pairs[pairs[1]].name}")
+        layer._rows = CollisionRows(np.zeros((2, n)), np.zeros(2), np.array(pairs), np.ones(2))
+        got = layer._names_of(pair_codes)
+        assert got == ("torque:panda_joint4:lower", f"collision:{panda.collision.pairs[pairs[1]].name}")
     assert len(layer._names_cache) == 4  # one joint set, three pairs of rows
 
 
@@ -733,7 +724,9 @@ def test_least_miss_when_even_the_full_bounds_fail_is_the_least_miss(panda):
     dq[i] = 0.98 * layer.v_max[i]
     layer.start(q, now=0.0)
     s = layer._tick_state(q, dq)
-    lo, hi, qlo, qhi = layer._bounds[:4]
+    layer._constrain(s)
+    b = layer._joint_bounds
+    lo, hi, qlo, qhi = b.lo, b.hi, b.qlo, b.qhi
     tau_cmd = panda.gravity(q) + 0.5 * layer.tau_max
     ok, tau, violation = layer._solve(s, tau_cmd, lo, hi, qlo, qhi, None)
     assert ok and violation > 1.0  # the full bound is missed: this is the last fallback
@@ -927,7 +920,10 @@ def test_the_view_and_the_getters_give_the_same_torques(panda):
     from tether.runtime.fuzz import run_campaign
 
     layers = [SafetyLayer(panda, dt=0.002), SafetyLayer(panda, dt=0.002)]
-    layers[1].collision._block = layers[1].collision._min_distance = None
+    col = layers[1].collision  # the same block, filled from the getters
+    col._block_is_view = False
+    col._block = np.zeros_like(col._block)
+    col._min_distance = col._block[:, 0]
     states: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     run_campaign(panda, "collision", ticks=600, rate_hz=500.0, seed=4,  # the campaign's states, recorded
                  baseline=lambda: lambda q, dq, tau: states.append((q.copy(), dq.copy(), np.array(tau, copy=True))))

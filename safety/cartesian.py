@@ -1,0 +1,194 @@
+"""Cartesian constraints from the robot model: safety planes and a TCP speed limit.
+
+Both act on points of the arm, each a Pinocchio frame: its parent joint and its offset in that
+joint's frame. At every tick the points' world positions come from the joint placements that the
+layer's ``computeAllTerms`` wrote, and their motion from the same joint Jacobians ``data.J`` and
+``data.dJ`` that the self-collision rows use (:func:`tether.safety.kernels.point_terms`).
+
+- :class:`SafetyPlanes`: each point stays on the safe side of each plane (point + normal, in the
+  base frame), ``margin`` m away: a second-order barrier on its distance to the plane, braking
+  within the torque and rate limits (the self-collision rows' maths,
+  :func:`tether.safety.kernels.approach_rows`, with the plane as the fixed other body).
+- :class:`TcpSpeedLimit`: the end-effector's linear speed stays under ``tcp_speed_max`` (m/s): a
+  barrier on the speed's rate of change along the current velocity, as the joint velocity barrier
+  (:func:`tether.safety.kernels.velocity_bound`), with the planned jerk the rate limits give along
+  that direction.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import pinocchio as pin
+
+from tether.robots import Robot
+from tether.robots.errors import ConfigError
+
+from . import kernels
+from .config import SafetyPlane
+from .constraints import FULL_CLEARANCE_FRACTION, JointPlacements, RowConstraint, Rows, TickState
+
+#: below this speed (m/s) the TCP's direction of motion is undefined and no speed row can bind
+_TCP_REST_SPEED = 1e-6
+
+
+def default_plane_frames(robot: Robot) -> tuple[str, ...]:
+    """The end-effector frame and the link origins from the third joint on (elbow and wrist):
+    the points a plane keeps on its safe side unless the plane names its own."""
+    m = robot.model
+    links = []
+    for j in range(3, m.njoints):
+        for f in m.frames:
+            if f.type == pin.FrameType.BODY and f.parentJoint == j:
+                links.append(f.name)
+                break
+    return tuple(dict.fromkeys([robot.ee_frame, *links]))
+
+
+class FramePoints:
+    """Frames' origins as points of the arm: each frame's parent joint and its offset there (m).
+    Their world positions are computed in the rows' kernels from the joint placements."""
+
+    def __init__(self, robot: Robot, frames: Sequence[str], key: str) -> None:
+        m = robot.model
+        joints, offsets = [], []
+        for name in frames:
+            if not m.existFrame(name):
+                raise ConfigError(key, f"no frame '{name}' in {robot.name}'s model")
+            f = m.frames[m.getFrameId(name)]
+            joints.append(f.parentJoint)
+            offsets.append(np.asarray(f.placement.translation, dtype=float))
+        self.frames = tuple(frames)
+        self.joints = np.array(joints, dtype=np.int64)
+        self.offsets = np.array(offsets, dtype=float).reshape(-1, 3)
+        support = np.zeros((m.njoints, robot.nv), dtype=np.int8)  # DOFs that move each joint's body
+        for jid in range(1, m.njoints):
+            for sj in m.supports[jid]:
+                if sj > 0:
+                    jm = m.joints[sj]
+                    support[jid, jm.idx_v : jm.idx_v + jm.nv] = 1
+        self.support = support[self.joints].reshape(-1, robot.nv)
+
+
+class SafetyPlanes(RowConstraint):
+    """Keeps each plane's points ``margin`` m on the positive side of the plane n . (p - point) = 0
+    (n: the unit normal, toward the safe side). Rows are named ``plane:<plane>:<frame>``."""
+
+    kind = "plane"
+
+    def __init__(self, robot: Robot, placements: JointPlacements, planes: Sequence[SafetyPlane],
+                 tau_max: np.ndarray, rate_max: np.ndarray, braking_fraction: float,
+                 position_tolerance: float) -> None:
+        self.planes = tuple(planes)
+        self.placements = placements
+        frames: list[str] = []
+        rows: list[tuple[int, int]] = []  # (plane, point) of each row
+        defaults = default_plane_frames(robot)
+        for i, plane in enumerate(self.planes):
+            for name in plane.frames or defaults:
+                if name not in frames:
+                    frames.append(name)
+                rows.append((i, frames.index(name)))
+        self.points = FramePoints(robot, frames, "safety.planes.frames")
+        self.row_plane = np.array([r[0] for r in rows], dtype=np.int64)
+        self.row_point = np.array([r[1] for r in rows], dtype=np.int64)
+        normals = np.array([p.unit_normal for p in self.planes], dtype=float).reshape(-1, 3)
+        self.normals = normals[self.row_plane].reshape(-1, 3)
+        self.offsets = np.array([float(np.dot(p.unit_normal, p.point)) for p in self.planes])[self.row_plane]
+        self.margins = np.array([p.margin for p in self.planes], dtype=float)[self.row_plane]
+        self.d_full = FULL_CLEARANCE_FRACTION * self.margins
+        self.names = tuple(f"plane:{self.planes[i].name}:{frames[k]}" for i, k in rows)
+        self.row_name_ids = np.arange(len(rows), dtype=np.int64)
+        self.braking_fraction = float(braking_fraction)
+        self.position_tolerance = float(position_tolerance)
+        self._tau_max = np.asarray(tau_max, dtype=float)
+        self._rate_max = np.asarray(rate_max, dtype=float)
+        self.min_row_deceleration = 0.1  # m/s^2: below it a row's distance is insensitive to torque
+        m, nv = len(rows), robot.nv
+        self.distances = np.full(m, np.inf)  # m, each row's point to its plane, less nothing (at the last rows())
+        self._row_bufs = (np.zeros((m, nv)), np.zeros(m, dtype=np.int64), *(np.zeros(m) for _ in range(5)))
+        self._rows_of: dict[int, Rows] = {}
+
+    def rows(self, s: TickState, data: pin.Data) -> Rows:
+        pts = self.points
+        kept = kernels.plane_rows(self.placements.sync(), pts.joints, pts.offsets, pts.support, self.row_point,
+                                  self.normals, self.offsets, self.margins, self.d_full, self.placements.J,
+                                  self.placements.dJ, s.dq, self._tau_max, self._rate_max, s.jump, s.qdd_prev, s.Minv,
+                                  s.qdd_free, self.braking_fraction, s.dt, s.tau_prev, self.min_row_deceleration,
+                                  self.distances, *self._row_bufs)
+        rows = self._rows_of.get(kept)
+        if rows is None:  # views of the buffers' first ``kept`` rows, built once per count
+            G, idx, h, scale, h_full, t_full, room = (b[:kept] for b in self._row_bufs)
+            rows = self._rows_of[kept] = Rows(G, h, idx, scale, h_full, t_full, room)
+        return rows
+
+    def outside_reason(self, s: TickState) -> str | None:
+        r = int(np.argmin(self.distances)) if len(self.distances) else -1
+        if r >= 0 and self.distances[r] < -self.position_tolerance:
+            return f"{self.names[r]} {-self.distances[r] * 1e3:.1f} mm past the plane"
+        return None
+
+
+class TcpSpeedLimit(RowConstraint):
+    """|v| <= tcp_speed_max (m/s) for the linear velocity of ``frame`` (the end effector), planned
+    against ``speed_plan`` (<= the limit: the reserve for the one-tick prediction error, as the joint
+    velocity barrier's). Faster than ``tcp_speed_max (1 + tolerance)`` is outside the safe set.
+    Its one row is named ``tcp_speed:<frame>``."""
+
+    kind = "tcp_speed"
+
+    def __init__(self, robot: Robot, placements: JointPlacements, frame: str, tcp_speed_max: float,
+                 speed_plan: float, tau_max: np.ndarray, rate_max: np.ndarray, braking_fraction: float,
+                 tolerance: float) -> None:
+        self.placements = placements
+        self.points = FramePoints(robot, [frame], "safety.tcp_frame")
+        self.frame = frame
+        self.tcp_speed_max = float(tcp_speed_max)
+        self.speed_plan = float(speed_plan)
+        self.tolerance = float(tolerance)
+        self.braking_fraction = float(braking_fraction)
+        self._tau_max = np.asarray(tau_max, dtype=float)
+        self._rate_max = np.asarray(rate_max, dtype=float)
+        self.names = (f"tcp_speed:{frame}",)
+        self.row_name_ids = np.zeros(1, dtype=np.int64)
+        self.speed = 0.0  # m/s at the last rows()
+        nv = robot.nv
+        self._row_bufs = (np.zeros((1, nv)), np.zeros(1, dtype=np.int64), *(np.zeros(1) for _ in range(5)))
+        self._speed_buf = np.zeros(1)
+        G, idx, h, scale, h_full, t_full, room = self._row_bufs
+        self._rows_of = {k: Rows(G[:k], h[:k], idx[:k], scale[:k], h_full[:k], t_full[:k], room[:k]) for k in (0, 1)}
+
+    def rows(self, s: TickState, data: pin.Data) -> Rows:
+        pts = self.points
+        kept = kernels.tcp_speed_row(self.placements.sync(), pts.joints, pts.offsets, pts.support, self.placements.J,
+                                     self.placements.dJ, s.dq,
+                                     self.speed_plan, self.tcp_speed_max, self._tau_max, self._rate_max, s.qdd_prev,
+                                     s.Minv, s.qdd_free, self.braking_fraction, s.dt, s.tau_prev, _TCP_REST_SPEED,
+                                     self._speed_buf, *self._row_bufs)
+        self.speed = float(self._speed_buf[0])
+        return self._rows_of[kept]
+
+    def outside_reason(self, s: TickState) -> str | None:
+        if self.speed > self.tcp_speed_max * (1.0 + self.tolerance):
+            return f"{self.frame} at {self.speed:.3f} m/s beyond tcp_speed_max {self.tcp_speed_max:.3f}"
+        return None
+
+
+def cartesian_constraints(robot: Robot, data: pin.Data, planes: Sequence[SafetyPlane], tcp_speed_max: float | None,
+                          tcp_frame: str | None, speed_margin: float, tau_max: np.ndarray, rate_max: np.ndarray,
+                          braking_fraction: float, position_tolerance: float,
+                          velocity_tolerance: float) -> list[RowConstraint]:
+    """The configured Cartesian constraints (none by default), reading the placements of ``data``
+    (the layer's Pinocchio Data)."""
+    out: list[RowConstraint] = []
+    if not planes and tcp_speed_max is None:
+        return out
+    placements = JointPlacements(robot, data)
+    if planes:
+        out.append(SafetyPlanes(robot, placements, planes, tau_max, rate_max, braking_fraction, position_tolerance))
+    if tcp_speed_max is not None:
+        frame = tcp_frame or robot.ee_frame
+        out.append(TcpSpeedLimit(robot, placements, frame, tcp_speed_max, tcp_speed_max * (1.0 - speed_margin),
+                                 tau_max, rate_max, braking_fraction, velocity_tolerance))
+    return out
