@@ -1320,20 +1320,40 @@ def tcp_speed_row(placements, joints, offsets, support, J, dJ, dq, speed_plan, s
     for i in range(n):
         hold += Jt[i] * qdd_free[i]
         u_now += Jt[i] * qdd_prev[i]
+    # The acceleration across u turns the velocity and, held for the period, adds to the speed:
+    # |v + a T|^2 = (s + a_u T)^2 + |a_perp T|^2. Its reachable size this tick is at most the previous
+    # torque's plus what the rate box can add, |J_p M^-1| rate_max T (column norms), A; the speed
+    # along u then keeps to sqrt(limit^2 - (A T)^2), so that the speed itself keeps to the limit.
+    a0, a1, a2 = C[0, 0], C[0, 1], C[0, 2]
+    for i in range(n):
+        a0 += Jp[0, 0, i] * qdd_prev[i]
+        a1 += Jp[0, 1, i] * qdd_prev[i]
+        a2 += Jp[0, 2, i] * qdd_prev[i]
+    along = u0 * a0 + u1 * a1 + u2 * a2
+    p0, p1, p2 = a0 - along * u0, a1 - along * u1, a2 - along * u2
+    across = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
     G = np.empty((1, n))
     a_t = 0.0
     j_t = 0.0
     for k in range(n):
         w = 0.0
+        w0 = w1 = w2 = 0.0
         for i in range(n):
             w += Jt[i] * Minv[i, k]
+            w0 += Jp[0, 0, i] * Minv[i, k]
+            w1 += Jp[0, 1, i] * Minv[i, k]
+            w2 += Jp[0, 2, i] * Minv[i, k]
         G[0, k] = w
         a_t += abs(w) * tau_max[k]
         j_t += abs(w) * rate_max[k]
+        across += math.sqrt(w0 * w0 + w1 * w1 + w2 * w2) * rate_max[k] * T
+    turn = across * T  # m/s: the most the held acceleration across u adds to the velocity this tick
+    plan_along = math.sqrt(max(speed_plan * speed_plan - turn * turn, 0.0))
+    max_along = math.sqrt(max(speed_max * speed_max - turn * turn, 0.0))
     j_all = max(j_t, 1e-6)
     j_plan = max(frac * j_t, 1e-6)
     h = np.empty(1)
-    h[0] = velocity_bound(speed_plan - speed, j_plan, T) - c - hold
+    h[0] = velocity_bound(plan_along - speed, j_plan, T) - c - hold
     scale = np.empty(1)
     scale[0] = max(frac * (a_t - abs(hold)), 1e-6)
     keep = np.empty(1, dtype=np.int64)
@@ -1343,7 +1363,7 @@ def tcp_speed_row(placements, joints, offsets, support, J, dJ, dq, speed_plan, s
     idx_out[0] = 0
     h_out[0] = h[0]
     scale_out[0] = scale[0]
-    h_full_out[0] = velocity_bound(speed_max - speed, j_all, T) - c - hold
+    h_full_out[0] = velocity_bound(max_along - speed, j_all, T) - c - hold
     t_full_out[0] = max(u_now, 0.0) / j_all
     room_out[0] = 0.0
     return 1
