@@ -81,6 +81,13 @@ class JointConstraint(ABC):
     kind = ""
     acts_on = "acceleration"
     name_base = 0
+    #: the built-in constraints' code in kernels.tighten_joint_bounds (None: the layer calls tighten)
+    kernel_code: int | None = None
+
+    def kernel_params(self) -> np.ndarray:
+        """The rows of parameters (each nv long) kernels.tighten_joint_bounds reads for this
+        constraint, where it has a ``kernel_code``."""
+        return np.zeros((0, 0))
 
     def names(self, joint_names: tuple[str, ...]) -> tuple[str, ...]:
         return tuple(f"{self.kind}:{j}:{side}" for j in joint_names for side in ("lower", "upper"))
@@ -108,10 +115,14 @@ class TorqueLimit(JointConstraint):
 
     kind = "torque"
     acts_on = "torque"
+    kernel_code = kernels.JC_TORQUE
 
     def __init__(self, tau_max: np.ndarray) -> None:
         self.tau_max = np.asarray(tau_max, dtype=float)
         self._lo = -self.tau_max
+
+    def kernel_params(self) -> np.ndarray:
+        return np.vstack([self._lo, self.tau_max])
 
     def tighten(self, s: TickState, b: Bounds, full: bool = False) -> int:
         kernels.tighten_box(self._lo, self.tau_max, b.lo, b.hi, b.ids[0], b.ids[1], self.name_base)
@@ -123,9 +134,13 @@ class TorqueRateLimit(JointConstraint):
 
     kind = "torque_rate"
     acts_on = "torque"
+    kernel_code = kernels.JC_TORQUE_RATE
 
     def __init__(self, rate_max: np.ndarray) -> None:
         self.rate_max = np.asarray(rate_max, dtype=float)
+
+    def kernel_params(self) -> np.ndarray:
+        return self.rate_max[None, :].copy()
 
     def tighten(self, s: TickState, b: Bounds, full: bool = False) -> int:
         kernels.tighten_rate_box(s.tau_prev, self.rate_max, s.dt, b.lo, b.hi, b.ids[0], b.ids[1], self.name_base)
@@ -138,12 +153,16 @@ class PositionBarrier(JointConstraint):
     A position more than ``tolerance`` past a limit is outside the safe set."""
 
     kind = "position"
+    kernel_code = kernels.JC_POSITION
 
     def __init__(self, q_min: np.ndarray, q_max: np.ndarray, tolerance: float = 1e-3) -> None:
         self.q_min = np.asarray(q_min, dtype=float)
         self.q_max = np.asarray(q_max, dtype=float)
         self.tolerance = float(tolerance)
         self._no_unknown = np.zeros(len(self.q_min))
+
+    def kernel_params(self) -> np.ndarray:
+        return np.vstack([self.q_min, self.q_max, np.full(len(self.q_min), self.tolerance)])
 
     def tighten(self, s: TickState, b: Bounds, full: bool = False) -> int:
         unknown = self._no_unknown if full or s.qdd_unknown is None else s.qdd_unknown
@@ -163,12 +182,16 @@ class VelocityBarrier(JointConstraint):
     tolerance)`` is outside the safe set."""
 
     kind = "velocity"
+    kernel_code = kernels.JC_VELOCITY
 
     def __init__(self, v_max: np.ndarray, v_plan: np.ndarray | None = None, tolerance: float = 0.02) -> None:
         self.v_max = np.asarray(v_max, dtype=float)
         self.v_plan = self.v_max if v_plan is None else np.asarray(v_plan, dtype=float)
         self.tolerance = float(tolerance)
         self._no_unknown = np.zeros(len(self.v_max))
+
+    def kernel_params(self) -> np.ndarray:
+        return np.vstack([self.v_plan, self.v_max, np.full(len(self.v_max), self.tolerance)])
 
     def tighten(self, s: TickState, b: Bounds, full: bool = False) -> int:
         unknown = self._no_unknown if full or s.qdd_unknown is None else s.qdd_unknown

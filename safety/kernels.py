@@ -1367,3 +1367,43 @@ def tcp_speed_row(placements, joints, offsets, support, J, dJ, dq, speed_plan, s
     t_full_out[0] = max(u_now, 0.0) / j_all
     room_out[0] = 0.0
     return 1
+
+
+# ---------------------------------------------------------------------------- the joint constraints, in one call
+
+#: kernel codes of the joint constraints (JointConstraint.kernel_code), for tighten_joint_bounds
+JC_TORQUE, JC_TORQUE_RATE, JC_POSITION, JC_VELOCITY = range(4)
+
+
+@njit(cache=True)
+def tighten_joint_bounds(program, params, positions, dq, tau_prev, work, T, frac, full, values,
+                         ids):  # noqa: ANN001,ANN201
+    """Every built-in joint constraint's kernel in turn, in one call: the loop SafetyLayer would run
+    over their ``tighten`` methods, generated from its list (``program`` rows: kernel code, name
+    base, first row of its parameters in ``params``; see JointConstraint.program_row). ``full``:
+    the least-miss QP's bounds (all the braking, ``frac``; acceleration constraints only; nothing
+    unknown). Returns (program row, joint) of the first state outside the safe set, or (-1, -1)."""
+    n = dq.shape[0]
+    a, jerk, jump, prev = work[W_A], work[W_J], work[W_JUMP], work[W_PREV]
+    unknown = np.zeros(n) if full else work[W_UNKNOWN]
+    div = frac if full else 1.0
+    lo, hi, qlo, qhi = values[0], values[1], values[2], values[3]
+    first, where = -1, -1
+    for k in range(program.shape[0]):
+        code, base, p = program[k, 0], program[k, 1], program[k, 2]
+        out = -1
+        if code == JC_TORQUE:
+            if not full:
+                tighten_box(params[p], params[p + 1], lo, hi, ids[0], ids[1], base)
+        elif code == JC_TORQUE_RATE:
+            if not full:
+                tighten_rate_box(tau_prev, params[p], T, lo, hi, ids[0], ids[1], base)
+        elif code == JC_POSITION:
+            out = tighten_position(positions, dq, prev, params[p], params[p + 1], a, jerk, div, jump, T, unknown,
+                                   qlo, qhi, ids[2], ids[3], base, params[p + 2, 0])
+        elif code == JC_VELOCITY:
+            out = tighten_velocity(dq, params[p], params[p + 1], jerk, div, T, unknown, qlo, qhi, ids[2], ids[3],
+                                   base, params[p + 2, 0])
+        if out >= 0 and first < 0:
+            first, where = k, out
+    return first, where

@@ -161,8 +161,17 @@ class SafetyLayer:
         #: every name a report can give, the constraints' own (``kind:...``), in their order
         self.constraint_names: tuple[str, ...] = tuple(names)
         self._row_base = len(names)  # kernels.active_codes: row r of a tick is code _row_base + r
-        self._joint_constraints = tuple(c for c in self.constraints if isinstance(c, JointConstraint))
+        joint_constraints = [c for c in self.constraints if isinstance(c, JointConstraint)]
+        # the built-in joint constraints' kernels run in one compiled call (kernels.tighten_joint_bounds,
+        # the same kernels their tighten methods call), the others through their tighten methods
+        self._compiled = tuple(c for c in joint_constraints if c.kernel_code is not None)
+        self._joint_constraints = tuple(c for c in joint_constraints if c.kernel_code is None)
         self._acceleration_constraints = tuple(c for c in self._joint_constraints if c.acts_on == "acceleration")
+        rows_of = [c.kernel_params() for c in self._compiled]
+        first = np.cumsum([0] + [len(r) for r in rows_of])
+        self._program = np.array([[c.kernel_code, c.name_base, first[i]] for i, c in enumerate(self._compiled)],
+                                 dtype=np.int64).reshape(-1, 3)
+        self._program_params = np.vstack(rows_of) if rows_of else np.zeros((0, nv))
         self._row_constraints = tuple(c for c in self.constraints if isinstance(c, RowConstraint))
         cap = cfg.braking_deceleration_max
         self._a_cap = float(cap) if cap is not None else 0.0
@@ -455,7 +464,9 @@ class SafetyLayer:
         constraints' rows are stacked (``self._rows``). Returns why the state is already outside
         the safe set (None: inside)."""
         b = self._joint_bounds
-        outside = None
+        k, joint = kernels.tighten_joint_bounds(self._program, self._program_params, s.positions, s.dq, s.tau_prev,
+                                                self._work, s.dt, s.frac, False, b.values, b.ids)
+        outside = None if k < 0 else self._compiled[k].outside_reason(s, joint, self.robot.joint_names)
         for c in self._joint_constraints:
             joint = c.tighten(s, b)
             if joint >= 0 and outside is None:
@@ -541,6 +552,8 @@ class SafetyLayer:
         full = self._full_bounds  # the joint constraints' bounds with all the braking
         full.values[2] = -np.inf
         full.values[3] = np.inf
+        kernels.tighten_joint_bounds(self._program, self._program_params, s.positions, s.dq, s.tau_prev, self._work,
+                                     s.dt, s.frac, True, full.values, full.ids)
         for c in self._acceleration_constraints:
             c.tighten(s, full, full=True)
         flo, fhi, a_full = full.qlo, full.qhi, s.a_brake / s.frac

@@ -4,8 +4,10 @@ For each robot, fuzz campaigns (``limits``, ``collision`` and ``bang-bang`` atta
 twin; every ``filter`` call is timed in place, on consecutive states as in a real control loop,
 and the statistics are taken over the ticks where the layer changed the command (its constraints
 active: barrier rows, the QP). The same campaigns run again with self-collision off, in the same
-process. Also reported: the campaigns' throughput in ticks per second (physics and the
-independent monitor included).
+process, and once more with a second layer that has safety planes and a TCP speed limit
+configured, timed on the same states (``cartesian``: what configuring them costs a tick). Also
+reported: the campaigns' throughput in ticks per second (physics and the independent monitor
+included).
 
 Baseline in the same run (ratios; this machine's speed swings 1.5-2x within minutes): the same
 campaigns once more with :class:`tools.cbf_prototype.DirectCbfQp`, a direct Python CBF-QP over every
@@ -66,6 +68,45 @@ def _baseline(robot: Any, config: Any, args: argparse.Namespace) -> dict[str, An
     return {"filter_us": a, "prototype_us": b, "speedup_p50": b["p50"] / a["p50"], "speedup_p99": b["p99"] / a["p99"]}
 
 
+def cartesian_config(robot: Any) -> Any:
+    """A table 0.2 m under the home posture's end effector, a wall 0.3 m in front of it, and a TCP
+    speed limit of 1 m/s: the Cartesian constraints as a user would configure them."""
+    from tether.safety import SafetyConfig, SafetyPlane
+
+    x, _y, z = robot.frame_placement(robot.home)[:3, 3]
+    planes = (SafetyPlane(point=(0.0, 0.0, z - 0.2), normal=(0.0, 0.0, 1.0), name="table"),
+              SafetyPlane(point=(x + 0.3, 0.0, 0.0), normal=(-1.0, 0.0, 0.0), name="wall"))
+    return SafetyConfig(planes=planes, tcp_speed_max=1.0)
+
+
+def _cartesian_cost(robot: Any, args: argparse.Namespace) -> dict[str, Any]:
+    """The layer with and without the Cartesian constraints, timed on the same states of the same
+    campaigns (the one without drives the twin; the other filters each state too, alternating
+    which goes first): what configuring them costs a tick."""
+    from tether.runtime.fuzz import run_campaign
+    from tether.safety import SafetyConfig, SafetyLayer
+
+    config, dt = cartesian_config(robot), 1.0 / args.rate
+
+    def with_cartesian() -> Any:
+        layer, tick = SafetyLayer(robot, config, dt=dt), [0]
+
+        def f(q: np.ndarray, dq: np.ndarray, cmd: object) -> object:
+            tick[0] += 1
+            return layer.filter(q, dq, cmd, now=tick[0] * dt)
+        return f
+
+    plain_us, cart_us = [], []
+    for attack in ATTACKS:
+        res = run_campaign(robot, attack, ticks=args.ticks, rate_hz=args.rate, seed=args.seed, config=SafetyConfig(),
+                           baseline=with_cartesian)
+        plain_us.append(res.filter_us_samples)
+        cart_us.append(res.baseline_us_samples)
+    a, b = _stats(np.concatenate(plain_us)), _stats(np.concatenate(cart_us))
+    return {"filter_us": a, "filter_us_with_cartesian": b, "cost_p50": b["p50"] / a["p50"] - 1.0,
+            "constraints": [p.name for p in config.planes] + ["tcp_speed"]}
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from tether.robots import SUPPORTED, load
     from tether.runtime.fuzz import run_campaign
@@ -82,6 +123,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         out["robots"][name] = {"filter_us": full, "filter_us_without_collision": no_col}
         if not args.no_baseline:
             out["robots"][name]["baseline"] = _baseline(robot, SafetyConfig(), args)
+        out["robots"][name]["cartesian"] = _cartesian_cost(robot, args)
     out["fuzz_ticks_per_s"] = float(np.median(all_tps)) if all_tps else 0.0
     out["goal"] = {"panda": {"filter_us": {"p50": 60.0, "p99": 200.0}}}
     return out
@@ -98,4 +140,8 @@ def print_human(result: dict[str, Any]) -> None:
             b = r["baseline"]
             print(f"{name}: direct CBF-QP prototype on the same states p50 {b['prototype_us']['p50']:.1f} us, "
                   f"layer {b['filter_us']['p50']:.1f} us: {b['speedup_p50']:.1f}x faster")
+    for name, r in result["robots"].items():
+        c = r["cartesian"]
+        print(f"{name}: with safety planes and a TCP speed limit p50 {c['filter_us_with_cartesian']['p50']:.1f} us, "
+              f"without {c['filter_us']['p50']:.1f} us on the same states: {100 * c['cost_p50']:+.1f} %")
     print(f"fuzz campaign throughput: {result['fuzz_ticks_per_s']:.0f} ticks/s (median over campaigns)")
