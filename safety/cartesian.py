@@ -9,18 +9,20 @@ layer's ``computeAllTerms`` wrote, and their motion from the same joint Jacobian
   base frame), ``margin`` m away: a second-order barrier on its distance to the plane, braking
   within the torque and rate limits (the self-collision rows' maths,
   :func:`tether.safety.kernels.approach_rows`, with the plane as the fixed other body).
-- :class:`TcpSpeedLimit`: the end-effector's linear speed stays under ``tcp_speed_max`` (m/s): a
-  barrier on the speed's rate of change along the current velocity, as the joint velocity barrier
+- :class:`TcpSpeedLimit`: the end-effector's linear speed stays under ``tcp_speed_max`` (m/s): its
+  velocity components along fixed directions are each bounded as a joint velocity is
   (:func:`tether.safety.kernels.velocity_bound`), with the planned jerk the rate limits give along
-  that direction.
+  each direction; together they keep the speed under the limit.
 """
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 
 import numpy as np
 import pinocchio as pin
+from scipy.spatial import HalfspaceIntersection
 
 from tether.robots import Robot
 from tether.robots.errors import ConfigError
@@ -28,9 +30,6 @@ from tether.robots.errors import ConfigError
 from . import kernels
 from .config import SafetyPlane
 from .constraints import FULL_CLEARANCE_FRACTION, JointPlacements, RowConstraint, Rows, TickState
-
-#: below this speed (m/s) the TCP's direction of motion is undefined and no speed row can bind
-_TCP_REST_SPEED = 1e-6
 
 
 def default_plane_frames(robot: Robot) -> tuple[str, ...]:
@@ -130,11 +129,24 @@ class SafetyPlanes(RowConstraint):
         return None
 
 
+def speed_directions() -> tuple[np.ndarray, float]:
+    """26 unit directions (the cube's faces, edges and corners) and the fraction of a speed limit
+    L that bounds each velocity component along them, ``L cos(theta)``: every velocity whose
+    components keep to it has |v| <= L (theta: the largest angle between a velocity and its nearest
+    direction, from the polytope's farthest vertex), and every |v| <= L cos(theta) keeps to it."""
+    d = np.array([v for v in itertools.product((-1.0, 0.0, 1.0), repeat=3) if any(v)])
+    d /= np.linalg.norm(d, axis=1)[:, None]
+    vertices = HalfspaceIntersection(np.hstack([d, -np.ones((len(d), 1))]), np.zeros(3)).intersections
+    return d, 1.0 / float(np.linalg.norm(vertices, axis=1).max())
+
+
 class TcpSpeedLimit(RowConstraint):
-    """|v| <= tcp_speed_max (m/s) for the linear velocity of ``frame`` (the end effector), planned
-    against ``speed_plan`` (<= the limit: the reserve for the one-tick prediction error, as the joint
-    velocity barrier's). Faster than ``tcp_speed_max (1 + tolerance)`` is outside the safe set.
-    Its one row is named ``tcp_speed:<frame>``."""
+    """|v| <= tcp_speed_max (m/s) for the linear velocity of ``frame`` (the end effector): its
+    components along 26 fixed directions (:func:`speed_directions`) each kept to
+    ``tcp_speed_max cos(theta)``, planned against ``speed_plan`` (<= the limit: the reserve for the
+    one-tick prediction error, as the joint velocity barrier's) likewise. Faster than
+    ``tcp_speed_max (1 + tolerance)`` is outside the safe set. Its rows are named
+    ``tcp_speed:<frame>``."""
 
     kind = "tcp_speed"
 
@@ -146,28 +158,33 @@ class TcpSpeedLimit(RowConstraint):
         self.frame = frame
         self.tcp_speed_max = float(tcp_speed_max)
         self.speed_plan = float(speed_plan)
+        self.directions, self.component_fraction = speed_directions()
         self.tolerance = float(tolerance)
         self.braking_fraction = float(braking_fraction)
         self._tau_max = np.asarray(tau_max, dtype=float)
         self._rate_max = np.asarray(rate_max, dtype=float)
+        m = len(self.directions)
         self.names = (f"tcp_speed:{frame}",)
-        self.row_name_ids = np.zeros(1, dtype=np.int64)
+        self.row_name_ids = np.zeros(m, dtype=np.int64)  # every direction's row has the one name
         self.speed = 0.0  # m/s at the last rows()
         nv = robot.nv
-        self._row_bufs = (np.zeros((1, nv)), np.zeros(1, dtype=np.int64), *(np.zeros(1) for _ in range(5)))
+        self._row_bufs = (np.zeros((m, nv)), np.zeros(m, dtype=np.int64), *(np.zeros(m) for _ in range(5)))
         self._speed_buf = np.zeros(1)
-        G, idx, h, scale, h_full, t_full, room = self._row_bufs
-        self._rows_of = {k: Rows(G[:k], h[:k], idx[:k], scale[:k], h_full[:k], t_full[:k], room[:k]) for k in (0, 1)}
+        self._rows_of: dict[int, Rows] = {}
 
     def rows(self, s: TickState, data: pin.Data) -> Rows:
-        pts = self.points
-        kept = kernels.tcp_speed_row(self.placements.sync(), pts.joints, pts.offsets, pts.support, self.placements.J,
-                                     self.placements.dJ, s.dq,
-                                     self.speed_plan, self.tcp_speed_max, self._tau_max, self._rate_max, s.qdd_prev,
-                                     s.Minv, s.qdd_free, self.braking_fraction, s.dt, s.tau_prev, _TCP_REST_SPEED,
-                                     self._speed_buf, *self._row_bufs)
+        pts, f = self.points, self.component_fraction
+        kept = kernels.tcp_speed_rows(self.placements.sync(), pts.joints, pts.offsets, pts.support, self.directions,
+                                      self.placements.J, self.placements.dJ, s.dq, f * self.speed_plan,
+                                      f * self.tcp_speed_max, self._tau_max, self._rate_max, s.qdd_prev, s.Minv,
+                                      s.qdd_free, self.braking_fraction, s.dt, s.tau_prev, self._speed_buf,
+                                      *self._row_bufs)
         self.speed = float(self._speed_buf[0])
-        return self._rows_of[kept]
+        rows = self._rows_of.get(kept)
+        if rows is None:  # views of the buffers' first ``kept`` rows, built once per count
+            G, idx, h, scale, h_full, t_full, room = (b[:kept] for b in self._row_bufs)
+            rows = self._rows_of[kept] = Rows(G, h, idx, scale, h_full, t_full, room)
+        return rows
 
     def outside_reason(self, s: TickState) -> str | None:
         if self.speed > self.tcp_speed_max * (1.0 + self.tolerance):

@@ -1293,80 +1293,63 @@ def plane_rows(placements, joints, offsets, support, row_point, normals, plane_o
 
 
 @njit(cache=True)
-def tcp_speed_row(placements, joints, offsets, support, J, dJ, dq, speed_plan, speed_max, tau_max, rate_max,
-                  qdd_prev, Minv, qdd_free, frac, T, tau_prev, rest_speed, speed_out, G_out, idx_out, h_out, scale_out,
-                  h_full_out, t_full_out, room_out):  # noqa: ANN001,ANN201
-    """The TCP speed row of a tick: with u = v / |v| (the point's direction of motion), the speed's
-    rate is |v|' = u . (J_p qdd + c_p), bounded as a joint's velocity (:func:`velocity_bound` toward
-    ``speed_plan``, at the jerk the rate limits give along u, times ``frac``): (u' J_p M^-1) tau <=
-    bound - u . (J_p qdd_free + c_p). The full form plans toward ``speed_max`` with all the jerk.
-    Writes the speed to ``speed_out[0]``; returns 1 when the row can bind this tick
-    (:func:`binding_rows`), else 0 (and at rest, where u is undefined and no speed is near the limit)."""
+def tcp_speed_rows(placements, joints, offsets, support, directions, J, dJ, dq, component_plan, component_max,
+                   tau_max, rate_max, qdd_prev, Minv, qdd_free, frac, T, tau_prev, speed_out, G_out, idx_out, h_out,
+                   scale_out, h_full_out, t_full_out, room_out):  # noqa: ANN001,ANN201
+    """The TCP speed rows of a tick: the point's velocity component along each fixed unit direction
+    e_k (``directions``, (m, 3)) is kept under ``component_plan`` like a joint velocity
+    (:func:`velocity_bound`, at the jerk the rate limits give along e_k, times ``frac``):
+    (e' J_p M^-1) tau <= bound - e . (J_p qdd_free + c_p). Along fixed directions the held
+    acceleration cannot turn the velocity out of the bound between ticks (a bound on the speed's own
+    rate can: the acceleration across the velocity adds to the speed). The full form plans toward
+    ``component_max`` with all the jerk. Writes |v| to ``speed_out[0]``; returns how many rows can
+    bind this tick (:func:`binding_rows`), most urgent first, in the buffers."""
     P = frame_points(placements, joints, offsets)
     Jp, V, C = point_terms(J, dJ, dq, support, P)
     n = dq.shape[0]
-    v0, v1, v2 = V[0, 0], V[0, 1], V[0, 2]
-    speed = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
-    speed_out[0] = speed
-    if speed < rest_speed:
-        return 0
-    u0, u1, u2 = v0 / speed, v1 / speed, v2 / speed
-    Jt = np.empty(n)
-    for i in range(n):
-        Jt[i] = u0 * Jp[0, 0, i] + u1 * Jp[0, 1, i] + u2 * Jp[0, 2, i]
-    c = u0 * C[0, 0] + u1 * C[0, 1] + u2 * C[0, 2]
-    hold = 0.0
-    u_now = c
-    for i in range(n):
-        hold += Jt[i] * qdd_free[i]
-        u_now += Jt[i] * qdd_prev[i]
-    # The acceleration across u turns the velocity and, held for the period, adds to the speed:
-    # |v + a T|^2 = (s + a_u T)^2 + |a_perp T|^2. Its reachable size this tick is at most the previous
-    # torque's plus what the rate box can add, |J_p M^-1| rate_max T (column norms), A; the speed
-    # along u then keeps to sqrt(limit^2 - (A T)^2), so that the speed itself keeps to the limit.
-    a0, a1, a2 = C[0, 0], C[0, 1], C[0, 2]
-    for i in range(n):
-        a0 += Jp[0, 0, i] * qdd_prev[i]
-        a1 += Jp[0, 1, i] * qdd_prev[i]
-        a2 += Jp[0, 2, i] * qdd_prev[i]
-    along = u0 * a0 + u1 * a1 + u2 * a2
-    p0, p1, p2 = a0 - along * u0, a1 - along * u1, a2 - along * u2
-    across = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
-    G = np.empty((1, n))
-    a_t = 0.0
-    j_t = 0.0
-    for k in range(n):
-        w = 0.0
-        w0 = w1 = w2 = 0.0
+    m = directions.shape[0]
+    speed_out[0] = math.sqrt(V[0, 0] ** 2 + V[0, 1] ** 2 + V[0, 2] ** 2)
+    G = np.empty((m, n))
+    h = np.empty(m)
+    scale = np.empty(m)
+    h_full = np.empty(m)
+    t_full = np.empty(m)
+    for r in range(m):
+        e0, e1, e2 = directions[r, 0], directions[r, 1], directions[r, 2]
+        v_e = e0 * V[0, 0] + e1 * V[0, 1] + e2 * V[0, 2]
+        c_e = e0 * C[0, 0] + e1 * C[0, 1] + e2 * C[0, 2]
+        hold = 0.0
+        u_now = c_e
         for i in range(n):
-            w += Jt[i] * Minv[i, k]
-            w0 += Jp[0, 0, i] * Minv[i, k]
-            w1 += Jp[0, 1, i] * Minv[i, k]
-            w2 += Jp[0, 2, i] * Minv[i, k]
-        G[0, k] = w
-        a_t += abs(w) * tau_max[k]
-        j_t += abs(w) * rate_max[k]
-        across += math.sqrt(w0 * w0 + w1 * w1 + w2 * w2) * rate_max[k] * T
-    turn = across * T  # m/s: the most the held acceleration across u adds to the velocity this tick
-    plan_along = math.sqrt(max(speed_plan * speed_plan - turn * turn, 0.0))
-    max_along = math.sqrt(max(speed_max * speed_max - turn * turn, 0.0))
-    j_all = max(j_t, 1e-6)
-    j_plan = max(frac * j_t, 1e-6)
-    h = np.empty(1)
-    h[0] = velocity_bound(plan_along - speed, j_plan, T) - c - hold
-    scale = np.empty(1)
-    scale[0] = max(frac * (a_t - abs(hold)), 1e-6)
-    keep = np.empty(1, dtype=np.int64)
-    if binding_rows(G, h, scale, tau_prev, rate_max * T, 0.0, 1, keep) == 0:
-        return 0
-    G_out[0, :] = G[0, :]
-    idx_out[0] = 0
-    h_out[0] = h[0]
-    scale_out[0] = scale[0]
-    h_full_out[0] = velocity_bound(max_along - speed, j_all, T) - c - hold
-    t_full_out[0] = max(u_now, 0.0) / j_all
-    room_out[0] = 0.0
-    return 1
+            jt = e0 * Jp[0, 0, i] + e1 * Jp[0, 1, i] + e2 * Jp[0, 2, i]
+            hold += jt * qdd_free[i]
+            u_now += jt * qdd_prev[i]
+        a_e = 0.0
+        j_e = 0.0
+        for k in range(n):
+            w = 0.0
+            for i in range(n):
+                w += (e0 * Jp[0, 0, i] + e1 * Jp[0, 1, i] + e2 * Jp[0, 2, i]) * Minv[i, k]
+            G[r, k] = w
+            a_e += abs(w) * tau_max[k]
+            j_e += abs(w) * rate_max[k]
+        j_all = max(j_e, 1e-6)
+        h[r] = velocity_bound(component_plan - v_e, max(frac * j_e, 1e-6), T) - c_e - hold
+        scale[r] = max(frac * (a_e - abs(hold)), 1e-6)
+        h_full[r] = velocity_bound(component_max - v_e, j_all, T) - c_e - hold
+        t_full[r] = max(u_now, 0.0) / j_all
+    keep = np.empty(m, dtype=np.int64)
+    kept = binding_rows(G, h, scale, tau_prev, rate_max * T, 0.0, m, keep)
+    for a in range(kept):
+        r = keep[a]
+        G_out[a, :] = G[r, :]
+        idx_out[a] = r
+        h_out[a] = h[r]
+        scale_out[a] = scale[r]
+        h_full_out[a] = h_full[r]
+        t_full_out[a] = t_full[r]
+        room_out[a] = 0.0
+    return kept
 
 
 # ---------------------------------------------------------------------------- the joint constraints, in one call

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -109,11 +110,17 @@ class SafeCommand:
 class SafetyLayer:
     """Filters torque commands for ``robot`` at control period ``dt`` (s).
 
+    Its constraints (``constraints``) are the configured ones, then ``extra_constraints`` (objects of
+    :class:`~tether.safety.constraints.JointConstraint` or
+    :class:`~tether.safety.constraints.RowConstraint` subclasses: each is stacked into the QP,
+    named in the reports and in ``constraint_names``).
+
     >>> layer = SafetyLayer(load("panda"), dt=0.001)
     >>> cmd = layer.filter(q, dq, tau_cmd)   # cmd.tau is safe; cmd.report says why it changed
     """
 
-    def __init__(self, robot: Robot, config: SafetyConfig | None = None, dt: float = 0.001) -> None:
+    def __init__(self, robot: Robot, config: SafetyConfig | None = None, dt: float = 0.001,
+                 extra_constraints: Sequence[JointConstraint | RowConstraint] = ()) -> None:
         if not (isinstance(dt, int | float) and math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt (the control period) must be > 0 s, got {dt!r}")
         self.robot = robot
@@ -153,7 +160,10 @@ class SafetyLayer:
                                           cfg.position_tolerance, cfg.velocity_tolerance)
         self.constraints: tuple[JointConstraint | RowConstraint, ...] = (
             self.position, self.velocity, self.torque, self.torque_rate,
-            *((self.collision,) if self.collision is not None else ()), *cartesian)
+            *((self.collision,) if self.collision is not None else ()), *cartesian, *extra_constraints)
+        for c in extra_constraints:
+            if not isinstance(c, JointConstraint | RowConstraint):
+                raise TypeError(f"{c!r} is not a JointConstraint or a RowConstraint")
         names: list[str] = []
         for c in self.constraints:
             c.name_base = len(names)
@@ -484,6 +494,18 @@ class SafetyLayer:
                     break
         return outside
 
+    def _full_joint_bounds(self, s: TickState) -> Bounds:
+        """The acceleration constraints' bounds with all the braking the limits give (the
+        least-miss QP's hard bounds)."""
+        full = self._full_bounds
+        full.values[2] = -np.inf
+        full.values[3] = np.inf
+        kernels.tighten_joint_bounds(self._program, self._program_params, s.positions, s.dq, s.tau_prev, self._work,
+                                     s.dt, s.frac, True, full.values, full.ids)
+        for c in self._acceleration_constraints:
+            c.tighten(s, full, full=True)
+        return full
+
     def _stack_rows(self, s: TickState) -> None:
         """The row constraints' rows as one :class:`Rows` (``self._rows``, ``self._row_owners``)."""
         parts, owners, start = [], [], 0
@@ -549,13 +571,7 @@ class SafetyLayer:
             return False, target, math.inf
         h_full, t_full, room = ((rows.h_full, rows.t_full, rows.room) if has_rows  # type: ignore[union-attr]
                                 else (self._no_rows_h,) * 3)
-        full = self._full_bounds  # the joint constraints' bounds with all the braking
-        full.values[2] = -np.inf
-        full.values[3] = np.inf
-        kernels.tighten_joint_bounds(self._program, self._program_params, s.positions, s.dq, s.tau_prev, self._work,
-                                     s.dt, s.frac, True, full.values, full.ids)
-        for c in self._acceleration_constraints:
-            c.tighten(s, full, full=True)
+        full = self._full_joint_bounds(s)
         flo, fhi, a_full = full.qlo, full.qhi, s.a_brake / s.frac
         Hs, fs, As, bu, bl = kernels.least_miss_problem(H, f, G, bu_all[nv:], bl_all[nv:], lo, hi, flo, fhi,
                                                         self.v_max, s.qdd_free, h_full, _SLACK_WEIGHT)
