@@ -92,7 +92,7 @@ class SafetyConfig:
     collision_min_distance: float = 0.01
     #: Fraction (0, 1] of the pair's approach deceleration (from the joints' braking) the barrier plans with.
     #: That deceleration assumes every joint's torque turned to pulling the pair apart, which the joints'
-    #: own barriers and the rate bound seldom leave; 0.3 (not 0.5) keeps UR10's fast approaches feasible.
+    #: own barriers and the rate bound seldom leave, hence less than braking_fraction.
     collision_braking_fraction: float = 0.3
     #: At most this many nearest pairs get a constraint per tick.
     collision_max_pairs: int = 6

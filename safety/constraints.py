@@ -269,8 +269,8 @@ def result_block(model: pin.Model, gm: pin.GeometryModel, gd: pin.GeometryData,
     not have this layout.
 
     Why: every getter of a result (``min_distance``, ``getNearestPoint1``, ...) is a Python call
-    that builds a new object, ~1-3 us each in the control loop: the rows of 5-8 near pairs cost
-    ~20 us a tick that way, a gather from this view ~1 us. ``gd.distanceResults`` is a std::vector
+    that builds a new object: the rows of the near pairs cost many of them a tick, a gather from
+    this view one compiled call. ``gd.distanceResults`` is a std::vector
     (contiguous, one stride, never resized for the life of ``gd``) of ``coal::DistanceResult``,
     whose ``min_distance``, ``normal`` and ``nearest_points`` follow one another. That is coal's
     implementation, not its API, so it is checked before it is trusted: the normals must lie one
@@ -330,8 +330,8 @@ def placement_block(model: pin.Model, gm: pin.GeometryModel, gd: pin.GeometryDat
     (column-major), ``[:, 9:12]`` the translation (m). None where that memory does not have this
     layout.
 
-    Why: reading a placement through ``gd.oMg[i]`` is a Python call or two per geometry (~1 us
-    each); the temporal-coherence bound (:func:`tether.safety.kernels.coherence_select`) reads all
+    Why: reading a placement through ``gd.oMg[i]`` is a Python call or two per geometry; the
+    temporal-coherence bound (:func:`tether.safety.kernels.coherence_select`) reads all
     17 of a Panda's every tick, from this view, in compiled code. ``gd.oMg`` is a std::vector
     (contiguous, never resized for the life of ``gd``) of ``pin.SE3``, an Eigen 3x3 rotation then a
     3-vector. As with :func:`result_block`, that is the implementation, not the API, so it is
@@ -580,7 +580,7 @@ class SelfCollisionBarrier(RowConstraint):
             n, k = kernels.coherence_select(self.lever, positions, self._prev_positions, moved, dist, d_inf, refresh,
                                             lp, level, idx_buf, self._poses, self._pair_geoms, self._centers,
                                             self._radii, self._rel_poses)
-            # pair by pair: ~0.6 us a call, cheaper than re-masking the GeometryData (~10 us); until
+            # pair by pair (cheaper than re-masking the GeometryData), until
             # no stale pair can be nearer than an exact one it competes with
             gm, gd, compute, mind = self.gm, self.gd, pin.computeDistance, self._min_distance
             computed = 0
@@ -633,7 +633,7 @@ class SelfCollisionBarrier(RowConstraint):
         ``data`` must hold ``pin.computeAllTerms`` at (s.q, s.dq), as the layer's tick computes it:
         the joint Jacobians ``data.J`` and their time variation ``data.dJ`` (computeAllTerms writes
         dJ too, bit for bit what computeJointJacobiansTimeVariation gives; a second pass over the
-        model here would cost ~1 us a tick with a pair near).
+        model here would be a second pass over the model).
         """
         if self.nearest_distance >= self.d_influence:  # exact (update_distances): no pair is near
             return self._empty

@@ -1,9 +1,9 @@
 """The safety layer's arithmetic, compiled with numba (one Python call per step of the tick).
 
 Each function works on small arrays (one entry per joint, or per collision pair) with plain loops,
-so that it reads like the formulas in :mod:`tether.safety.constraints`. NumPy would cost ~1 us per
-operation on 7-element arrays, ~100 operations per tick; compiled, a whole step costs ~1 us.
-Compiled code is cached on disk (numba ``cache=True``), so only the first run pays the ~5 s.
+so that it reads like the formulas in :mod:`tether.safety.constraints`: in NumPy each of the
+tick's hundred-odd operations on 7-element arrays would cost a call of its own. Compiled code is
+cached on disk (numba ``cache=True``), so only the first run compiles.
 """
 
 from __future__ import annotations
@@ -445,7 +445,7 @@ def collision_rows(J, dJ, dq, support_a, support_b, Pa, Pb, N, dist, d_min, tau_
 
     Also returns the same rows' bounds with all the braking the limits give (frac = 1) keeping
     the pairs ``d_full`` apart (``h_full``: what SafetyLayer._solve checks before it calls a miss
-    infeasible; ~1 % of the cost of the rows, so computed with them), and how long that braking
+    infeasible; cheap beside the rows, so computed with them), and how long that braking
     takes to end each pair's approach (s): reversing the approach acceleration at the jerk bound,
     then braking the approach speed, ``(max(u_now, 0) + a) / j + max(v, 0) / a`` (what a miss of
     the row can cost). Returns (G, h, scale, h_full, t_full).
@@ -678,8 +678,8 @@ def coherence_select(lever, positions, previous, moved, distances, threshold, re
     the two calls, which bounds the change of their distance (the distance of two sets moves by at
     most the largest displacement of a point of one relative to the other):
     ``|R1 c + t1 - (R0 c + t0)| + r ||R1 - R0||``, ``(c, r)`` b's bounding sphere in its own frame,
-    ``||R1 - R0||_2 = sqrt(3 - <R0, R1>)`` for rotations (plus a rounding allowance). On the sine
-    sweeps of a Panda that bound is ~3x tighter at the median and ~28 % fewer pairs are computed."""
+    ``||R1 - R0||_2 = sqrt(3 - <R0, R1>)`` for rotations (plus a rounding allowance): a tighter bound,
+    so fewer pairs are computed."""
     m, n = lever.shape
     with_poses = poses.shape[0] > 0
     r1 = np.empty(12)
@@ -964,7 +964,7 @@ def near_pair_rows(J, dJ, dq, support_a, support_b, near, Pa, Pb, N, distances, 
     ``distances``, ``d_min``; ``Pa``, ``Pb``, ``N`` per entry of ``near``; the full rows keep
     ``full_fraction`` x d_min), then :func:`binding_rows` (the torque-rate step ``rate_max T``), in
     one call. The rows that can bind this tick, most urgent first, go to the caller's buffers (at
-    least len(near) rows each; arrays returned would cost ~0.7 us of boxing each): G, their pairs,
+    least len(near) rows each; each array returned would be boxed): G, their pairs,
     h, scale, h_full, t_full and room (each pair's distance less its full rows' distance, m).
     Returns how many."""
     d_near = distances[near]
@@ -994,7 +994,7 @@ def near_rows_from_results(block, distances, threshold, link_pair_id, idx_buf, J
     """The collision rows of a tick in one call: :func:`nearest_per_link_pair` (into ``idx_buf``),
     their closest points from the view of coal's results (:func:`closest_from_results`), then
     :func:`near_pair_rows` into the caller's buffers. Returns how many rows (0: no pair within
-    ``threshold``). Three compiled calls were ~2-4 us of dispatch and argument unboxing a tick."""
+    ``threshold``). One call: each compiled call costs its dispatch and argument unboxing."""
     n_near = nearest_per_link_pair(distances, threshold, link_pair_id, idx_buf)
     if n_near == 0:
         return 0

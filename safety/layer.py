@@ -256,7 +256,7 @@ class SafetyLayer:
 
     def warm_up(self, q: np.ndarray | None = None) -> None:
         """Run every code path once on throwaway copies of this layer (its own state is untouched):
-        the compiled kernels load from numba's disk cache on first use (some ms each, ~1 s when
+        the compiled kernels load from numba's disk cache on first use (longer when
         they compile), which inside a real-time loop is a stall that the plant does not wait for.
         Paths: pass, the QP, invalid commands, each stop category while moving, collision rows (at
         a configuration with a pair inside the influence distance), the least-miss QP."""
@@ -716,17 +716,15 @@ class SafetyLayer:
             weight = None
             # friction would hold a joint a little off its hold posture: push through it when off by > 1 mrad
             tau = np.clip(s.M @ qdd_des + s.h_rigid - friction * np.tanh(err / 1e-3), lo, hi)
-        # Both phases: the position and velocity barriers (bounds on qdd) and the self-collision
-        # barrier still apply (braking along the path is no promise that the path stays clear: on
-        # SO-101 collision sweeps with operator stops, 380 of 624 stop ticks near a pair broke its
-        # row). Where the torque would break them, take the torque closest to the law's
+        # Both phases: the position and velocity barriers (bounds on qdd) and the rows (self-collision,
+        # planes, TCP speed) still apply: braking along the path is no promise that the path stays
+        # clear. Where the torque would break them, take the torque closest to the law's
         # *acceleration* that keeps them, or misses them least. (Closest to the motion of the
         # clipped torque it must not be: while the torque still ramps from braking, the clipping
-        # and the arm's coupling make that motion an acceleration away from rest, and holding it
-        # swung a Panda's shoulder up to v_max for a second.)
-        # The pair rows are taken only with every barrier held (at least to its full bound): where
-        # they cannot all be, a least miss would trade the joint limits for the rows' clearance
-        # margin, so the stop keeps the joint barriers alone, as without the rows.
+        # and the arm's coupling make that motion an acceleration away from rest.)
+        # The rows are taken only with every barrier held (at least to its full bound): where they
+        # cannot all be, a least miss would trade the joint limits for the rows' margins, so the
+        # stop keeps the joint barriers alone, as without the rows.
         rows = self._rows
         qdd = s.Minv @ tau + s.qdd_free
         breaks_joints = bool(np.any(qdd < qlo) or np.any(qdd > qhi))

@@ -1,9 +1,8 @@
 """daqp's QP solver, called through its C entry point from compiled code.
 
-``daqp.solve`` (daqp's Cython wrapper) costs about 6 us a call here for the safety layer's 7-joint
-QPs, of which the solver itself is ~2.5 us; the rest is the wrapper's per-call work (19 settings
-converted, 8 buffer views, a result dict). In a 1 kHz tick that is a tenth of the filter. So the
-layer calls ``daqp_quadprog`` (the function the wrapper calls, with the same default settings:
+``daqp.solve`` (daqp's Cython wrapper) spends more on its per-call work (settings converted,
+buffer views, a result dict) than the solver spends on the safety layer's small QPs. So the layer
+calls ``daqp_quadprog`` (the function the wrapper calls, with the same default settings:
 results are bit for bit the same) from its compiled kernels (:func:`kernels.daqp_solve`), and a
 command's pass test, QP and check run in one compiled call (:func:`command`).
 
