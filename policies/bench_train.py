@@ -26,7 +26,8 @@ import torch
 
 from .agents import SAC, TD3, SACConfig, TD3Config, gemm
 from .agents.base import OffPolicyAgent
-from .trainer import TrainConfig, Trainer, evaluate
+from .evaluation import evaluate_policy
+from .trainer import TrainConfig, Trainer
 
 __all__ = ["learning_vs_sb3", "throughput_vs_sb3"]
 
@@ -190,14 +191,14 @@ def throughput_vs_sb3(
     return out
 
 
-class _SB3Actor:
-    """SB3 model behind the ``act(obs, deterministic)`` interface that :func:`evaluate` uses."""
+def _deterministic(agent: Any) -> Any:
+    """A tether agent's deterministic action, as evaluate_policy takes it."""
+    return lambda obs: agent.act(obs, deterministic=True)
 
-    def __init__(self, model: Any) -> None:
-        self.model = model
 
-    def act(self, obs: np.ndarray, deterministic: bool = True) -> np.ndarray:
-        return self.model.predict(obs, deterministic=deterministic)[0]
+def _sb3_deterministic(model: Any) -> Any:
+    """An SB3 model's deterministic action, as evaluate_policy takes it."""
+    return lambda obs: model.predict(obs, deterministic=True)[0]
 
 
 def learning_vs_sb3(
@@ -228,14 +229,15 @@ def learning_vs_sb3(
             t0 = time.perf_counter()
             Trainer(env, agent, TrainConfig(seed=seed, log_every=0)).run(steps)
             res["tether_minutes"].append((time.perf_counter() - t0) / 60)
-            res["tether_returns"].append(evaluate(eval_env, agent, eval_episodes)["mean_return"])
+            res["tether_returns"].append(evaluate_policy(eval_env, _deterministic(agent), eval_episodes)["mean_return"])
 
             env, eval_env = _make_env(env_id), _make_env(env_id)
             model = _sb3_model(algo, env, learning_starts, seed, device)
             t0 = time.perf_counter()
             model.learn(total_timesteps=steps)
             res["sb3_minutes"].append((time.perf_counter() - t0) / 60)
-            res["sb3_returns"].append(evaluate(eval_env, _SB3Actor(model), eval_episodes)["mean_return"])  # type: ignore[arg-type]
+            sb3_eval = evaluate_policy(eval_env, _sb3_deterministic(model), eval_episodes)
+            res["sb3_returns"].append(sb3_eval["mean_return"])
         out[algo] = {
             "tether": statistics.median(res["tether_returns"]),
             "sb3": statistics.median(res["sb3_returns"]),

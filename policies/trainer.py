@@ -47,10 +47,11 @@ import safetensors.torch
 import torch
 
 from .agents.base import OffPolicyAgent
+from .evaluation import evaluate_policy
 from .replay import ReplayBuffer
 
 __all__ = ["CHECKPOINT_VERSION", "CheckpointError", "TrainConfig", "TrainResult", "Trainer", "check_checkpoint",
-           "evaluate", "train"]
+           "train"]
 
 CHECKPOINT_VERSION = 1
 _TENSORS = "checkpoint.safetensors"
@@ -108,36 +109,6 @@ class TrainResult:
     evals: list[dict[str, Any]] = field(default_factory=list)
     last_metrics: dict[str, float] = field(default_factory=dict)
     stopped: str | None = None
-
-
-def evaluate(
-    env: gym.Env, agent: OffPolicyAgent, episodes: int = 5, seed: int = 1_000_000, max_steps: int = 1_000_000
-) -> dict[str, Any]:
-    """Run ``episodes`` deterministic episodes (reset seeds ``seed + k``); no learning, no stat updates.
-
-    Returns ``{"mean_return", "std_return", "returns", "lengths", "success_rate"}`` (success rate from
-    ``info["is_success"]`` at the last step; None if the env never reports it).
-    """
-    returns, lengths, successes = [], [], []
-    for k in range(episodes):
-        obs, info = env.reset(seed=seed + k)
-        total, n, done = 0.0, 0, False
-        while not done and n < max_steps:
-            obs, r, term, trunc, info = env.step(agent.act(obs, deterministic=True))
-            total += float(r)
-            n += 1
-            done = term or trunc
-        returns.append(total)
-        lengths.append(n)
-        successes.append(info.get("is_success"))
-    reported = [bool(s) for s in successes if s is not None]
-    return {
-        "mean_return": float(np.mean(returns)),
-        "std_return": float(np.std(returns)),
-        "returns": returns,
-        "lengths": lengths,
-        "success_rate": float(np.mean(reported)) if reported else None,
-    }
 
 
 class CheckpointError(ValueError):
@@ -312,7 +283,8 @@ class Trainer:
                 )
 
             if self.eval_env is not None and cfg.eval_every and self.step % cfg.eval_every == 0:
-                ev = evaluate(self.eval_env, agent, cfg.eval_episodes, cfg.eval_seed)
+                ev = evaluate_policy(self.eval_env, lambda o: agent.act(o, deterministic=True), cfg.eval_episodes,
+                                     cfg.eval_seed)
                 ev["step"] = self.step
                 res.evals.append(ev)
                 stop |= self._emit("eval", ev)

@@ -22,9 +22,10 @@ import torch
 
 from tether.policies.agents import ALGORITHMS, DDPG, SAC, TD3, make_agent
 from tether.policies.artifact import ArtifactError, load_artifact, save_artifact
+from tether.policies.evaluation import evaluate_policy
 from tether.policies.normalize import RunningNormalizer
 from tether.policies.replay import ReplayBuffer
-from tether.policies.trainer import CheckpointError, TrainConfig, Trainer, evaluate
+from tether.policies.trainer import CheckpointError, TrainConfig, Trainer
 
 POLICIES_DIR = Path(__file__).resolve().parents[1] / "policies"
 TINY: dict[str, Any] = {"hidden_sizes": (32, 32), "batch_size": 32, "learning_starts": 100, "buffer_size": 5000}
@@ -452,7 +453,8 @@ def test_callbacks_and_evaluation() -> None:
     assert res.stopped == "callback" and res.steps == 300
     assert ("episode", 200) in seen and ("eval", 150) in seen and ("log", 100) in seen
     assert [e["step"] for e in res.evals] == [150, 300] and len(res.evals[0]["returns"]) == 2
-    ev1, ev2 = evaluate(eval_env, tr.agent, 2, seed=1), evaluate(eval_env, tr.agent, 2, seed=1)
+    act = lambda o: tr.agent.act(o, deterministic=True)  # noqa: E731
+    ev1, ev2 = evaluate_policy(eval_env, act, 2, seed=1), evaluate_policy(eval_env, act, 2, seed=1)
     assert ev1["returns"] == ev2["returns"] and ev1["success_rate"] is None
 
 
