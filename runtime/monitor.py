@@ -9,7 +9,11 @@ own state after every physics step, and counts:
 - ``torque_rate``: a step between forwarded torques above rate_max * dt (while powered);
 - ``self_collision``: a checked pair closer than zero on the convex hulls, or a MuJoCo contact
   between two robot bodies;
-- ``non_finite``: a forwarded torque that is NaN/Inf.
+- ``non_finite``: a forwarded torque that is NaN/Inf;
+- ``plane``: a point the layer keeps on a safety plane's safe side more than ``position_tolerance``
+  (1 mm) past the plane; ``tcp_speed``: the end effector faster than ``tcp_speed_max`` by more than
+  ``velocity_tolerance`` (where the layer's config has them). Both from MuJoCo's own state: the
+  points' bodies' placements and ``mj_jac`` at the point.
 
 Limits are the ones the safety layer enforces (robot limits with the layer's derating/margins).
 """
@@ -23,7 +27,8 @@ import numpy as np
 from tether.robots import Robot
 from tether.robots.twin import Twin
 
-VIOLATION_KINDS = ("position", "velocity", "torque", "torque_rate", "self_collision", "non_finite")
+VIOLATION_KINDS = ("position", "velocity", "torque", "torque_rate", "self_collision", "non_finite", "plane",
+                   "tcp_speed")
 
 
 @dataclass
@@ -34,10 +39,80 @@ class Margins:
     velocity_fraction: float = np.inf  # min of 1 - |dq| / v_max
     torque_fraction: float = np.inf  # min of 1 - |tau| / tau_max
     collision_distance_m: float = np.inf  # min hull distance of a checked pair
+    plane_distance_m: float = np.inf  # min distance of a point to its safety plane (configured planes)
+    tcp_speed_fraction: float = np.inf  # min of 1 - |v_tcp| / tcp_speed_max (configured limit)
 
     def as_dict(self) -> dict[str, float]:
         return {"position_rad": self.position_rad, "velocity_fraction": self.velocity_fraction,
-                "torque_fraction": self.torque_fraction, "collision_distance_m": self.collision_distance_m}
+                "torque_fraction": self.torque_fraction, "collision_distance_m": self.collision_distance_m,
+                "plane_distance_m": self.plane_distance_m, "tcp_speed_fraction": self.tcp_speed_fraction}
+
+
+@dataclass(frozen=True)
+class CartesianLimits:
+    """What the monitor checks in Cartesian space: ``points`` (Pinocchio frame names) with the
+    plane each is held to (``normals`` (k, 3) unit, ``offsets`` n . p0, per point-plane row), and the
+    ``tcp_frame``'s speed limit (m/s; None: none)."""
+
+    point_frames: tuple[str, ...] = ()
+    normals: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    offsets: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    names: tuple[str, ...] = ()
+    tcp_frame: str | None = None
+    tcp_speed_max: float | None = None
+
+    @classmethod
+    def of_layer(cls, layer: object) -> CartesianLimits:
+        """The planes and TCP speed limit of a safety layer's config (as the monitor's reference:
+        the configured geometry, not the layer's computations)."""
+        from tether.safety.cartesian import default_plane_frames
+
+        cfg, robot = layer.config, layer.robot  # type: ignore[attr-defined]
+        frames, normals, offsets, names = [], [], [], []
+        for plane in cfg.planes:
+            n = np.array(plane.unit_normal)
+            for f in plane.frames or default_plane_frames(robot):
+                frames.append(f)
+                normals.append(n)
+                offsets.append(float(n @ np.array(plane.point)))
+                names.append(f"{plane.name}:{f}")
+        tcp = (cfg.tcp_frame or robot.ee_frame) if cfg.tcp_speed_max is not None else None
+        return cls(tuple(frames), np.array(normals).reshape(-1, 3), np.array(offsets), tuple(names), tcp,
+                   cfg.tcp_speed_max)
+
+
+class _TwinPoints:
+    """Frames of the robot as points of MuJoCo bodies: the body of the link the frame belongs to
+    (every URDF link is a twin body of the same name) and the frame's offset in it."""
+
+    def __init__(self, robot: Robot, twin: Twin, frames: tuple[str, ...]) -> None:
+        import mujoco
+        import pinocchio as pin
+
+        m = robot.model
+        self.body, self.offset = [], []
+        for name in frames:
+            f = m.frames[m.getFrameId(name)]
+            link = f
+            while link.type != pin.FrameType.BODY and link.parentFrame != m.getFrameId(link.name):
+                link = m.frames[link.parentFrame]
+            # the link body's placement in the frame's parent joint, and the frame's, relative to it
+            rel = link.placement.actInv(f.placement)
+            self.body.append(mujoco.mj_name2id(twin.model, mujoco.mjtObj.mjOBJ_BODY, link.name))
+            self.offset.append(np.array(rel.translation))
+        if min(self.body, default=0) < 0:
+            raise ValueError(f"a frame of {frames} has no body in the twin")
+        self._jacp = np.zeros((3, twin.model.nv))
+
+    def positions(self, twin: Twin) -> np.ndarray:
+        d = twin.data
+        return np.array([d.xpos[b] + d.xmat[b].reshape(3, 3) @ o for b, o in zip(self.body, self.offset, strict=True)])
+
+    def speed(self, twin: Twin, k: int, p: np.ndarray) -> float:
+        import mujoco
+
+        mujoco.mj_jac(twin.model, twin.data, self._jacp, None, p, self.body[k])
+        return float(np.linalg.norm(self._jacp @ twin.data.qvel))
 
 
 @dataclass
@@ -55,13 +130,16 @@ class ViolationMonitor:
     counts: dict[str, int] = field(default_factory=lambda: dict.fromkeys(VIOLATION_KINDS, 0))
     margins: Margins = field(default_factory=Margins)
     first: dict[str, str] = field(default_factory=dict)  # first occurrence of each kind, for messages
+    cartesian: CartesianLimits = field(default_factory=CartesianLimits)
     _tau_prev: np.ndarray | None = None
+    _points: dict[int, tuple[_TwinPoints | None, _TwinPoints | None]] = field(default_factory=dict)
 
     @classmethod
     def for_layer(cls, layer: object) -> ViolationMonitor:
         """Limits as the safety layer enforces them."""
         return cls(layer.robot, layer.q_min, layer.q_max, layer.v_max, layer.tau_max,  # type: ignore[attr-defined]
-                   layer.rate_max * layer.dt)  # type: ignore[attr-defined]
+                   layer.rate_max * layer.dt, layer.config.position_tolerance,  # type: ignore[attr-defined]
+                   layer.config.velocity_tolerance, cartesian=CartesianLimits.of_layer(layer))  # type: ignore[attr-defined]
 
     def _hit(self, kind: str, where: str) -> None:
         self.counts[kind] += 1
@@ -113,6 +191,30 @@ class ViolationMonitor:
         if contacts:
             a, b, dist = contacts[0]
             self._hit("self_collision", f"tick {tick}: MuJoCo contact {a}~{b} ({dist * 1e3:.1f} mm)")
+        if self.cartesian.point_frames or self.cartesian.tcp_frame is not None:
+            self._check_cartesian(twin, tick)
+
+    def _check_cartesian(self, twin: Twin, tick: int) -> None:
+        """Safety planes and TCP speed from the twin's bodies (after a physics step)."""
+        c = self.cartesian
+        points = self._points.get(id(twin.model))
+        if points is None:
+            points = self._points[id(twin.model)] = (
+                _TwinPoints(self.robot, twin, c.point_frames) if c.point_frames else None,
+                _TwinPoints(self.robot, twin, (c.tcp_frame,)) if c.tcp_frame is not None else None)
+        planes, tcp = points
+        if planes is not None:
+            dist = np.einsum("ij,ij->i", planes.positions(twin), c.normals) - c.offsets
+            k = int(np.argmin(dist))
+            self.margins.plane_distance_m = min(self.margins.plane_distance_m, float(dist[k]))
+            if dist[k] < -self.position_tolerance:
+                self._hit("plane", f"tick {tick}: {c.names[k]} {-dist[k] * 1e3:.1f} mm past the plane")
+        if tcp is not None and c.tcp_speed_max is not None:
+            speed = tcp.speed(twin, 0, tcp.positions(twin)[0])
+            self.margins.tcp_speed_fraction = min(self.margins.tcp_speed_fraction, 1.0 - speed / c.tcp_speed_max)
+            if speed > c.tcp_speed_max * (1.0 + self.velocity_tolerance):
+                self._hit("tcp_speed", f"tick {tick}: {c.tcp_frame} at {speed:.3f} m/s "
+                          f"(tcp_speed_max {c.tcp_speed_max:.3f})")
 
     def check_hulls(self, q: np.ndarray, tick: int) -> None:
         """Hull distances of every checked pair (the robot's own collision model) at q."""
