@@ -70,6 +70,24 @@ class FramePoints:
         self.support = support[self.joints].reshape(-1, robot.nv)
 
 
+class _RowBuffers:
+    """The rows a Cartesian kernel writes (G, and h, scale, h_full, t_full, room, distance as the rows
+    of one matrix), with the :class:`Rows` views of their first ``kept`` rows built once per count."""
+
+    def __init__(self, m: int, nv: int) -> None:
+        self.G = np.zeros((m, nv))
+        self.vec = np.zeros((6, m))
+        self.idx = np.zeros(m, dtype=np.int64)
+        self._rows_of: dict[int, Rows] = {}
+
+    def rows(self, kept: int) -> Rows:
+        rows = self._rows_of.get(kept)
+        if rows is None:
+            h, scale, h_full, t_full, room = (self.vec[i, :kept] for i in range(5))
+            rows = self._rows_of[kept] = Rows(self.G[:kept], h, self.idx[:kept], scale, h_full, t_full, room)
+        return rows
+
+
 class SafetyPlanes(RowConstraint):
     """Keeps each plane's points ``margin`` m on the positive side of the plane n . (p - point) = 0
     (n: the unit normal, toward the safe side). Rows are named ``plane:<plane>:<frame>``."""
@@ -89,42 +107,38 @@ class SafetyPlanes(RowConstraint):
                 if name not in frames:
                     frames.append(name)
                 rows.append((i, frames.index(name)))
-        self.points = FramePoints(robot, frames, "safety.planes.frames")
-        self.row_plane = np.array([r[0] for r in rows], dtype=np.int64)
-        self.row_point = np.array([r[1] for r in rows], dtype=np.int64)
-        normals = np.array([p.unit_normal for p in self.planes], dtype=float).reshape(-1, 3)
-        self.normals = normals[self.row_plane].reshape(-1, 3)
-        self.offsets = np.array([float(np.dot(p.unit_normal, p.point)) for p in self.planes])[self.row_plane]
-        self.margins = np.array([p.margin for p in self.planes], dtype=float)[self.row_plane]
-        self.d_full = FULL_CLEARANCE_FRACTION * self.margins
+        self.points = pts = FramePoints(robot, frames, "safety.planes.frames")
+        row_plane = np.array([r[0] for r in rows], dtype=np.int64)
+        row_point = np.array([r[1] for r in rows], dtype=np.int64)
+        normals = np.array([p.unit_normal for p in self.planes], dtype=float).reshape(-1, 3)[row_plane]
+        offsets = np.array([float(np.dot(p.unit_normal, p.point)) for p in self.planes])[row_plane]
+        margins = np.array([p.margin for p in self.planes], dtype=float)[row_plane]
         self.names = tuple(f"plane:{self.planes[i].name}:{frames[k]}" for i, k in rows)
         self.row_name_ids = np.arange(len(rows), dtype=np.int64)
         self.braking_fraction = float(braking_fraction)
         self.position_tolerance = float(position_tolerance)
-        self._tau_max = np.asarray(tau_max, dtype=float)
-        self._rate_max = np.asarray(rate_max, dtype=float)
         self.min_row_deceleration = 0.1  # m/s^2: below it a row's distance is insensitive to torque
-        m, nv = len(rows), robot.nv
-        self.distances = np.full(m, np.inf)  # m, each row's point to its plane, less nothing (at the last rows())
-        self._row_bufs = (np.zeros((m, nv)), np.zeros(m, dtype=np.int64), *(np.zeros(m) for _ in range(5)))
-        self._rows_of: dict[int, Rows] = {}
+        # the kernel's arrays, packed (see kernels.plane_rows)
+        self._k, self._m = len(frames), len(rows)
+        self._ints = np.concatenate([pts.joints, row_point, pts.support.ravel().astype(np.int64)])
+        self._floats = np.concatenate([pts.offsets.ravel(), normals.ravel(), offsets, margins,
+                                       FULL_CLEARANCE_FRACTION * margins, np.asarray(tau_max, dtype=float),
+                                       np.asarray(rate_max, dtype=float)])
+        self._out = _RowBuffers(len(rows), robot.nv)
+        self.distances = self._out.vec[5]  # m, each row's point to its plane at the last rows()
+        self.distances[:] = np.inf
+        self._nearest = 0  # the row nearest its plane at the last rows()
 
     def rows(self, s: TickState, data: pin.Data) -> Rows:
-        pts = self.points
-        kept = kernels.plane_rows(self.placements.sync(), pts.joints, pts.offsets, pts.support, self.row_point,
-                                  self.normals, self.offsets, self.margins, self.d_full, self.placements.J,
-                                  self.placements.dJ, s.dq, self._tau_max, self._rate_max, s.jump, s.qdd_prev, s.Minv,
-                                  s.qdd_free, self.braking_fraction, s.dt, s.tau_prev, self.min_row_deceleration,
-                                  self.distances, *self._row_bufs)
-        rows = self._rows_of.get(kept)
-        if rows is None:  # views of the buffers' first ``kept`` rows, built once per count
-            G, idx, h, scale, h_full, t_full, room = (b[:kept] for b in self._row_bufs)
-            rows = self._rows_of[kept] = Rows(G, h, idx, scale, h_full, t_full, room)
-        return rows
+        out, pl = self._out, self.placements
+        kept, self._nearest = kernels.plane_rows(pl.sync(), pl.J, pl.dJ, pl.work, self._ints, self._floats, self._k,
+                                                 self._m, s.dt, self.braking_fraction, self.min_row_deceleration,
+                                                 out.G, out.vec, out.idx)
+        return out.rows(kept)
 
     def outside_reason(self, s: TickState) -> str | None:
-        r = int(np.argmin(self.distances)) if len(self.distances) else -1
-        if r >= 0 and self.distances[r] < -self.position_tolerance:
+        r = self._nearest
+        if self.distances[r] < -self.position_tolerance:
             return f"{self.names[r]} {-self.distances[r] * 1e3:.1f} mm past the plane"
         return None
 
@@ -154,37 +168,33 @@ class TcpSpeedLimit(RowConstraint):
                  speed_plan: float, tau_max: np.ndarray, rate_max: np.ndarray, braking_fraction: float,
                  tolerance: float) -> None:
         self.placements = placements
-        self.points = FramePoints(robot, [frame], "safety.tcp_frame")
+        self.points = pts = FramePoints(robot, [frame], "safety.tcp_frame")
         self.frame = frame
         self.tcp_speed_max = float(tcp_speed_max)
         self.speed_plan = float(speed_plan)
         self.directions, self.component_fraction = speed_directions()
         self.tolerance = float(tolerance)
         self.braking_fraction = float(braking_fraction)
-        self._tau_max = np.asarray(tau_max, dtype=float)
-        self._rate_max = np.asarray(rate_max, dtype=float)
         m = len(self.directions)
         self.names = (f"tcp_speed:{frame}",)
         self.row_name_ids = np.zeros(m, dtype=np.int64)  # every direction's row has the one name
-        self.speed = 0.0  # m/s at the last rows()
-        nv = robot.nv
-        self._row_bufs = (np.zeros((m, nv)), np.zeros(m, dtype=np.int64), *(np.zeros(m) for _ in range(5)))
-        self._speed_buf = np.zeros(1)
-        self._rows_of: dict[int, Rows] = {}
+        # the kernel's arrays, packed (see kernels.tcp_speed_rows)
+        self._ints = np.concatenate([pts.joints, pts.support.ravel().astype(np.int64)])
+        self._floats = np.concatenate([pts.offsets.ravel(), self.directions.ravel(), np.asarray(tau_max, dtype=float),
+                                       np.asarray(rate_max, dtype=float)])
+        self._out = _RowBuffers(m, robot.nv)
+
+    @property
+    def speed(self) -> float:
+        """m/s at the last :meth:`rows`."""
+        return float(self._out.vec[5, 0])
 
     def rows(self, s: TickState, data: pin.Data) -> Rows:
-        pts, f = self.points, self.component_fraction
-        kept = kernels.tcp_speed_rows(self.placements.sync(), pts.joints, pts.offsets, pts.support, self.directions,
-                                      self.placements.J, self.placements.dJ, s.dq, f * self.speed_plan,
-                                      f * self.tcp_speed_max, self._tau_max, self._rate_max, s.qdd_prev, s.Minv,
-                                      s.qdd_free, self.braking_fraction, s.dt, s.tau_prev, self._speed_buf,
-                                      *self._row_bufs)
-        self.speed = float(self._speed_buf[0])
-        rows = self._rows_of.get(kept)
-        if rows is None:  # views of the buffers' first ``kept`` rows, built once per count
-            G, idx, h, scale, h_full, t_full, room = (b[:kept] for b in self._row_bufs)
-            rows = self._rows_of[kept] = Rows(G, h, idx, scale, h_full, t_full, room)
-        return rows
+        out, pl, f = self._out, self.placements, self.component_fraction
+        kept = kernels.tcp_speed_rows(pl.sync(), pl.J, pl.dJ, pl.work, self._ints, self._floats, len(self.directions),
+                                      s.dt, self.braking_fraction, f * self.speed_plan, f * self.tcp_speed_max, out.G,
+                                      out.vec, out.idx)
+        return out.rows(kept)
 
     def outside_reason(self, s: TickState) -> str | None:
         if self.speed > self.tcp_speed_max * (1.0 + self.tolerance):
@@ -192,16 +202,17 @@ class TcpSpeedLimit(RowConstraint):
         return None
 
 
-def cartesian_constraints(robot: Robot, data: pin.Data, planes: Sequence[SafetyPlane], tcp_speed_max: float | None,
+def cartesian_constraints(robot: Robot, data: pin.Data, work: np.ndarray, planes: Sequence[SafetyPlane],
+                          tcp_speed_max: float | None,
                           tcp_frame: str | None, speed_margin: float, tau_max: np.ndarray, rate_max: np.ndarray,
                           braking_fraction: float, position_tolerance: float,
                           velocity_tolerance: float) -> list[RowConstraint]:
     """The configured Cartesian constraints (none by default), reading the placements of ``data``
-    (the layer's Pinocchio Data)."""
+    (the layer's Pinocchio Data) and the tick's terms from ``work`` (the layer's work buffer)."""
     out: list[RowConstraint] = []
     if not planes and tcp_speed_max is None:
         return out
-    placements = JointPlacements(robot, data)
+    placements = JointPlacements(robot, data, work)
     if planes:
         out.append(SafetyPlanes(robot, placements, planes, tau_max, rate_max, braking_fraction, position_tolerance))
     if tcp_speed_max is not None:

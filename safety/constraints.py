@@ -385,16 +385,18 @@ def joint_placement_block(model: pin.Model, data: pin.Data,
 
 
 class JointPlacements:
-    """The joints' world placements of one Pinocchio ``Data`` as a ``(joints, PLACEMENT_FIELDS)``
-    array for compiled code: a view of the Data's memory (:func:`joint_placement_block`), or,
+    """The joints' world placements of one Pinocchio ``Data`` (and its Jacobians, with the layer's
+    work buffer: what the Cartesian kernels read) as a ``(joints, PLACEMENT_FIELDS)`` array for
+    compiled code: a view of the Data's memory (:func:`joint_placement_block`), or,
     where that layout is not Pinocchio's, a buffer that :meth:`sync` fills from the getters."""
 
-    def __init__(self, robot: Robot, data: pin.Data) -> None:
+    def __init__(self, robot: Robot, data: pin.Data, work: np.ndarray) -> None:
         rng = np.random.default_rng(0)
         configurations = [robot.home, *(robot.random_configuration(rng) for _ in range(2))]
         view = joint_placement_block(robot.model, data, configurations)
         self._data = data
         self.J, self.dJ = data.J, data.dJ  # views: Pinocchio writes the joint Jacobians in place
+        self.work = work  # the layer's terms of the tick (kernels.W_* rows and M^-1)
         self.is_view = view is not None
         self.block = view if view is not None else np.zeros((robot.model.njoints, PLACEMENT_FIELDS))
 

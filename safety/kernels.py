@@ -559,7 +559,9 @@ def active_codes(tau, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, ids, G, h_rows,
 
 
 #: rows of dynamics_terms' work buffer
-W_A, W_J, W_JUMP, W_FREE, W_PREV, W_H, W_UNKNOWN = range(7)
+W_A, W_J, W_JUMP, W_FREE, W_PREV, W_H, W_UNKNOWN, W_DQ, W_TAU_PREV = range(9)
+#: the work buffer's first row of M^-1 (its last nv rows): one array holds the tick's terms
+W_MINV = 9
 #: joint speed (rad/s) over which dry friction builds up (tanh), as MuJoCo's regularised friction loss
 FRICTION_SPEED = 0.01
 
@@ -599,6 +601,8 @@ def dynamics_terms(Mu, h, g, tau_prev, dq, damping, friction, tau_max, rate_max,
     a, jerk, jump = braking_parameters(M, Minv, g, tau_max, rate_max, frac, T, a_cap)
     free, prev = accelerations(Minv, h_full, tau_prev)
     for i in range(n):
+        work[W_DQ, i] = dq[i]
+        work[W_TAU_PREV, i] = tau_prev[i]
         delta = 0.0
         for k in range(n):
             f_unknown = friction[k] * (1.0 - abs(math.tanh(dq[k] / FRICTION_SPEED)))
@@ -1255,60 +1259,88 @@ def point_terms(J, dJ, dq, support, P):  # noqa: ANN001,ANN201
 
 
 @njit(cache=True)
-def plane_rows(placements, joints, offsets, support, row_point, normals, plane_offsets, margins, d_full, J, dJ, dq,
-               tau_max, rate_max, jump, qdd_prev, Minv, qdd_free, frac, T, tau_prev, min_scale, distances_out, G_out,
-               idx_out, h_out, scale_out, h_full_out, t_full_out, room_out):  # noqa: ANN001,ANN201
+def plane_rows(placements, J, dJ, work, ints, floats, k, m, T, frac, min_scale, G_out, vec_out,
+               idx_out):  # noqa: ANN001,ANN201
     """The safety planes' rows of a tick in one call. Row r keeps point ``row_point[r]`` at least
     ``margins[r]`` on the side of ``normals[r]`` of the plane n . p = ``plane_offsets[r]``: distance
     d = n . p - offset, d' = n . v_p, d'' = n . (J_p qdd + c_p) (the plane does not move), bounded by
-    :func:`approach_rows`; then :func:`binding_rows`. Every row's distance goes to ``distances_out``;
-    the rows that can bind this tick, most urgent first, to the other buffers. Returns how many."""
+    :func:`approach_rows`; then :func:`binding_rows`.
+
+    The constraint's arrays come packed (each array argument costs its unboxing, every call):
+    ``ints`` = joints (k) | row_point (m) | support (k x nv); ``floats`` = offsets (k x 3) |
+    normals (m x 3) | plane_offsets | margins | d_full (m each) | tau_max | rate_max (nv each); the
+    tick's terms from ``work`` (W_* rows, M^-1). The rows that can bind this tick, most urgent first,
+    go to ``G_out`` and ``vec_out`` rows 0-4 (h, scale, h_full, t_full, room) with their row index in
+    ``idx_out``; every row's distance to ``vec_out[5]``. Returns how many rows can bind, and the
+    row nearest its plane."""
+    n = work.shape[1]
+    joints, row_point = ints[:k], ints[k:k + m]
+    support = ints[k + m:k + m + k * n].reshape((k, n))
+    o = 0
+    offsets = floats[o:o + 3 * k].reshape((k, 3))
+    o += 3 * k
+    normals = floats[o:o + 3 * m].reshape((m, 3))
+    o += 3 * m
+    plane_offsets, margins, d_full = floats[o:o + m], floats[o + m:o + 2 * m], floats[o + 2 * m:o + 3 * m]
+    o += 3 * m
+    tau_max, rate_max = floats[o:o + n], floats[o + n:o + 2 * n]
+    dq, tau_prev, Minv = work[W_DQ], work[W_TAU_PREV], work[W_MINV:]
     P = frame_points(placements, joints, offsets)
     Jp, V, C = point_terms(J, dJ, dq, support, P)
-    m = row_point.shape[0]
-    n = dq.shape[0]
     Jd = np.zeros((m, n))
     c = np.zeros(m)
+    distances = vec_out[5]
     for r in range(m):
-        k = row_point[r]
+        p = row_point[r]
         n0, n1, n2 = normals[r, 0], normals[r, 1], normals[r, 2]
-        distances_out[r] = n0 * P[k, 0] + n1 * P[k, 1] + n2 * P[k, 2] - plane_offsets[r]
+        distances[r] = n0 * P[p, 0] + n1 * P[p, 1] + n2 * P[p, 2] - plane_offsets[r]
         for i in range(n):
-            Jd[r, i] = n0 * Jp[k, 0, i] + n1 * Jp[k, 1, i] + n2 * Jp[k, 2, i]
-        c[r] = n0 * C[k, 0] + n1 * C[k, 1] + n2 * C[k, 2]
-    G, h, scale, h_full, t_full = approach_rows(Jd, c, distances_out, margins, dq, tau_max, rate_max, jump,
-                                                qdd_prev, Minv, qdd_free, frac, T, d_full)
+            Jd[r, i] = n0 * Jp[p, 0, i] + n1 * Jp[p, 1, i] + n2 * Jp[p, 2, i]
+        c[r] = n0 * C[p, 0] + n1 * C[p, 1] + n2 * C[p, 2]
+    G, h, scale, h_full, t_full = approach_rows(Jd, c, distances[:m], margins, dq, tau_max, rate_max, work[W_JUMP],
+                                                work[W_PREV], Minv, work[W_FREE], frac, T, d_full)
     keep = np.empty(m, dtype=np.int64)
     kept = binding_rows(G, h, scale, tau_prev, rate_max * T, min_scale, m, keep)
     for a in range(kept):
         r = keep[a]
         G_out[a, :] = G[r, :]
         idx_out[a] = r
-        h_out[a] = h[r]
-        scale_out[a] = scale[r]
-        h_full_out[a] = h_full[r]
-        t_full_out[a] = t_full[r]
-        room_out[a] = distances_out[r] - d_full[r]
-    return kept
+        vec_out[0, a] = h[r]
+        vec_out[1, a] = scale[r]
+        vec_out[2, a] = h_full[r]
+        vec_out[3, a] = t_full[r]
+        vec_out[4, a] = distances[r] - d_full[r]
+    return kept, int(np.argmin(distances[:m]))
 
 
 @njit(cache=True)
-def tcp_speed_rows(placements, joints, offsets, support, directions, J, dJ, dq, component_plan, component_max,
-                   tau_max, rate_max, qdd_prev, Minv, qdd_free, frac, T, tau_prev, speed_out, G_out, idx_out, h_out,
-                   scale_out, h_full_out, t_full_out, room_out):  # noqa: ANN001,ANN201
+def tcp_speed_rows(placements, J, dJ, work, ints, floats, m, T, frac, component_plan, component_max, G_out, vec_out,
+                   idx_out):  # noqa: ANN001,ANN201
     """The TCP speed rows of a tick: the point's velocity component along each fixed unit direction
     e_k (``directions``, (m, 3)) is kept under ``component_plan`` like a joint velocity
     (:func:`velocity_bound`, at the jerk the rate limits give along e_k, times ``frac``):
     (e' J_p M^-1) tau <= bound - e . (J_p qdd_free + c_p). Along fixed directions the held
     acceleration cannot turn the velocity out of the bound between ticks (a bound on the speed's own
     rate can: the acceleration across the velocity adds to the speed). The full form plans toward
-    ``component_max`` with all the jerk. Writes |v| to ``speed_out[0]``; returns how many rows can
-    bind this tick (:func:`binding_rows`), most urgent first, in the buffers."""
+    ``component_max`` with all the jerk.
+
+    Packed as :func:`plane_rows`: ``ints`` = joint (1) | support (nv); ``floats`` = offset (3) |
+    directions (m x 3) | tau_max | rate_max (nv each). Outputs likewise, |v| in ``vec_out[5, 0]``;
+    returns how many rows can bind this tick (:func:`binding_rows`), most urgent first."""
+    n = work.shape[1]
+    joints, support = ints[:1], ints[1:1 + n].reshape((1, n))
+    offsets = floats[:3].reshape((1, 3))
+    directions = floats[3:3 + 3 * m].reshape((m, 3))
+    tau_max, rate_max = floats[3 + 3 * m:3 + 3 * m + n], floats[3 + 3 * m + n:3 + 3 * m + 2 * n]
+    dq, tau_prev, Minv, qdd_free, qdd_prev = work[W_DQ], work[W_TAU_PREV], work[W_MINV:], work[W_FREE], work[W_PREV]
     P = frame_points(placements, joints, offsets)
     Jp, V, C = point_terms(J, dJ, dq, support, P)
-    n = dq.shape[0]
-    m = directions.shape[0]
-    speed_out[0] = math.sqrt(V[0, 0] ** 2 + V[0, 1] ** 2 + V[0, 2] ** 2)
+    vec_out[5, 0] = math.sqrt(V[0, 0] ** 2 + V[0, 1] ** 2 + V[0, 2] ** 2)
+    JM = np.zeros((3, n))  # J_p M^-1: the point's acceleration per unit torque
+    for a in range(3):
+        for k in range(n):
+            for i in range(n):
+                JM[a, k] += Jp[0, a, i] * Minv[i, k]
     G = np.empty((m, n))
     h = np.empty(m)
     scale = np.empty(m)
@@ -1327,9 +1359,7 @@ def tcp_speed_rows(placements, joints, offsets, support, directions, J, dJ, dq, 
         a_e = 0.0
         j_e = 0.0
         for k in range(n):
-            w = 0.0
-            for i in range(n):
-                w += (e0 * Jp[0, 0, i] + e1 * Jp[0, 1, i] + e2 * Jp[0, 2, i]) * Minv[i, k]
+            w = e0 * JM[0, k] + e1 * JM[1, k] + e2 * JM[2, k]
             G[r, k] = w
             a_e += abs(w) * tau_max[k]
             j_e += abs(w) * rate_max[k]
@@ -1344,11 +1374,11 @@ def tcp_speed_rows(placements, joints, offsets, support, directions, J, dJ, dq, 
         r = keep[a]
         G_out[a, :] = G[r, :]
         idx_out[a] = r
-        h_out[a] = h[r]
-        scale_out[a] = scale[r]
-        h_full_out[a] = h_full[r]
-        t_full_out[a] = t_full[r]
-        room_out[a] = 0.0
+        vec_out[0, a] = h[r]
+        vec_out[1, a] = scale[r]
+        vec_out[2, a] = h_full[r]
+        vec_out[3, a] = t_full[r]
+        vec_out[4, a] = 0.0
     return kept
 
 

@@ -143,6 +143,8 @@ class SafetyLayer:
         vm = cfg.velocity_margin if cfg.velocity_margin is not None else 10.0 * self.dt
         self._v_plan = self.v_max * (1.0 - min(vm, 0.2))
         self._data = robot.model.createData()
+        self._M, self._work = np.empty((nv, nv)), np.empty((kernels.W_MINV + nv, nv))
+        self._Minv = self._work[kernels.W_MINV:]  # a view: the work buffer holds every term of the tick
         # The constraints, in the order of their names (the recorder's columns): each computes its
         # own bounds or rows at a tick; filter stacks what they return and solves one QP.
         self.torque = TorqueLimit(self.tau_max)
@@ -155,7 +157,7 @@ class SafetyLayer:
                                                   cfg.collision_influence_distance,
                                                   cfg.collision_braking_fraction, cfg.collision_max_pairs,
                                                   self.tau_max, self.rate_max)
-        cartesian = cartesian_constraints(robot, self._data, cfg.planes, cfg.tcp_speed_max, cfg.tcp_frame,
+        cartesian = cartesian_constraints(robot, self._data, self._work, cfg.planes, cfg.tcp_speed_max, cfg.tcp_frame,
                                           min(vm, 0.2), self.tau_max, self.rate_max, cfg.braking_fraction,
                                           cfg.position_tolerance, cfg.velocity_tolerance)
         self.constraints: tuple[JointConstraint | RowConstraint, ...] = (
@@ -197,7 +199,7 @@ class SafetyLayer:
         # M, M^-1, the work rows of a tick (kernels.W_*) and the joint bounds, rewritten every tick,
         # and one TickState whose arrays they are. A TickState lives for one filter call (what
         # outlives it, a stop's state or the torque, is copied); a tick sets only what is new in it
-        self._M, self._Minv, self._work = np.empty((nv, nv)), np.empty((nv, nv)), np.empty((7, nv))
+
         self._joint_bounds = Bounds(nv)
         self._full_bounds = Bounds(nv)  # the same with all the braking (the least-miss QP's hard bounds)
         w = self._work

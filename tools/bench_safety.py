@@ -81,15 +81,16 @@ def cartesian_config(robot: Any) -> Any:
 
 def _cartesian_cost(robot: Any, args: argparse.Namespace) -> dict[str, Any]:
     """The layer with and without the Cartesian constraints, timed on the same states of the same
-    campaigns (the one without drives the twin; the other filters each state too, alternating
-    which goes first): what configuring them costs a tick."""
+    campaigns (the one with them drives the twin, so that every state is inside both layers' safe
+    sets; the other filters each state too, alternating which goes first): what configuring them
+    costs a tick."""
     from tether.runtime.fuzz import run_campaign
     from tether.safety import SafetyConfig, SafetyLayer
 
     config, dt = cartesian_config(robot), 1.0 / args.rate
 
-    def with_cartesian() -> Any:
-        layer, tick = SafetyLayer(robot, config, dt=dt), [0]
+    def without_cartesian() -> Any:
+        layer, tick = SafetyLayer(robot, SafetyConfig(), dt=dt), [0]
 
         def f(q: np.ndarray, dq: np.ndarray, cmd: object) -> object:
             tick[0] += 1
@@ -98,10 +99,10 @@ def _cartesian_cost(robot: Any, args: argparse.Namespace) -> dict[str, Any]:
 
     plain_us, cart_us = [], []
     for attack in ATTACKS:
-        res = run_campaign(robot, attack, ticks=args.ticks, rate_hz=args.rate, seed=args.seed, config=SafetyConfig(),
-                           baseline=with_cartesian)
-        plain_us.append(res.filter_us_samples)
-        cart_us.append(res.baseline_us_samples)
+        res = run_campaign(robot, attack, ticks=args.ticks, rate_hz=args.rate, seed=args.seed, config=config,
+                           baseline=without_cartesian)
+        cart_us.append(res.filter_us_samples)
+        plain_us.append(res.baseline_us_samples)
     a, b = _stats(np.concatenate(plain_us)), _stats(np.concatenate(cart_us))
     return {"filter_us": a, "filter_us_with_cartesian": b, "cost_p50": b["p50"] / a["p50"] - 1.0,
             "constraints": [p.name for p in config.planes] + ["tcp_speed"]}
