@@ -566,7 +566,7 @@ def manifest_rate_hz(path: str | os.PathLike[str]) -> float | None:
 
 
 def load_policy(path: str | os.PathLike[str], *, robot: Any, rate_hz: float, seed: int = 0) -> Any:
-    """A runtime :class:`tether.runtime.policies.Policy` running the artifact at ``path`` on ``robot``
+    """A runtime :class:`tether.runtime.policy.Policy` running the artifact at ``path`` on ``robot``
     at ``rate_hz``: observation built as the task's env builds it, numpy actor, action adapter -> torque.
 
     Refuses (:class:`ArtifactError`) an artifact for another robot, URDF, joint order or count, rate,

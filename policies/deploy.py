@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from tether.runtime.policies import Observation, Policy
+from tether.runtime.policy import Observation, Policy
 
 from .artifact import ArtifactError, PolicyArtifact, load_artifact
 from .tasks import Episode, TaskConfig, TaskError, TaskModel

@@ -49,7 +49,7 @@ from tether.robots.errors import TetherError
 
 from .backend import Backend, BackendFault, PeriodicBackend
 from .cpu_latency import CpuLatencyRequest
-from .policies import Observation, Policy
+from .policy import Observation, Policy
 from .recorder import OVERRUN_PREFIX, STAGES, format_unlogged_events
 
 if TYPE_CHECKING:

@@ -15,6 +15,7 @@ import can
 import numpy as np
 import pytest
 
+from tether.policies.builtin import make_policy
 from tether.runtime.backend import BackendFault, BackendStateError
 from tether.runtime.can import (
     BusLoadError,
@@ -29,7 +30,6 @@ from tether.runtime.can.backend import CanBackend, CanBackendError, CanStartupEr
 from tether.runtime.can.hil import HilSimulator, override_buses
 from tether.runtime.loop import ControlLoop
 from tether.runtime.monitor import ViolationMonitor
-from tether.runtime.policies import make_policy
 from tether.safety import SafetyLayer
 
 RATE = 500.0

@@ -20,13 +20,13 @@ import can
 import numpy as np
 import pytest
 
+from tether.policies.builtin import make_policy
 from tether.runtime.can import MotorMap
 from tether.runtime.can.backend import CanBackend
 from tether.runtime.can.hil import Faults, FaultSpecError, HilSimulator, override_buses
 from tether.runtime.loop import ControlLoop
 from tether.runtime.monitor import ViolationMonitor
 from tether.runtime.mujoco_backend import MujocoTwin
-from tether.runtime.policies import make_policy
 from tether.runtime.recording import read_recording
 from tether.safety import SafetyLayer
 from tether.tools.cli import main

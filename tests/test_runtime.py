@@ -13,6 +13,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tether.policies.builtin import (
+    BUILTIN_SPECS,
+    PDPolicy,
+    PolicySpecError,
+    RandomPolicy,
+    SinePolicy,
+    make_policy,
+)
 from tether.robots import SUPPORTED
 from tether.runtime.backend import BackendFault, JointState
 from tether.runtime.cpu_latency import DEVICE, CpuLatencyRequest, current_latency_us
@@ -26,16 +34,7 @@ from tether.runtime.loop import (
 )
 from tether.runtime.monitor import ViolationMonitor
 from tether.runtime.mujoco_backend import BackendConfigError, MujocoTwin, Perturbations
-from tether.runtime.policies import (
-    BUILTIN_SPECS,
-    Observation,
-    PDPolicy,
-    Policy,
-    PolicySpecError,
-    RandomPolicy,
-    SinePolicy,
-    make_policy,
-)
+from tether.runtime.policy import Observation, Policy
 from tether.runtime.recorder import Recorder
 from tether.runtime.recording import read_recording, summarize, verify_rrd
 from tether.safety import SafetyLayer

@@ -762,8 +762,9 @@ def test_a_category_2_hold_stays_at_rest(rate, panda):
     torque still ramped from braking, that motion was an acceleration away from rest, and holding
     it swung the shoulder up to 0.99 v_max for a second (and, in a 30 s 1 kHz run, into a
     self-collision: the stop controller has no collision rows)."""
+    from tether.policies.builtin import SinePolicy
     from tether.runtime.mujoco_backend import MujocoTwin
-    from tether.runtime.policies import Observation, SinePolicy
+    from tether.runtime.policy import Observation
 
     twin = MujocoTwin(panda, control_dt=1.0 / rate)
     twin.start()

@@ -17,7 +17,8 @@ import pytest
 
 import tether.policies
 from tether.policies.artifact import ArtifactError, load_artifact
-from tether.runtime.policies import Observation, make_policy
+from tether.policies.builtin import make_policy
+from tether.runtime.policy import Observation
 from tether.tools.cli import main
 
 PRETRAINED = Path(tether.policies.__file__).parent / "pretrained" / "panda-reach"

@@ -35,11 +35,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _can_run(robot: Any, rate: float, seconds: float, policy: str) -> dict[str, Any]:
+    from tether.policies.builtin import make_policy
     from tether.runtime.can import MotorMap
     from tether.runtime.can.backend import CanBackend
     from tether.runtime.can.hil import HilSimulator, override_buses
     from tether.runtime.loop import ControlLoop, RealTimeClock
-    from tether.runtime.policies import make_policy
     from tether.safety import SafetyLayer
 
     mm = MotorMap.shipped("panda")
@@ -80,9 +80,9 @@ def _can_run(robot: Any, rate: float, seconds: float, policy: str) -> dict[str, 
 
 
 def _twin_run(robot: Any, rate: float, seconds: float, policy: str) -> dict[str, Any]:
+    from tether.policies.builtin import make_policy
     from tether.runtime.loop import ControlLoop, RealTimeClock
     from tether.runtime.mujoco_backend import MujocoTwin
-    from tether.runtime.policies import make_policy
     from tether.safety import SafetyLayer
 
     loop = ControlLoop(MujocoTwin(robot), make_policy(policy, robot, rate), SafetyLayer(robot, dt=1.0 / rate), rate,

@@ -182,7 +182,7 @@ def check_log_path(path: str | os.PathLike[str]) -> Path:
 
 
 def default_log_path(robot: str, policy_spec: str, root: Path = Path("runs")) -> Path:
-    from tether.runtime.policies import policy_label
+    from tether.policies.builtin import policy_label
 
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     base = root / f"{robot}-{policy_label(policy_spec)}-{stamp}"
@@ -217,10 +217,10 @@ def make_loop(robot: Robot, policy_spec: str, rate_hz: float, *, realtime: bool 
               progress: Any = None, run_info: dict[str, Any] | None = None, cpu_latency_us: int | None = 0,
               log_robot: bool = True) -> tuple[ControlLoop, Recorder | None]:
     """The loop of one deploy on the MuJoCo twin (also used by `tether bench loop`)."""
+    from tether.policies.builtin import make_policy
     from tether.runtime.loop import ControlLoop, RealTimeClock, SimulatedClock, constraint_names, make_recorder_stages
     from tether.runtime.monitor import ViolationMonitor
     from tether.runtime.mujoco_backend import MujocoTwin
-    from tether.runtime.policies import make_policy
     from tether.runtime.recorder import Recorder
     from tether.safety import SafetyLayer
 
@@ -292,8 +292,8 @@ def run_deploy(args: argparse.Namespace) -> int:
     if args.safety_config and not Path(args.safety_config).is_file():
         raise CommandError(f"--safety-config {args.safety_config!r}: no such file")
     # 2. what the arguments name (unknown robot / policy / bad config: TetherError -> exit 2)
+    from tether.policies.builtin import make_policy
     from tether.robots import load
-    from tether.runtime.policies import make_policy
     from tether.safety import SafetyConfig
 
     robot = load(args.robot)
@@ -355,8 +355,8 @@ def _default_rate(policy_spec: str) -> float:
 
 def run_deploy_can(args: argparse.Namespace) -> int:
     """`tether deploy --backend can`: the same loop on MIT actuators (real time, stop at the end)."""
+    from tether.policies.builtin import make_policy
     from tether.robots import load
-    from tether.runtime.policies import make_policy
     from tether.safety import SafetyConfig
     from tether.tools import hil_cmd
 

@@ -196,10 +196,10 @@ def build_can_loop(robot: Robot, mm: MotorMap, rate_hz: float, policy_spec: str,
     """Start a CanBackend (start-up refusal -> CommandError, nothing enabled or recorded), then the
     safety layer with the motors' torque limits, the monitor (on the simulator's twin when there is
     one), the recorder and the loop. The caller runs the loop (which stops the backend at the end)."""
+    from tether.policies.builtin import make_policy
     from tether.runtime.can.backend import CanBackend, CanBackendError, CanStartupError
     from tether.runtime.loop import ControlLoop, RealTimeClock, SimulatedClock, constraint_names, make_recorder_stages
     from tether.runtime.monitor import ViolationMonitor
-    from tether.runtime.policies import make_policy
     from tether.safety import SafetyLayer
 
     policy = make_policy(policy_spec, robot, rate_hz, seed)
@@ -366,8 +366,8 @@ def run_hil(args: argparse.Namespace) -> int:
     robot, mm, rate = _common(args, unique_virtual=True)
     check_run_length_args(duration, stop_timeout, rate)
     faults = parse_faults(args.faults, mm)
+    from tether.policies.builtin import make_policy
     from tether.runtime.can.hil import HilSimulator
-    from tether.runtime.policies import make_policy
     from tether.safety import SafetyConfig
 
     safety_config = SafetyConfig.from_toml(args.safety_config) if args.safety_config else None

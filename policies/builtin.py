@@ -1,8 +1,6 @@
-"""Policies the runtime runs: the interface and the built-in controllers selectable by name.
+"""The built-in controllers selectable by name, and the policy spec that picks one or a trained artifact.
 
-A policy maps an :class:`Observation` to a torque command (Nm, ``robot.joint_names`` order). It is
-allowed to be wrong: whatever it returns (NaN, the wrong shape, an exception, a late answer) goes
-through the loop's guard and the safety layer, never straight to the robot.
+Each is a :class:`tether.runtime.policy.Policy` (the interface the runtime runs).
 
 Built-ins (``make_policy(spec, robot, rate_hz, seed)``):
 
@@ -18,18 +16,14 @@ PD gains are set as a closed-loop natural frequency, scaled by the mass matrix:
 ``tau = g(q) + M(q) (wn^2 (q_ref - q) + 2 zeta wn (dq_ref - dq))``, so the same gains give the same
 (critically damped) response on a 1 kg SO-101 and a 30 kg UR10.
 
-A directory spec is a trained artifact: ``make_policy`` hands it to
-``tether.policies.artifact.load_policy(path, robot=..., rate_hz=..., seed=...)`` when the policies
-package provides it (it returns a :class:`Policy`), and otherwise says that it cannot load artifacts.
+A directory spec is a trained artifact: ``make_policy`` loads it with
+:func:`tether.policies.artifact.load_policy` (an :class:`~tether.policies.deploy.ArtifactPolicy`).
 """
 
 from __future__ import annotations
 
-import importlib
 import math
-from abc import ABC, abstractmethod
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -37,6 +31,7 @@ import numpy as np
 from numba import njit
 
 from tether.robots.errors import TetherError
+from tether.runtime.policy import Observation, Policy
 
 if TYPE_CHECKING:
     from tether.robots import Robot
@@ -55,37 +50,6 @@ BUILTIN_SPECS = ("zero", "hold", "pd:<target>", "sine", "random")
 
 class PolicySpecError(TetherError, ValueError):
     """A policy spec that names nothing tether can run."""
-
-
-@dataclass(frozen=True, slots=True)
-class Observation:
-    """What a policy sees at one tick: the state read this tick, in ``robot.joint_names`` order.
-
-    q: configuration (nq; rad/m), dq: velocities (nv; rad/s), tau_measured: measured joint torques (Nm),
-    time: the loop clock's time (s since the run started), tick: the tick index. The control loop
-    hands a policy copies of the state: writing into them changes nothing the safety layer sees.
-    """
-
-    q: np.ndarray
-    dq: np.ndarray
-    tau_measured: np.ndarray
-    time: float
-    tick: int
-    robot: Robot
-
-
-class Policy(ABC):
-    """Observation -> torque command (Nm, length nv). ``reset`` is called before every run."""
-
-    #: a short name for logs and file names
-    name: str = "policy"
-
-    def reset(self) -> None:  # noqa: B027 (optional hook: most policies have no state)
-        """Forget everything from a previous run (called by the loop before its first tick)."""
-
-    @abstractmethod
-    def act(self, obs: Observation) -> np.ndarray:
-        """The torque command for this tick (Nm, ``robot.joint_names`` order)."""
 
 
 class ZeroPolicy(Policy):
@@ -246,20 +210,10 @@ def _pd_target(spec: str, robot: Robot) -> tuple[np.ndarray, str]:
 
 
 def _artifact_policy(path: Path, robot: Robot, rate_hz: float, seed: int) -> Policy:
-    """The hook for trained artifacts: tether.policies.artifact.load_policy, when it exists."""
-    try:
-        mod = importlib.import_module("tether.policies.artifact")
-    except ImportError as exc:
-        raise PolicySpecError(f"policy '{path}' is a directory, but tether.policies cannot be imported: "
-                              f"{exc}") from None
-    loader = getattr(mod, "load_policy", None)
-    if loader is None:
-        raise PolicySpecError(f"policy '{path}' is a directory, but this tether cannot run trained artifacts yet "
-                              "(tether.policies.artifact has no load_policy)")
-    policy = loader(path, robot=robot, rate_hz=rate_hz, seed=seed)
-    if not isinstance(policy, Policy):
-        raise PolicySpecError(f"tether.policies.artifact.load_policy returned {type(policy).__name__}, not a Policy")
-    return policy
+    """A trained artifact's policy (imported here: the artifact loader pulls in safetensors)."""
+    from .artifact import load_policy
+
+    return load_policy(path, robot=robot, rate_hz=rate_hz, seed=seed)
 
 
 def make_policy(spec: str, robot: Robot, rate_hz: float, seed: int = 0) -> Policy:
