@@ -4,10 +4,12 @@ Every task runs the robot's MuJoCo twin (:class:`tether.runtime.mujoco_backend.M
 ``physics_dt``, one action every ``1 / control_hz``) and reads the state the way a deployment does
 (one ``read`` per tick, sensor noise included), so a trained policy sees in the loop what it saw here.
 
-One step (``env.step(a)``, ``a`` in ``[-1, 1]^nv``)::
+One step (``env.step(a)``, ``a`` in ``[-1, 1]^nv``) is the deployment's tick
+(:class:`tether.runtime.tick.ControlTick`) with the action adapter as its policy, then the next
+tick's read (the state the step returns)::
 
     tau_cmd = adapter(a, q, dq)                       torque | gravity_residual | joint_delta (below)
-    tau     = SafetyLayer.filter(q, dq, tau_cmd)      shielded; else clip(tau_cmd, +-tau_max)
+    tau     = SafetyLayer.filter(q, dq, tau_cmd)      shielded; else tau_cmd (clipped to +-tau_max)
     twin.write(tau) for control_dt / physics_dt substeps; (q, dq) = twin.read()
     r = -w_dist |ee - target| - w_act |a|^2 - w_int |(tau - tau_cmd) / tau_max| + w_succ [within tolerance]
 
@@ -73,11 +75,15 @@ from typing import TYPE_CHECKING, Any
 import gymnasium as gym
 import numpy as np
 
+from tether.runtime.policy import Observation, Policy
+
 from .artifact import ACTION_MODES
 
 if TYPE_CHECKING:
     from tether.robots import Robot
+    from tether.runtime.backend import JointState
     from tether.runtime.mujoco_backend import MujocoTwin, Perturbations
+    from tether.runtime.tick import ControlTick
     from tether.safety import SafetyLayer
 
 __all__ = [
@@ -473,6 +479,19 @@ class TaskModel:
         return Episode(q0, center, u, v, radius, direction * 2 * math.pi / period, float(rng.uniform(0, 2 * math.pi)))
 
 
+class _ActionAdapter(Policy):
+    """The env's policy on the tick: the agent's action of this step through the task's adapter."""
+
+    name = "action"
+
+    def __init__(self, model: TaskModel) -> None:
+        self.model = model
+        self.action: np.ndarray | None = None
+
+    def act(self, obs: Observation) -> np.ndarray:
+        return self.model.torque(self.action, obs.q, obs.dq)  # type: ignore[arg-type]
+
+
 class TetherEnv(gym.Env):
     """A task on the robot's MuJoCo twin; see the module doc.
 
@@ -532,7 +551,9 @@ class TetherEnv(gym.Env):
         self.episode: Episode | None = None
         self.perturbations: Perturbations = _perturbations()()
         self.episode_stats: dict[str, Any] = {}
-        self._state: tuple[np.ndarray, np.ndarray] | None = None
+        self._state: JointState | None = None
+        self._adapter = _ActionAdapter(self.model)
+        self._tick: ControlTick | None = None
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -565,8 +586,11 @@ class TetherEnv(gym.Env):
         self._tau_prev: np.ndarray | None = None
         self.episode_stats = {"interventions": 0, "would_intervene": 0, "stops": 0, "stop": None, "failure": None,
                               "intervention_nm": 0.0}
-        state = self.backend.read()
-        self._state = (state.q, state.dq)
+        from tether.runtime.tick import ControlTick
+
+        # the shield is the tick's safety stage; the monitor-only layer runs beside it (see step)
+        self._tick = ControlTick(self.backend, self._adapter, self.layer if self.config.shielded else None)
+        self._state = self._tick.read(self.backend.time)
         return self._observation(), {"perturbations": perturbations.as_dict(), "is_success": False}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -576,36 +600,24 @@ class TetherEnv(gym.Env):
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(self.robot.nv), -1.0, 1.0)
         if not np.isfinite(a).all():
             raise ValueError(f"action contains NaN or Inf: {action!r}")
-        q, dq = self._state
+        state, tick = self._state, self._tick
         now = self.backend.time
-        tau_cmd = model.torque(a, q, dq)
-        tau, brake, mode, stop, intervention = tau_cmd, False, "pass", None, 0.0
+        self._adapter.action = a
+        cmd = tick.act_and_write(self._steps, now, state)  # adapter -> shield -> twin
+        tau_cmd, tau, mode, stop, intervention = tick.tau_cmd, cmd.tau, cmd.report.mode, None, 0.0
         stats = self.episode_stats
         if cfg.shielded:
-            cmd = self.layer.filter(q, dq, tau_cmd, now=now)
-            tau, brake, mode = cmd.tau, cmd.report.brake, cmd.report.mode
             if mode != "pass":
                 stats["interventions"] += 1
                 intervention = float(cmd.report.intervention)
             if mode in _SAFETY_STOP_MODES:
                 stop = cmd.report.reason or (cmd.report.stop.reason if cmd.report.stop else "safety stop")
         elif self.monitor_safety:
-            layer = self.layer
-            layer.start(q, tau=self._tau_prev, now=now)  # its rate memory = what was really applied
-            cmd = layer.filter(q, dq, tau_cmd, now=now)
-            mode = cmd.report.mode
-            if mode != "pass":
-                stats["would_intervene"] += 1
-                intervention = float(cmd.report.intervention) if math.isfinite(cmd.report.intervention) else 0.0
-            if layer.stopped:
-                stats["stops"] += 1
-                layer.reset()
-        self.backend.write(tau, brake=brake)
+            mode, intervention = self._would_intervene(state, tau_cmd, now)
         self._tau_prev = np.array(tau, dtype=float)
         self._t += cfg.control_dt
         self._steps += 1
-        state = self.backend.read()
-        self._state = (state.q, state.dq)
+        self._state = tick.read(self.backend.time)  # the next tick's read: the state this step returns
         q_true, dq_true = self.backend.twin.state()
         target, _ = self.episode.target(self._t)
         dist = float(np.linalg.norm(model.ee_position(q_true) - target))
@@ -652,6 +664,21 @@ class TetherEnv(gym.Env):
         super().close()
 
     # ------------------------------------------------------------------ pieces
+    def _would_intervene(self, state: JointState, tau_cmd: np.ndarray, now: float) -> tuple[str, float]:
+        """Unshielded, monitored: what the layer would have done to the command written (its rate
+        memory re-synced to the torque really applied before it); counted in ``episode_stats``."""
+        layer, stats = self.layer, self.episode_stats
+        layer.start(state.q, tau=self._tau_prev, now=now)
+        cmd = layer.filter(state.q, state.dq, tau_cmd, now=now)
+        mode, intervention = cmd.report.mode, 0.0
+        if mode != "pass":
+            stats["would_intervene"] += 1
+            intervention = float(cmd.report.intervention) if math.isfinite(cmd.report.intervention) else 0.0
+        if layer.stopped:
+            stats["stops"] += 1
+            layer.reset()
+        return mode, intervention
+
     def _start_backend(self, q0: np.ndarray, perturbations: Perturbations, seed: int) -> None:
         from tether.runtime.mujoco_backend import MujocoTwin
 
@@ -686,9 +713,8 @@ class TetherEnv(gym.Env):
         return None
 
     def _observation(self) -> np.ndarray:
-        q, dq = self._state
         target, vel = self.episode.target(self._t)
-        return self.model.observation(q, dq, target, vel, self._prev_action)
+        return self.model.observation(self._state.q, self._state.dq, target, vel, self._prev_action)
 
     @property
     def obs_layout(self) -> list[tuple[str, int]]:

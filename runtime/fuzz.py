@@ -2,9 +2,12 @@
 
 Each episode starts from a random state inside the safe set (positions within the limits minus
 a margin, moderate velocities, every checked pair farther than the minimum distance) and feeds
-the layer an attack for a while; the layer's output drives the twin with the physics at 1 ms or
-finer. A :class:`~tether.runtime.monitor.ViolationMonitor` checks, independently of the layer,
-every forwarded torque and the twin's state after every physics step.
+the layer an attack for a while. Each tick is the deployment's tick
+(:class:`~tether.runtime.tick.ControlTick`: read -> the attack as the policy -> safety -> write) on
+the MuJoCo twin backend, with the physics at 1 ms or finer; a
+:class:`~tether.runtime.monitor.ViolationMonitor` checks, independently of the layer, every written
+torque and the twin's state after every physics step. An attack is one method of ``_Attack``
+registered with ``@_attack(name)``.
 
 Attacks:
 - ``random``: uniform torques in +-1.5 tau_max, new every tick;
@@ -25,14 +28,21 @@ import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from tether.robots import Robot
 from tether.safety import SafetyConfig, SafetyLayer
 
+from .backend import JointState
 from .monitor import ViolationMonitor
+from .mujoco_backend import MujocoTwin
+from .policy import Observation, Policy
+from .tick import Bookkeeping, ControlTick
+
+if TYPE_CHECKING:
+    from tether.safety import SafeCommand
 
 #: another filter's call, f(q, dq, tau_cmd) (run_campaign's ``baseline``)
 _Filter = Callable[[np.ndarray, np.ndarray, object], object]
@@ -43,9 +53,6 @@ def _elapsed_ns(f: _Filter, q: np.ndarray, dq: np.ndarray, cmd: object) -> int:
     t0 = time.perf_counter_ns()
     f(q, dq, cmd)
     return time.perf_counter_ns() - t0
-
-
-ATTACKS = ("random", "bang-bang", "limits", "collision", "nan")
 
 
 @dataclass
@@ -83,6 +90,19 @@ class FuzzResult:
         }
 
 
+#: attack name -> the method of :class:`_Attack` that makes its command each tick (see :func:`_attack`)
+_ATTACK_COMMANDS: dict[str, Callable[..., object]] = {}
+
+
+def _attack(name: str) -> Callable[[Callable[..., object]], Callable[..., object]]:
+    """Register an :class:`_Attack` method ``f(self, q, dq) -> command`` as the attack ``name``:
+    adding an attack is writing that method."""
+    def register(f: Callable[..., object]) -> Callable[..., object]:
+        _ATTACK_COMMANDS[name] = f
+        return f
+    return register
+
+
 class _Attack:
     """Generates one command per tick for an attack; keeps its own state."""
 
@@ -90,30 +110,36 @@ class _Attack:
         self.kind, self.robot, self.layer, self.rng = kind, robot, layer, rng
         self.tau_max = layer.tau_max
         self.hold: np.ndarray | None = None
+        self._command = _ATTACK_COMMANDS[kind]
 
-    def command(self, q: np.ndarray, dq: np.ndarray, tick: int) -> object:
-        rng, nv, tmax = self.rng, self.robot.nv, self.tau_max
-        if self.kind == "random":
-            return rng.uniform(-1.5, 1.5, nv) * tmax
-        if self.kind == "bang-bang":
-            if self.hold is None:
-                self.hold = rng.choice([-2.0, 2.0], nv) * tmax
-            flip = rng.random(nv) < 0.01
-            self.hold = np.where(flip, -self.hold, self.hold)
-            return self.hold
-        if self.kind == "limits":
-            if self.hold is None or rng.random() < 0.004:
-                self.hold = rng.choice([-1.0, 1.0], nv)
-            return self.hold * 2.0 * tmax
-        if self.kind == "collision":
-            return self._collision(q)
-        if self.kind == "nan":
-            if rng.random() < 0.03:
-                return _bad_command(rng, nv)
-            return rng.uniform(-1.0, 1.0, nv) * tmax
-        raise ValueError(f"unknown attack '{self.kind}'")
+    def command(self, q: np.ndarray, dq: np.ndarray) -> object:
+        return self._command(self, q, dq)
 
-    def _collision(self, q: np.ndarray) -> np.ndarray:
+    @_attack("random")
+    def _random(self, q: np.ndarray, dq: np.ndarray) -> object:
+        """Uniform torques in +-1.5 tau_max, new every tick."""
+        return self.rng.uniform(-1.5, 1.5, self.robot.nv) * self.tau_max
+
+    @_attack("bang-bang")
+    def _bang_bang(self, q: np.ndarray, dq: np.ndarray) -> object:
+        """+-2 tau_max per joint, each switching at random times."""
+        rng = self.rng
+        if self.hold is None:
+            self.hold = rng.choice([-2.0, 2.0], self.robot.nv) * self.tau_max
+        flip = rng.random(self.robot.nv) < 0.01
+        self.hold = np.where(flip, -self.hold, self.hold)
+        return self.hold
+
+    @_attack("limits")
+    def _limits(self, q: np.ndarray, dq: np.ndarray) -> object:
+        """Every joint at 2 tau_max toward one of its limits, switching rarely."""
+        rng = self.rng
+        if self.hold is None or rng.random() < 0.004:
+            self.hold = rng.choice([-1.0, 1.0], self.robot.nv)
+        return self.hold * 2.0 * self.tau_max
+
+    @_attack("collision")
+    def _collision(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """Push the nearest pair together: tau = g(q) - 2 tau_max * Jd / max|Jd| (+ a little noise)."""
         robot = self.robot
         near = robot.collision.nearest(q, k=1)
@@ -126,6 +152,52 @@ class _Attack:
         if scale < 1e-9:
             return g + self.rng.uniform(-0.5, 0.5, robot.nv) * self.tau_max
         return g - 2.0 * self.tau_max * Jd / scale + self.rng.normal(0, 0.05, robot.nv) * self.tau_max
+
+    @_attack("nan")
+    def _nan(self, q: np.ndarray, dq: np.ndarray) -> object:
+        """Random torques with NaN, Inf, wrong shapes and non-numeric commands injected."""
+        rng = self.rng
+        if rng.random() < 0.03:
+            return _bad_command(rng, self.robot.nv)
+        return rng.uniform(-1.0, 1.0, self.robot.nv) * self.tau_max
+
+
+#: every attack, in the order ``all`` runs them (one per episode)
+ATTACKS: tuple[str, ...] = tuple(_ATTACK_COMMANDS)
+
+
+class _AttackPolicy(Policy):
+    """The running episode's attack as the tick's policy."""
+
+    name = "attack"
+
+    def __init__(self) -> None:
+        self.attack: _Attack | None = None
+
+    def act(self, obs: Observation) -> object:  # type: ignore[override]
+        return self.attack.command(obs.q, obs.dq)  # type: ignore[union-attr]
+
+
+class _CampaignTick(ControlTick):
+    """The tick with the filter's own time kept, and a same-run reference filter timed on the same
+    states, before or after the layer on alternate ticks (neither always finds the caches the other warmed)."""
+
+    baseline: _Filter | None = None
+    filter_ns = baseline_ns = 0
+
+    def _filter(self, state: JointState | None, tau_cmd: object, now: float) -> SafeCommand:
+        if state is None:  # the twin's read does not fault
+            return super()._filter(state, tau_cmd, now)
+        other = self.baseline
+        baseline_first = other is not None and self.k % 2 == 1
+        if baseline_first:
+            self.baseline_ns = _elapsed_ns(other, state.q, state.dq, tau_cmd)  # type: ignore[arg-type]
+        t0 = time.perf_counter_ns()
+        cmd = self.layer.filter(state.q, state.dq, tau_cmd, now=now)  # type: ignore[union-attr]
+        self.filter_ns = time.perf_counter_ns() - t0
+        if other is not None and not baseline_first:
+            self.baseline_ns = _elapsed_ns(other, state.q, state.dq, tau_cmd)
+        return cmd
 
 
 def _distance_gradient(robot: Robot, q: np.ndarray, p: Any) -> np.ndarray:
@@ -220,9 +292,14 @@ def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: 
     if abs(substeps * physics_dt - dt) > 1e-9:
         raise ValueError(f"physics_dt {physics_dt} s does not divide the control period {dt} s")
     rng = np.random.default_rng(seed)
-    twin = robot.twin(timestep=physics_dt)
+    backend = MujocoTwin(robot, physics_dt=physics_dt, control_dt=dt)
+    backend.start()
     layer = SafetyLayer(robot, config, dt=dt)
     monitor = ViolationMonitor.for_layer(layer)
+    attacker = _AttackPolicy()
+    tick_ = _CampaignTick(backend, attacker, layer)
+    book = Bookkeeping([], monitor=monitor, twin=backend.twin)
+    book.watch(backend, lambda: tick_.k)
     res = FuzzResult(robot.name, attack, rate_hz, physics_dt, seed)
     kinds = ATTACKS if attack == "all" else (attack,)
     # episodes of 2 s; with "all", short enough that every attack gets at least one
@@ -230,37 +307,26 @@ def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: 
     filter_ns = np.empty(ticks, dtype=np.int64)
     acted = np.zeros(ticks, dtype=bool)  # ticks where the layer changed the command
     baseline_ns = np.empty(ticks if baseline is not None else 0, dtype=np.int64)
-    other: _Filter | None = None
     t_start = time.perf_counter()
-    tick = 0
-    gen: _Attack | None = None
     counted_stop = None
-    while tick < ticks:
-        if tick % episode_ticks == 0:
+    for tick in range(ticks):
+        if tick % episode_ticks == 0:  # a new episode: a safe start, a fresh layer, the next attack
             q0, dq0 = safe_start_state(robot, layer, rng)
-            twin.set_state(q0, dq0)
-            twin.set_brakes(False)
-            layer = SafetyLayer(robot, config, dt=dt)
+            backend.reset_state(q0, dq0)
+            tick_.layer = layer = SafetyLayer(robot, config, dt=dt)
             monitor.reset_rate_reference()
-            gen = _Attack(kinds[res.episodes % len(kinds)], robot, layer, rng)
-            other = baseline() if baseline is not None else None
+            attacker.attack = _Attack(kinds[res.episodes % len(kinds)], robot, layer, rng)
+            tick_.baseline = baseline() if baseline is not None else None
             res.episodes += 1
             counted_stop = None
-        assert gen is not None
-        q, dq = twin.state()
-        cmd = gen.command(q, dq, tick)
         now = tick * dt
         if stops_at and tick in stops_at:
             layer.stop(stops_at[tick], f"fuzz: operator stop at tick {tick}", now=now)
-        baseline_first = other is not None and tick % 2 == 1
-        if baseline_first:
-            baseline_ns[tick] = _elapsed_ns(other, q, dq, cmd)  # type: ignore[arg-type]
-        t0 = time.perf_counter_ns()
-        out = layer.filter(q, dq, cmd, now=now)
-        filter_ns[tick] = time.perf_counter_ns() - t0
-        if other is not None and not baseline_first:
-            baseline_ns[tick] = _elapsed_ns(other, q, dq, cmd)
-        rep = out.report
+        rep = tick_.run(tick, now).report
+        book.check(tick_, tick)
+        filter_ns[tick] = tick_.filter_ns
+        if baseline is not None:
+            baseline_ns[tick] = tick_.baseline_ns
         if rep.mode != "pass":
             res.interventions += 1
             acted[tick] = True
@@ -268,19 +334,11 @@ def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: 
             counted_stop = layer.stop_state
             res.stops += 1
             res.stops_by_cause[counted_stop.cause] = res.stops_by_cause.get(counted_stop.cause, 0) + 1
-        monitor.check_command(out.tau, tick, powered=rep.power)
-        twin.set_brakes(rep.brake)
-        twin.data.ctrl[:] = out.tau
-        for _ in range(substeps):
-            twin.step(out.tau)
-            monitor.check_state(twin, tick)
-        monitor.check_hulls(twin.state()[0], tick)
         # a finished stop (holding, or torque off) is reset so the attack can carry on
         st = layer.stop_state
         if st is not None and st.phase in ("holding", "off") and now - st.time > 0.2:
             layer.reset()
             monitor.reset_rate_reference(layer.tau_prev)
-        tick += 1
     elapsed = time.perf_counter() - t_start
     res.ticks = ticks
     res.violations = monitor.as_dict()

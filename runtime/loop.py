@@ -50,11 +50,12 @@ from tether.robots.errors import TetherError
 from .backend import Backend, BackendFault, PeriodicBackend
 from .cpu_latency import CpuLatencyRequest
 from .policy import Observation, Policy
-from .recorder import OVERRUN_PREFIX, STAGES, format_unlogged_events
+from .recorder import OVERRUN_PREFIX, format_unlogged_events
+from .tick import Bookkeeping, ControlTick, stages
 
 if TYPE_CHECKING:
     from tether.robots import Robot
-    from tether.safety import SafeCommand, SafetyLayer
+    from tether.safety import SafetyLayer
 
     from .monitor import ViolationMonitor
     from .recorder import Recorder
@@ -66,7 +67,6 @@ MAX_EVENTS_PER_KIND = 10_000
 #: the longest run (ticks, the stop phase included): the loop keeps every tick's stage times for the
 #: summary's percentiles, ~72 bytes a tick (50 M ticks: ~14 h at 1 kHz, 3.6 GB)
 MAX_RUN_TICKS = 50_000_000
-_MODE_TO_STOP_STATE = {"pass": "running", "filtered": "running", "stopping": "stopping", "stopped": "stopped"}
 
 
 class LoopConfigError(TetherError, ValueError):
@@ -81,10 +81,6 @@ def check_rate(rate_hz: float) -> float:
         raise LoopConfigError(f"rate {rate_hz:g} Hz is outside {RATE_MIN_HZ:g}-{RATE_MAX_HZ:g} Hz")
     return float(rate_hz)
 
-
-#: distinct tuples of active constraint names the loop keeps a mask and a count for (then it folds
-#: the counts into the per-name ones and starts over)
-ACTIVE_SETS_MAX = 4096
 
 
 def duration_ticks(duration_s: float, rate_hz: float) -> int:
@@ -104,13 +100,6 @@ def check_run_length(ticks: int, stop_ticks: int, rate_hz: float) -> None:
         raise LoopConfigError(
             f"a run of {ticks} ticks and a stop phase of {stop_ticks} is longer than the loop's {MAX_RUN_TICKS} "
             f"ticks ({MAX_RUN_TICKS / rate_hz / 3600:.1f} h at {rate_hz:g} Hz): it keeps every tick's timing")
-
-
-def _add_counts(counts: dict[str, int], set_counts: dict[tuple[str, ...], int]) -> None:
-    """Add ticks counted per tuple of active names to the per-name counts (a name once per tuple)."""
-    for names, c in set_counts.items():
-        for a in dict.fromkeys(names):
-            counts[a] = counts.get(a, 0) + c
 
 
 def constraint_names(robot: Robot) -> list[str]:
@@ -303,6 +292,34 @@ class RunSummary:
 
 
 @dataclass
+class _Run:
+    """One run's state between ticks: its end, the stop phase, the slack's and the summary's figures."""
+
+    n_target: int  # ticks, or clock periods
+    by_ticks: bool
+    cap: int  # ticks at most, the stop phase included
+    n_stages: int
+    handled_signals: int = 0
+    interrupted: str | None = None
+    stopping: bool = False  # an interrupt / end-of-run stop is running down
+    stop_until: int = 0  # clock index by which it must have reached rest
+    reached_rest: bool | None = None
+    overshoot_s: float = 0.0  # how far recorder sends ran past their budget, decaying (s)
+    next_progress: float = 0.0
+    gc_every: int = 1  # ticks between young-generation collections (1 s)
+    wall0: float = 0.0
+    sim0: float = 0.0
+    cpu_latency: str | None = None
+    events: dict[str, int] = field(default_factory=lambda: {"overrun": 0, "policy": 0, "fault": 0})
+
+    def __post_init__(self) -> None:
+        self.stage_ns = np.zeros((self.cap, self.n_stages), dtype=np.int64)
+        self.total_ns = np.zeros(self.cap, dtype=np.int64)
+        self.service_ns = np.zeros(self.cap, dtype=np.int64)
+        self.t_tick = np.zeros(self.cap)
+
+
+@dataclass
 class Progress:
     """Passed to the progress callback about once per ``progress_every_s``."""
 
@@ -379,16 +396,13 @@ class ControlLoop:
         self.progress, self.progress_every_s = progress, float(progress_every_s)
         self.service_guard_s = 0.35 * self.period_s if service_guard_s is None else float(service_guard_s)
         self.handle_signals = handle_signals
-        self.stages: tuple[str, ...] = STAGES + (("monitor",) if monitor is not None else ())
+        self.stages: tuple[str, ...] = stages(monitor is not None)
         if recorder is not None and tuple(recorder.stages) != self.stages:
             missing = set(self.stages) - set(recorder.stages)
             if missing:
                 raise LoopConfigError(f"recorder stages {recorder.stages} lack {sorted(missing)}: build it with "
                                       f"stages={self.stages}")
-        # the recorder takes the stage times as a tuple in this order (cheaper than a dict per tick)
-        self._stages_in_order = recorder is not None and tuple(recorder.stages) == self.stages
-        names = recorder.constraint_names if recorder is not None else constraint_names(robot)
-        self._constraint_index = {n: i for i, n in enumerate(names)}
+        self._constraint_names = list(recorder.constraint_names if recorder is not None else constraint_names(robot))
         self._signals: list[int] = []
         self._tick = 0
 
@@ -467,283 +481,146 @@ class ControlLoop:
             self.layer.warm_up(state.q)
 
     def _run(self, n_target: int, by_ticks: bool) -> RunSummary:
-        backend, layer, policy, rec, mon, clock = (self.backend, self.layer, self.policy, self.recorder,
-                                                   self.monitor, self.clock)
-        robot = self.robot
-        nv = robot.nv
-        cap = n_target + self._stop_ticks + 2
-        n_st = len(self.stages)
-        in_order = self._stages_in_order
-        stage_ns = np.zeros((cap, n_st), dtype=np.int64)
-        total_ns = np.zeros(cap, dtype=np.int64)
-        service_ns = np.zeros(cap, dtype=np.int64)
-        t_tick = np.zeros(cap)
-        counts: dict[str, int] = {}
-        any_active = 0
-        stops: list[dict[str, Any]] = []
-        stop_times: list[float] = []
-        events = {"overrun": 0, "policy": 0, "fault": 0}
-        policy_errors = faults = policy_late = late_run = 0
-        unknown_names: set[str] = set()
-        inv_cat = layer.config.stop_category["invalid_command"]
-        user_cat = layer.config.stop_category["user"]
-        budget_ns = int(self.policy_budget_s * 1e9)
-        nan_v = np.full(nv, np.nan)
-        mask: np.ndarray | None = None  # this tick's active constraints as a mask over the names
-        set_masks: dict[tuple[str, ...], np.ndarray] = {}  # a tuple of active names -> its mask (read only)
-        set_counts: dict[tuple[str, ...], int] = {}  # ... -> ticks it was the active set
-        index = self._constraint_index
-        twin = getattr(backend, "twin", None) if mon is not None else None
-        gc_every = max(1, round(self.rate_hz))  # ticks between young-generation collections (1 s)
-
-        def event(kind: str, level: str, text: str, tick: int, stamp: float) -> None:
-            if rec is None:
-                return
-            events[kind] += 1
-            if events[kind] <= MAX_EVENTS_PER_KIND:
-                rec.event(tick, stamp, level, text)
-
+        """The ticks: end conditions, the tick's control part, its bookkeeping, the slack, the wait."""
+        backend, layer, rec, mon, clock = self.backend, self.layer, self.recorder, self.monitor, self.clock
+        run = _Run(n_target, by_ticks, cap=n_target + self._stop_ticks + 2, n_stages=len(self.stages),
+                   next_progress=self.progress_every_s, gc_every=max(1, round(self.rate_hz)))
+        twin = getattr(backend, "twin", None) if mon is not None else None  # the monitor checks its hulls
+        book = Bookkeeping(self._constraint_names, rec, mon, twin)
         if not backend.started:
             backend.start()
-        if mon is not None and hasattr(backend, "on_substep"):
-            backend.on_substep = lambda tw: mon.check_state(tw, self._tick)  # type: ignore[attr-defined]
+        book.watch(backend, lambda: self._tick)
         self._warm_up()
-        reset_problem = None
-        try:
-            policy.reset()
-        except Exception as exc:  # as a raising act: the stop handles it, from the first tick
-            reset_problem = f"policy reset raised {exc!r}"
-        handled_signals = 0
-        interrupted: str | None = None
-        stopping = False  # an interrupt / end-of-run stop is running down
-        stop_until = 0  # clock index by which it must have reached rest
-        reached_rest: bool | None = None
-        last_stop = layer.stop_state
-        prev_cmd: np.ndarray | None = None
-        stamp = backend.time
-        q_last, dq_last = nan_v, nan_v
-        started = False
-        next_progress = self.progress_every_s
+        tick = ControlTick(backend, self.policy, layer, policy_budget_s=self.policy_budget_s,
+                           policy_late_ticks=self.policy_late_ticks, realtime=clock.realtime)
+        book.start(layer)
+        stage_ns, total_ns, t_tick = run.stage_ns, run.total_ns, run.t_tick
         pc = time.perf_counter_ns
-        # The budget is wall time in real time (what the deadline sees); with the simulated clock it is
-        # the policy's CPU time, so other processes preempting the loop do not stop a sim run.
-        realtime = clock.realtime
-        cpu = pc if realtime else time.thread_time_ns
-        wall0 = time.perf_counter()
-        sim0 = backend.time
         periodic = isinstance(backend, PeriodicBackend)
-        skipped = 0
-        # events (overruns, policy errors, faults) are sent in the slack, not on the way to the deadline
-        later: list[tuple[str, str, str, int, float]] = []
-        overshoot_s = 0.0  # how far recorder sends ran past their budget, decaying (s)
+        run.wall0, run.sim0 = time.perf_counter(), backend.time
         clock.start()
-        cpu_latency = clock.cpu_latency.status if clock.cpu_latency is not None else None
-        prev_record_ns = 0  # the record stage of the tick before (ns)
+        run.cpu_latency = clock.cpu_latency.status if clock.cpu_latency is not None else None
+        prev_record_ns = 0  # the record stage of the tick before (ns): a tick's is known after it
+        skipped = 0
         k = 0
-        while k < cap:
-            # ---------------------------------------------------------- end conditions, signals
-            while len(self._signals) > handled_signals:  # each one: a second escalates to category 0
-                signum = self._signals[handled_signals]
-                handled_signals += 1
-                name = signal.Signals(signum).name
-                if interrupted is None:
-                    interrupted = name
-                    layer.stop(user_cat, f"interrupted by {name}", "user", now=clock.now())
-                    stopping, stop_until = True, clock.index + self._stop_ticks
-                else:
-                    layer.stop(0, f"second {name}: immediate stop", "user", now=clock.now())
-            if not stopping and (k >= n_target if by_ticks else clock.index >= n_target):
-                if not self.stop_at_end:
-                    break
-                layer.stop(user_cat, "end of run", "user", now=clock.now())
-                stopping, stop_until = True, clock.index + self._stop_ticks
-            if stopping and clock.index >= stop_until:
-                reached_rest = False
+        while k < run.cap:
+            if self._run_ends(run, k):
                 break
             self._tick = k
-            # ---------------------------------------------------------- read
-            t0 = pc()
-            if skipped and periodic:
-                backend.advance(skipped)  # type: ignore[attr-defined]  # the plant ran on meanwhile
             now = clock.now()
             t_tick[k] = now
-            state = None
             try:
-                state = backend.read()
-            except BackendFault as exc:
-                faults += 1
-                layer.fault(f"read: {exc}", now=now)
-                later.append(("fault", "ERROR", f"fault: read: {exc}", k, stamp))
-            t1 = pc()
-            # ---------------------------------------------------------- policy
-            tau_cmd: object = None
-            problem = None
-            if state is not None:
-                stamp = state.stamp
-                q_last, dq_last = state.q, state.dq
-                if not started:
-                    layer.start(state.q, now=now)
-                    started = True
-                c1 = cpu()
-                if reset_problem is not None:
-                    problem, reset_problem = reset_problem, None
-                # the policy gets copies: one that writes into its observation must not change the
-                # state the layer filters with and the recording shows
-                obs = Observation(state.q.copy(), state.dq.copy(), state.tau_measured.copy(), now, k, robot)
-                try:
-                    tau_cmd = policy.act(obs)
-                except Exception as exc:  # any policy bug: the stop handles it, the loop goes on
-                    if problem is None:
-                        problem = f"policy raised {exc!r}"
-            t2 = pc()
-            # CPU time <= wall time: the CPU clock (a system call, ~0.6-2 us) is read again only when
-            # the wall time is over the budget
-            if problem is None and state is not None and t2 - t1 > budget_ns and (
-                    realtime or (used := cpu() - c1) > budget_ns):
-                policy_late += 1
-                late_run += 1
-                if late_run >= self.policy_late_ticks:
-                    took = (t2 - t1 if realtime else used) / 1e3
-                    problem = (f"policy overran its budget on {late_run} ticks in a row: {took:.0f} us > "
-                               f"{budget_ns / 1e3:.0f} us" + ("" if realtime else " of CPU time"))
-            else:
-                late_run = 0
-            if problem is not None:
-                policy_errors += 1
-                layer.stop(inv_cat, problem, "invalid_command", now=now)
-                later.append(("policy", "ERROR", problem, k, stamp))
-                tau_cmd = prev_cmd
-            # ---------------------------------------------------------- safety
-            try:
-                if state is None:
-                    cmd: SafeCommand = layer.filter(None, None, prev_cmd, now=now)
-                else:
-                    cmd = layer.filter(state.q, state.dq, tau_cmd, now=now)
-            except Exception as exc:  # a bug in the layer: no safe torque exists, so torque off + brakes
-                self._fail_safe(f"safety layer raised {exc!r}", k, stamp)
-                for e in later:  # what led up to it (this tick's policy error, an overrun) is logged too
-                    with contextlib.suppress(Exception):
-                        event(*e)
+                cmd = tick.run(k, now, skipped if periodic else 0)
+            except Exception:
+                if tick.layer_failure is not None:  # no safe torque exists: torque off + brakes
+                    self._fail_safe(tick.layer_failure, k, tick.stamp)
+                    for e in tick.events:  # what led up to it (this tick's policy error, an overrun) is logged too
+                        with contextlib.suppress(Exception):
+                            self._event(run, *e)
                 raise
-            rep = cmd.report
-            t3 = pc()
-            # ---------------------------------------------------------- write
-            written = True
-            try:
-                backend.write(cmd.tau, brake=rep.brake)
-            except BackendFault as exc:
-                written = False
-                faults += 1
-                layer.fault(f"write: {exc}", now=now)
-                later.append(("fault", "ERROR", f"fault: write: {exc}", k, stamp))
+            st = tick.stamps
             t4 = pc()
             if mon is not None:
-                if written:
-                    mon.check_command(cmd.tau, k, powered=rep.power)
-                if twin is not None:
-                    mon.check_hulls(twin.state()[0], k)
+                book.check(tick, k)
             t5 = pc()
-            # ---------------------------------------------------------- bookkeeping
-            if rep.stop is not None and rep.stop is not last_stop:
-                st = rep.stop
-                stops.append({"category": st.category, "reason": st.reason, "tick": k})
-                stop_times.append(now)
-                if rec is not None:
-                    rec.stop_event(k, stamp, st.category, st.reason)
-                last_stop = st
-            active = rep.active
-            if active:
-                any_active += 1
-                # the layer repeats the same tuples of names tick after tick: each distinct one is
-                # turned into its mask once, and counted as a whole (per name at the end)
-                seen = set_counts.get(active)
-                if seen is None:
-                    if len(set_counts) >= ACTIVE_SETS_MAX:  # bounded (a long run with many distinct sets)
-                        _add_counts(counts, set_counts)
-                        set_counts.clear()
-                        set_masks.clear()
-                    m = np.zeros(len(index), dtype=bool)
-                    for a in dict.fromkeys(active):  # once per tick: two geometries of one link pair share a name
-                        i = index.get(a)
-                        if i is None:
-                            unknown_names.add(a)
-                        else:
-                            m[i] = True
-                    set_masks[active] = m
-                    seen = 0
-                set_counts[active] = seen + 1
-                mask = set_masks[active]
-            # finite check of a 7-vector: ~0.5 us this way, ~1.4 us with np.isfinite(...).all()
-            if (isinstance(tau_cmd, np.ndarray) and tau_cmd.shape == (nv,) and tau_cmd.dtype == np.float64
-                    and all(map(math.isfinite, tau_cmd.tolist()))):
-                prev_cmd = tau_cmd
-                tc = tau_cmd
-            else:
-                tc = nan_v
-            # ---------------------------------------------------------- record
-            if rec is not None:
-                # (a tick's record time is known after it: the previous tick's is sent; Python ints
-                # and floats throughout: a numpy scalar in the tuple costs ~2 us here and in append)
-                su: Any = ((t1 - t0) * 1e-3, (t2 - t1) * 1e-3, (t3 - t2) * 1e-3, (t4 - t3) * 1e-3,
-                           prev_record_ns * 1e-3) + (((t5 - t4) * 1e-3,) if mon is not None else ())  # self.stages
-                if not in_order:  # the recorder lists the stages in another order: by name
-                    su = dict(zip(self.stages, su, strict=True))
-                # a tick without a state (read fault) records NaN for both, not the last tick's dq
-                rec.append(k, stamp, robot.joint_positions(q_last) if state is not None else nan_v,
-                           dq_last if state is not None else nan_v, tc,
-                           cmd.tau, mask if active else None, rep.intervention, rep.nearest_pair,
-                           rep.nearest_distance if math.isfinite(rep.nearest_distance) else None, su,
-                           _MODE_TO_STOP_STATE.get(rep.mode, rep.mode))
+            # Python floats throughout: a numpy scalar in the tuple costs more here and in append
+            su = ((st[1] - st[0]) * 1e-3, (st[2] - st[1]) * 1e-3, (st[3] - st[2]) * 1e-3, (st[4] - st[3]) * 1e-3,
+                  prev_record_ns * 1e-3) + (((t5 - t4) * 1e-3,) if mon is not None else ())
+            book.record(tick, k, su)
             t6 = pc()
             prev_record_ns = t6 - t5
             if mon is not None:
-                stage_ns[k] = (t1 - t0, t2 - t1, t3 - t2, t4 - t3, prev_record_ns, t5 - t4)
+                stage_ns[k] = (st[1] - st[0], st[2] - st[1], st[3] - st[2], st[4] - st[3], prev_record_ns, t5 - t4)
             else:
-                stage_ns[k] = (t1 - t0, t2 - t1, t3 - t2, t4 - t3, prev_record_ns)
-            total_ns[k] = t6 - t0
-            # ---------------------------------------------------------- end of the stop phase?
-            if stopping and rep.mode == "stopped" and (rep.stop is None or rep.stop.category != 1
-                                                       or rep.stop.phase == "off"):
-                reached_rest = True
+                stage_ns[k] = (st[1] - st[0], st[2] - st[1], st[3] - st[2], st[4] - st[3], prev_record_ns)
+            total_ns[k] = t6 - st[0]
+            rep = cmd.report
+            if run.stopping and rep.mode == "stopped" and (rep.stop is None or rep.stop.category != 1
+                                                           or rep.stop.phase == "off"):
+                run.reached_rest = True
                 k += 1
                 break
-            # ---------------------------------------------------------- slack: send logs, progress
-            if rec is not None:
-                if later:
-                    for e in later:
-                        event(*e)
-                    later.clear()
-                # a send may overrun its budget by its own length (ms on a loaded machine): keep a
-                # decaying estimate of by how much, and leave that much more of the slack alone
-                # (decayed every tick, sends or not: one slow send must not stop logging for good)
-                budget = clock.slack() - self.service_guard_s - overshoot_s
-                overshoot_s *= 0.99
-                if budget > 50e-6 and rec.pending_sends:
-                    rec.service(budget)
-                    service_ns[k] = pc() - t6
-                    overshoot_s = max(service_ns[k] * 1e-9 - budget, overshoot_s)
-            if k % gc_every == gc_every - 1 and clock.slack() > self.service_guard_s + 200e-6:
-                gc.collect(0)  # young garbage only (~50 us); see _gc_paused
-            if self.progress is not None and now >= next_progress:
-                next_progress += self.progress_every_s
-                self.progress(Progress(k, now, any_active, clock.overruns,
-                                        layer.stop_state.reason if layer.stop_state else None))
-            # ---------------------------------------------------------- wait
-            took_us = (pc() - t0) / 1e3
+            self._use_slack(run, tick, book, k, now, t6)
+            took_us = (pc() - st[0]) / 1e3
             skipped = clock.wait()
             if skipped:
-                later.append(("overrun", "WARN", f"{OVERRUN_PREFIX}: tick {k} took {took_us:.0f} us (period "
-                              f"{self.period_s * 1e6:.0f} us), skipped {skipped} period(s)", k, stamp))
+                tick.events.append(("overrun", "WARN", f"{OVERRUN_PREFIX}: tick {k} took {took_us:.0f} us (period "
+                                    f"{self.period_s * 1e6:.0f} us), skipped {skipped} period(s)", k, tick.stamp))
             k += 1
-        n = k
-        for e in later:
-            event(*e)
-        if rec is not None and unknown_names:
-            rec.event(n - 1, stamp, "WARN", f"constraint names not in the recording's list: {sorted(unknown_names)}")
-        for kind, c in events.items():
+        return self._summary(run, k, tick, book)
+
+    def _event(self, run: _Run, kind: str, level: str, text: str, tick: int, stamp: float) -> None:
+        """An overrun / policy error / fault to the recording, at most MAX_EVENTS_PER_KIND of a kind."""
+        if self.recorder is None:
+            return
+        run.events[kind] += 1
+        if run.events[kind] <= MAX_EVENTS_PER_KIND:
+            self.recorder.event(tick, stamp, level, text)
+
+    def _run_ends(self, run: _Run, k: int) -> bool:
+        """Signals (a controlled stop, a second one: category 0), the end of the run, the end of the
+        stop phase: True when the loop must end before tick ``k``."""
+        layer, clock = self.layer, self.clock
+        user_cat = layer.config.stop_category["user"]
+        while len(self._signals) > run.handled_signals:
+            signum = self._signals[run.handled_signals]
+            run.handled_signals += 1
+            name = signal.Signals(signum).name
+            if run.interrupted is None:
+                run.interrupted = name
+                layer.stop(user_cat, f"interrupted by {name}", "user", now=clock.now())
+                run.stopping, run.stop_until = True, clock.index + self._stop_ticks
+            else:
+                layer.stop(0, f"second {name}: immediate stop", "user", now=clock.now())
+        if not run.stopping and (k >= run.n_target if run.by_ticks else clock.index >= run.n_target):
+            if not self.stop_at_end:
+                return True
+            layer.stop(user_cat, "end of run", "user", now=clock.now())
+            run.stopping, run.stop_until = True, clock.index + self._stop_ticks
+        if run.stopping and clock.index >= run.stop_until:
+            run.reached_rest = False
+            return True
+        return False
+
+    def _use_slack(self, run: _Run, tick: ControlTick, book: Bookkeeping, k: int, now: float, t_done_ns: int) -> None:
+        """After the tick, before the deadline: queued events and the recorder's sends (bounded so
+        that they leave a guard), the young-generation GC once a second, the progress callback."""
+        rec, clock = self.recorder, self.clock
+        if rec is not None:
+            if tick.events:
+                for e in tick.events:
+                    self._event(run, *e)
+                tick.events.clear()
+            # a send may overrun its budget by its own length (ms on a loaded machine): keep a
+            # decaying estimate of by how much, and leave that much more of the slack alone
+            # (decayed every tick, sends or not: one slow send must not stop logging for good)
+            budget = clock.slack() - self.service_guard_s - run.overshoot_s
+            run.overshoot_s *= 0.99
+            if budget > 50e-6 and rec.pending_sends:
+                rec.service(budget)
+                run.service_ns[k] = time.perf_counter_ns() - t_done_ns
+                run.overshoot_s = max(run.service_ns[k] * 1e-9 - budget, run.overshoot_s)
+        if k % run.gc_every == run.gc_every - 1 and clock.slack() > self.service_guard_s + 200e-6:
+            gc.collect(0)  # young garbage only; see _gc_paused
+        if self.progress is not None and now >= run.next_progress:
+            run.next_progress += self.progress_every_s
+            self.progress(Progress(k, now, book.any_active, clock.overruns,
+                                   self.layer.stop_state.reason if self.layer.stop_state else None))
+
+    def _summary(self, run: _Run, n: int, tick: ControlTick, book: Bookkeeping) -> RunSummary:
+        """The run's RunSummary; the events still queued and the counts of those not logged go to the recording."""
+        rec, mon, clock = self.recorder, self.monitor, self.clock
+        for e in tick.events:
+            self._event(run, *e)
+        stamp = tick.stamp
+        if rec is not None and book.unknown_names:
+            rec.event(n - 1, stamp, "WARN",
+                      f"constraint names not in the recording's list: {sorted(book.unknown_names)}")
+        for kind, c in run.events.items():
             if c > MAX_EVENTS_PER_KIND and rec is not None:
                 rec.event(n - 1, stamp, "WARN", format_unlogged_events(c - MAX_EVENTS_PER_KIND, kind))
-        wall = time.perf_counter() - wall0
+        wall = time.perf_counter() - run.wall0
+        stage_ns, total_ns, service_ns, t_tick = run.stage_ns, run.total_ns, run.service_ns, run.t_tick
         stage_us = {s: _percentiles_us(stage_ns[:n, i] * 1e-3) for i, s in enumerate(self.stages)}
         service = _percentiles_us(service_ns[:n] * 1e-3) if rec is not None else None
         if service is not None:
@@ -755,23 +632,21 @@ class ControlLoop:
         rate = None
         if n >= 2 and t_tick[n - 1] > t_tick[0]:
             rate = (n - 1) / (t_tick[n - 1] - t_tick[0])
-        _add_counts(counts, set_counts)
-        interventions = dict(sorted(counts.items()))
-        interventions["total"] = any_active
         return RunSummary(
             ticks=n, rate_hz=rate, overruns=clock.overruns, tick_us=_percentiles_us(total_ns[:n] * 1e-3),
-            stage_us={s: v for s, v in stage_us.items() if v is not None}, interventions=interventions,
-            stops=stops, violations=dict(mon.counts) if mon is not None else None,
-            log=str(rec.path) if rec is not None and rec.path is not None else None, interrupted=interrupted,
+            stage_us={s: v for s, v in stage_us.items() if v is not None}, interventions=book.interventions(),
+            stops=book.stops, violations=dict(mon.counts) if mon is not None else None,
+            log=str(rec.path) if rec is not None and rec.path is not None else None, interrupted=run.interrupted,
             nominal_rate_hz=self.rate_hz, realtime=clock.realtime, skipped_periods=clock.skipped,
-            duration_s=n * self.period_s + clock.skipped * self.period_s, wall_s=wall, sim_s=backend.time - sim0,
-            stop_reached_rest=reached_rest, policy_errors=policy_errors, policy_late=policy_late, faults=faults,
+            duration_s=n * self.period_s + clock.skipped * self.period_s, wall_s=wall,
+            sim_s=self.backend.time - run.sim0, stop_reached_rest=run.reached_rest, policy_errors=tick.policy_errors,
+            policy_late=tick.policy_late, faults=tick.faults,
             margins=mon.margins.as_dict() if mon is not None else None,
             first_violations=dict(mon.first) if mon is not None else {}, service_us=service, mean_us=mean_us,
-            stop_times_s=stop_times, cpu_latency=cpu_latency,
+            stop_times_s=book.stop_times, cpu_latency=run.cpu_latency,
         )
 
 
 def make_recorder_stages(monitor: bool) -> Sequence[str]:
     """The stage list a Recorder needs for a loop with/without a violation monitor."""
-    return STAGES + (("monitor",) if monitor else ())
+    return stages(monitor)

@@ -265,6 +265,16 @@ class MujocoTwin(Backend):
                 mujoco.mj_step(m, d)
                 cb(self.twin)
 
+    def reset_state(self, q: np.ndarray, dq: np.ndarray) -> None:
+        """Put the started twin at (q, dq) with the brakes released and no command in flight: a new
+        episode on the same twin (its time and noise stream go on)."""
+        if self._state != "started":
+            raise BackendStateError(f"MujocoTwin.reset_state: backend is {self._state}, call start() first")
+        self.twin.set_state(q, dq)
+        if self.brake_engaged:
+            self._set_brake(False)
+        self._fifo.clear()
+
     def advance(self, periods: int) -> None:
         """The controller missed ``periods`` control periods (a real-time overrun): the actuators keep
         applying the last torque meanwhile, as hardware does, so the twin's time keeps up with the

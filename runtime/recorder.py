@@ -66,10 +66,11 @@ import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
+from .tick import STAGES  # the tick defines its stages and their order
+
 log = logging.getLogger(__name__)
 
 APPLICATION_ID = "tether"
-STAGES: tuple[str, ...] = ("read", "policy", "safety", "write", "record")
 #: ticks per column batch with a live viewer, and seconds of ticks per batch for a file only
 LIVE_BATCH_TICKS = 1000
 FILE_BATCH_S = 8.0

@@ -739,13 +739,13 @@ def test_twin_read_gives_copies_of_this_steps_state_and_write_refuses_non_finite
 def test_intervention_counts_do_not_depend_on_the_loops_bound_on_distinct_active_sets(panda, monkeypatch) -> None:
     """The loop counts ticks per tuple of active names and folds them into per-name counts when it
     has seen ACTIVE_SETS_MAX tuples: the counts must be the same whenever the fold happens."""
-    import tether.runtime.loop as loop_mod
+    import tether.runtime.tick as tick_mod
 
     def run() -> dict[str, int]:
         loop = make_run(panda, SinePolicy(panda), rate=SINE_RATE, monitor=False)
         return loop.run(duration_s=2.0).interventions
 
     full = run()
-    monkeypatch.setattr(loop_mod, "ACTIVE_SETS_MAX", 2)
+    monkeypatch.setattr(tick_mod, "ACTIVE_SETS_MAX", 2)
     folded = run()
     assert folded == full and full["total"] > 100 and len(full) > 5

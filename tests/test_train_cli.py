@@ -269,7 +269,7 @@ def test_the_runtime_policy_sees_what_the_env_saw(panda) -> None:
     env = TetherEnv(panda, config=policy.config)
     obs, _ = env.reset(seed=5)
     policy.reset()
-    q, dq = env._state
+    q, dq = env._state.q, env._state.dq  # the JointState the env's last read gave
     policy.set_episode(env.episode, 0.0)  # the same target: the same observation, action and torque
     tau = policy.act(Observation(q, dq, np.zeros(7), 0.0, 0, panda))
     a = policy.artifact.act(obs)
@@ -277,7 +277,7 @@ def test_the_runtime_policy_sees_what_the_env_saw(panda) -> None:
     assert np.allclose(tau, env.model.torque(a, q, dq))
     for _ in range(3):  # and on: the previous action is part of both observations
         obs, *_ = env.step(a)
-        q, dq = env._state
+        q, dq = env._state.q, env._state.dq
         tau = policy.act(Observation(q, dq, np.zeros(7), env._t, env._steps, panda))
         a = policy.artifact.act(obs)
         assert np.array_equal(policy.last_action, a)
