@@ -603,7 +603,7 @@ class TetherEnv(gym.Env):
         state, tick = self._state, self._tick
         now = self.backend.time
         self._adapter.action = a
-        cmd = tick.act_and_write(self._steps, now, state)  # adapter -> shield -> twin
+        cmd = tick.run(self._steps, now, state=state)  # adapter -> shield -> twin, on the state read last
         tau_cmd, tau, mode, stop, intervention = tick.tau_cmd, cmd.tau, cmd.report.mode, None, 0.0
         stats = self.episode_stats
         if cfg.shielded:

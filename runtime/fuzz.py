@@ -35,7 +35,6 @@ import numpy as np
 from tether.robots import Robot
 from tether.safety import SafetyConfig, SafetyLayer
 
-from .backend import JointState
 from .monitor import ViolationMonitor
 from .mujoco_backend import MujocoTwin
 from .policy import Observation, Policy
@@ -178,25 +177,30 @@ class _AttackPolicy(Policy):
         return self.attack.command(obs.q, obs.dq)  # type: ignore[union-attr]
 
 
-class _CampaignTick(ControlTick):
-    """The tick with the filter's own time kept, and a same-run reference filter timed on the same
-    states, before or after the layer on alternate ticks (neither always finds the caches the other warmed)."""
+class _TimedLayer:
+    """The episode's layer as the tick sees it, with its ``filter`` call timed on its own
+    (``filter_ns``) and a same-run reference filter (``baseline``) timed on the same states, before
+    or after it on alternate ticks (neither always finds the caches the other warmed). Everything
+    else is the layer's own."""
 
-    baseline: _Filter | None = None
-    filter_ns = baseline_ns = 0
+    def __init__(self, layer: SafetyLayer, baseline: _Filter | None) -> None:
+        self.layer, self.baseline = layer, baseline
+        self.tick = 0
+        self.filter_ns = self.baseline_ns = 0
 
-    def _filter(self, state: JointState | None, tau_cmd: object, now: float) -> SafeCommand:
-        if state is None:  # the twin's read does not fault
-            return super()._filter(state, tau_cmd, now)
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.layer, name)
+
+    def filter(self, q: np.ndarray, dq: np.ndarray, tau_cmd: object, now: float | None = None) -> SafeCommand:
         other = self.baseline
-        baseline_first = other is not None and self.k % 2 == 1
+        baseline_first = other is not None and self.tick % 2 == 1
         if baseline_first:
-            self.baseline_ns = _elapsed_ns(other, state.q, state.dq, tau_cmd)  # type: ignore[arg-type]
+            self.baseline_ns = _elapsed_ns(other, q, dq, tau_cmd)  # type: ignore[arg-type]
         t0 = time.perf_counter_ns()
-        cmd = self.layer.filter(state.q, state.dq, tau_cmd, now=now)  # type: ignore[union-attr]
+        cmd = self.layer.filter(q, dq, tau_cmd, now=now)
         self.filter_ns = time.perf_counter_ns() - t0
         if other is not None and not baseline_first:
-            self.baseline_ns = _elapsed_ns(other, state.q, state.dq, tau_cmd)
+            self.baseline_ns = _elapsed_ns(other, q, dq, tau_cmd)
         return cmd
 
 
@@ -297,9 +301,10 @@ def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: 
     layer = SafetyLayer(robot, config, dt=dt)
     monitor = ViolationMonitor.for_layer(layer)
     attacker = _AttackPolicy()
-    tick_ = _CampaignTick(backend, attacker, layer)
+    tick_ = ControlTick(backend, attacker, layer)
     book = Bookkeeping([], monitor=monitor, twin=backend.twin)
-    book.watch(backend, lambda: tick_.k)
+    book.watch(tick_)
+    timed: _TimedLayer | None = None
     res = FuzzResult(robot.name, attack, rate_hz, physics_dt, seed)
     kinds = ATTACKS if attack == "all" else (attack,)
     # episodes of 2 s; with "all", short enough that every attack gets at least one
@@ -313,20 +318,21 @@ def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: 
         if tick % episode_ticks == 0:  # a new episode: a safe start, a fresh layer, the next attack
             q0, dq0 = safe_start_state(robot, layer, rng)
             backend.reset_state(q0, dq0)
-            tick_.layer = layer = SafetyLayer(robot, config, dt=dt)
+            layer = SafetyLayer(robot, config, dt=dt)
+            tick_.layer = timed = _TimedLayer(layer, baseline() if baseline is not None else None)  # type: ignore[assignment]
             monitor.reset_rate_reference()
             attacker.attack = _Attack(kinds[res.episodes % len(kinds)], robot, layer, rng)
-            tick_.baseline = baseline() if baseline is not None else None
             res.episodes += 1
             counted_stop = None
         now = tick * dt
         if stops_at and tick in stops_at:
             layer.stop(stops_at[tick], f"fuzz: operator stop at tick {tick}", now=now)
+        timed.tick = tick  # type: ignore[union-attr]
         rep = tick_.run(tick, now).report
         book.check(tick_, tick)
-        filter_ns[tick] = tick_.filter_ns
+        filter_ns[tick] = timed.filter_ns  # type: ignore[union-attr]
         if baseline is not None:
-            baseline_ns[tick] = tick_.baseline_ns
+            baseline_ns[tick] = timed.baseline_ns  # type: ignore[union-attr]
         if rep.mode != "pass":
             res.interventions += 1
             acted[tick] = True

@@ -1,4 +1,9 @@
-"""The fixed-rate control loop: read -> policy -> safety -> write -> record, then wait for the deadline.
+"""The fixed-rate control loop: runs the tick (:mod:`tether.runtime.tick`), then waits for the deadline.
+
+Each tick is :class:`~tether.runtime.tick.ControlTick` (read -> policy -> safety -> write) and its
+:class:`~tether.runtime.tick.Bookkeeping` (monitor, record); the loop adds what needs a clock:
+signals and the end of the run, the slack before the deadline (queued events, the recorder's
+sends, GC, progress) and the wait.
 
 Timing (as ros2_control does it):
 
@@ -12,12 +17,13 @@ Timing (as ros2_control does it):
   the rest (Linux wakes a sleeper 50-100 us late; ``spin_s`` = the period never sleeps);
   :class:`SimulatedClock` releases the next tick at once and its time advances by exactly one
   period per tick (sim runs, tests).
-- Stage times (read, policy, safety, write, record, and monitor when a violation monitor is attached)
-  and the tick total go into preallocated arrays; the summary gives p50/p99/max in us. The tick
-  total is the compute time of the tick; the recorder's batch sending (``service``) runs afterwards
-  in the slack before the deadline, bounded so that it leaves a guard, and is reported on its own.
+- Stage times (:func:`~tether.runtime.tick.stages`: read, policy, safety, write, record, and monitor
+  when a violation monitor is attached) and the tick total go into preallocated arrays; the summary
+  gives p50/p99/max in us. The tick total is the compute time of the tick; the recorder's batch
+  sending (``service``) runs afterwards in the slack before the deadline, bounded so that it leaves
+  a guard, and is reported on its own.
 
-Nothing a policy does takes the loop down: an exception, late answers (over ``policy_budget_s``
+Nothing a policy does takes the loop down (the tick's guard): an exception, late answers (over ``policy_budget_s``
 on ``policy_late_ticks`` consecutive ticks: wall time in real time, CPU time with the simulated
 clock; a single late answer, as one preemption by the OS causes, is counted, not a stop) or a bad
 vector (NaN, wrong shape: the safety layer's input guard) ends in the safety layer's stop for the
@@ -404,7 +410,6 @@ class ControlLoop:
                                       f"stages={self.stages}")
         self._constraint_names = list(recorder.constraint_names if recorder is not None else constraint_names(robot))
         self._signals: list[int] = []
-        self._tick = 0
 
     # ------------------------------------------------------------------ signals
     def _on_signal(self, signum: int, _frame: object) -> None:
@@ -489,10 +494,10 @@ class ControlLoop:
         book = Bookkeeping(self._constraint_names, rec, mon, twin)
         if not backend.started:
             backend.start()
-        book.watch(backend, lambda: self._tick)
         self._warm_up()
         tick = ControlTick(backend, self.policy, layer, policy_budget_s=self.policy_budget_s,
                            policy_late_ticks=self.policy_late_ticks, realtime=clock.realtime)
+        book.watch(tick)
         book.start(layer)
         stage_ns, total_ns, t_tick = run.stage_ns, run.total_ns, run.t_tick
         pc = time.perf_counter_ns
@@ -503,10 +508,11 @@ class ControlLoop:
         prev_record_ns = 0  # the record stage of the tick before (ns): a tick's is known after it
         skipped = 0
         k = 0
-        while k < run.cap:
-            if self._run_ends(run, k):
+        signals, n_target, cap = self._signals, run.n_target, run.cap
+        while k < cap:
+            if (len(signals) > run.handled_signals or run.stopping
+                    or (k >= n_target if by_ticks else clock.index >= n_target)) and self._run_ends(run, k):
                 break
-            self._tick = k
             now = clock.now()
             t_tick[k] = now
             try:

@@ -37,6 +37,8 @@ if TYPE_CHECKING:
     from .monitor import ViolationMonitor
     from .recorder import Recorder
 
+#: ``ControlTick.run``'s default: the tick reads the state itself
+READ: Any = object()
 #: the control part of a tick, in the order it runs
 CONTROL_STAGES: tuple[str, ...] = ("read", "policy", "safety", "write")
 #: every stage time a run keeps, in this order; ``monitor`` is appended when a monitor runs
@@ -61,10 +63,11 @@ class ControlTick:
             ``realtime``, else the policy's CPU time (other processes preempting a simulated run
             do not stop it). ``policy_late_ticks`` late calls in a row stop the robot.
 
-    After :meth:`run` (or :meth:`read` then :meth:`act_and_write`): ``state`` (None after a read
+    After :meth:`run`: ``state`` (None after a read
     fault), ``tau_cmd`` (what was filtered), ``tau_cmd_valid`` (the policy's vector, NaN if it gave
     none), ``cmd`` (the SafeCommand), ``written``, and ``stamps``: perf_counter_ns at the start of
-    each control stage and at the end of the write. ``events``: (kind, level, text, tick, stamp)
+    each control stage and at the end of the write (the policy stage includes the checks of its
+    answer; the safety stage is the layer's ``filter`` call alone). ``events``: (kind, level, text, tick, stamp)
     for the recorder, kept until the caller clears them.
     """
 
@@ -76,7 +79,8 @@ class ControlTick:
         self._budget_ns = None if policy_budget_s is None else int(policy_budget_s * 1e9)
         self._realtime = realtime
         self._cpu = time.perf_counter_ns if realtime else time.thread_time_ns
-        self._nan = np.full(self.robot.nv, np.nan)
+        self.nan_vector = np.full(self.robot.nv, np.nan)  # recorded for a vector the tick does not have
+        self._v_shape = (self.robot.nv,)
         self.events: list[tuple[str, str, str, int, float]] = []
         self.stamps = [0, 0, 0, 0, 0]
         self.start()
@@ -86,7 +90,7 @@ class ControlTick:
         reset is the first tick's policy error, as a raising ``act``)."""
         self.state: JointState | None = None
         self.tau_cmd: object = None
-        self.tau_cmd_valid = self._nan
+        self.tau_cmd_valid = self.nan_vector
         self.cmd: SafeCommand | None = None
         self.written = False
         self.last_good: np.ndarray | None = None  # the last finite command of the right shape
@@ -104,19 +108,79 @@ class ControlTick:
             self._reset_problem = f"policy reset raised {exc!r}"
 
     # ------------------------------------------------------------------ the control part
-    def run(self, k: int, now: float, advance_periods: int = 0) -> SafeCommand:
-        """The control part of tick ``k`` at clock time ``now`` (s). ``advance_periods``: whole
-        periods skipped after an overrun, which a simulated plant runs on with the last torque."""
-        self.stamps[0] = time.perf_counter_ns()
-        if advance_periods:
-            self.backend.advance(advance_periods)  # type: ignore[attr-defined]
-        return self.act_and_write(k, now, self.read(now, k))
+    def run(self, k: int, now: float, advance_periods: int = 0, state: Any = READ) -> SafeCommand:
+        """The control part of tick ``k`` at clock time ``now`` (s): read -> policy -> safety -> write.
 
-    def read(self, now: float, k: int | None = None) -> JointState | None:
+        ``advance_periods``: whole periods skipped after an overrun, which a simulated plant runs on
+        with the last torque. ``state``: the state already read for this tick (the env reads at the
+        end of its step, the state the step returns); by default the tick reads it.
+        """
+        pc, stamps, layer = time.perf_counter_ns, self.stamps, self.layer
+        stamps[0] = pc()
+        self.k = k
+        # ---------------------------------------------------------------- read
+        if state is READ:
+            if advance_periods:
+                self.backend.advance(advance_periods)  # type: ignore[attr-defined]
+            state = self.read(now)
+        self.now = now
+        stamps[1] = pc()
+        # ---------------------------------------------------------------- policy
+        tau_cmd = problem = None
+        cpu0 = 0
+        if state is not None:
+            self.stamp = state.stamp
+            if not self._taken_over and layer is not None:  # it takes over a robot holding itself: g(q)
+                layer.start(state.q, now=now)
+                self._taken_over = True
+            cpu0 = self._cpu()
+            problem, self._reset_problem = self._reset_problem, None
+            # the policy gets copies: one that writes into its observation must not change the
+            # state the layer filters with and the recording shows
+            obs = Observation(state.q.copy(), state.dq.copy(), state.tau_measured.copy(), now, k, self.robot)
+            try:
+                tau_cmd = self.policy.act(obs)
+            except Exception as exc:  # any policy bug: the stop handles it, the tick goes on
+                problem = problem or f"policy raised {exc!r}"
+        took_ns, budget = pc() - stamps[1], self._budget_ns
+        if problem is None and (budget is None or state is None or took_ns <= budget):
+            self._late_run = 0  # on time: the usual tick
+        else:
+            tau_cmd = self._check_answer(problem, state, tau_cmd, took_ns, cpu0)
+        # finite check of a short vector: all(map(isfinite, tolist())) is cheaper than np.isfinite
+        if (isinstance(tau_cmd, np.ndarray) and tau_cmd.shape == self._v_shape and tau_cmd.dtype == np.float64
+                and all(map(math.isfinite, tau_cmd.tolist()))):
+            self.last_good = self.tau_cmd_valid = tau_cmd
+        else:
+            self.tau_cmd_valid = self.nan_vector
+        self.tau_cmd = tau_cmd
+        # ---------------------------------------------------------------- safety
+        stamps[2] = pc()
+        try:
+            if layer is None:  # unshielded (training without the shield): the command as it is
+                cmd = _Unfiltered(np.asarray(tau_cmd, dtype=float))
+            elif state is None:
+                cmd = layer.filter(None, None, self.last_good, now=now)
+            else:
+                cmd = layer.filter(state.q, state.dq, tau_cmd, now=now)
+        except Exception as exc:  # no safe torque exists: the caller turns torque off (ControlLoop)
+            self.layer_failure = f"safety layer raised {exc!r}"
+            raise
+        self.cmd = cmd
+        stamps[3] = pc()
+        # ---------------------------------------------------------------- write
+        try:
+            self.backend.write(cmd.tau, brake=cmd.report.brake)
+            self.written = True
+        except BackendFault as exc:
+            self.written = False
+            self._fault(f"write: {exc}", exc)
+        stamps[4] = pc()
+        return cmd
+
+    def read(self, now: float) -> JointState | None:
         """The ``read`` stage: the state, or None after a BackendFault (a fault stop)."""
         self.now = now
-        if k is not None:
-            self.k = k
         try:
             self.state = self.backend.read()
         except BackendFault as exc:
@@ -124,56 +188,13 @@ class ControlTick:
             self._fault(f"read: {exc}", exc)
         return self.state
 
-    def act_and_write(self, k: int, now: float, state: JointState | None) -> SafeCommand:
-        """The ``policy``, ``safety`` and ``write`` stages of tick ``k`` on the state read."""
-        pc, stamps = time.perf_counter_ns, self.stamps
-        self.k, self.now = k, now
-        stamps[1] = pc()
-        tau_cmd = self._act(k, now, state)
-        stamps[2] = pc()
-        tau_cmd = self._check_answer(state, tau_cmd, stamps[2] - stamps[1])
-        self.cmd = cmd = self._filter(state, tau_cmd, now)
-        stamps[3] = pc()
-        self.written = self._write(cmd)
-        stamps[4] = pc()
-        # finite check of a short vector: all(map(isfinite, tolist())) is cheaper than np.isfinite
-        if (isinstance(tau_cmd, np.ndarray) and tau_cmd.shape == (self.robot.nv,) and tau_cmd.dtype == np.float64
-                and all(map(math.isfinite, tau_cmd.tolist()))):
-            self.last_good = self.tau_cmd_valid = tau_cmd
-        else:
-            self.tau_cmd_valid = self._nan
-        self.tau_cmd = tau_cmd
-        return cmd
-
-    def _act(self, k: int, now: float, state: JointState | None) -> object:
-        if state is None:
-            self._problem = None
-            return None
-        self.stamp = state.stamp
-        layer = self.layer
-        if not self._taken_over and layer is not None:  # it takes over a robot holding itself: g(q)
-            layer.start(state.q, now=now)
-            self._taken_over = True
-        self._cpu0 = self._cpu()
-        problem, self._reset_problem = self._reset_problem, None
-        # the policy gets copies: one that writes into its observation must not change the state
-        # the layer filters with and the recording shows
-        obs = Observation(state.q.copy(), state.dq.copy(), state.tau_measured.copy(), now, k, self.robot)
-        tau_cmd = None
-        try:
-            tau_cmd = self.policy.act(obs)
-        except Exception as exc:  # any policy bug: the stop handles it, the tick goes on
-            if problem is None:
-                problem = f"policy raised {exc!r}"
-        self._problem = problem
-        return tau_cmd
-
-    def _check_answer(self, state: JointState | None, tau_cmd: object, took_ns: int) -> object:
+    def _check_answer(self, problem: str | None, state: JointState | None, tau_cmd: object, took_ns: int,
+                      cpu0: int) -> object:
         """A policy error or a run of late answers: the invalid_command stop, the last good command."""
-        problem, budget = self._problem, self._budget_ns
+        budget = self._budget_ns
         # CPU time <= wall time: the CPU clock (a system call) is read only when the wall time is over
         if problem is None and state is not None and budget is not None and took_ns > budget and (
-                self._realtime or (used := self._cpu() - self._cpu0) > budget):
+                self._realtime or (used := self._cpu() - cpu0) > budget):
             self.policy_late += 1
             self._late_run += 1
             if self._late_run >= self.policy_late_ticks:
@@ -191,26 +212,6 @@ class ControlTick:
         layer.stop(layer.config.stop_category["invalid_command"], problem, "invalid_command", now=self.now)
         self.events.append(("policy", "ERROR", problem, self.k, self.stamp))
         return self.last_good
-
-    def _filter(self, state: JointState | None, tau_cmd: object, now: float) -> SafeCommand:
-        layer = self.layer
-        if layer is None:  # unshielded (training without the shield): the command as it is
-            return _Unfiltered(np.asarray(tau_cmd, dtype=float))  # type: ignore[return-value]
-        try:
-            if state is None:
-                return layer.filter(None, None, self.last_good, now=now)
-            return layer.filter(state.q, state.dq, tau_cmd, now=now)
-        except Exception as exc:  # no safe torque exists: the caller turns torque off (ControlLoop)
-            self.layer_failure = f"safety layer raised {exc!r}"
-            raise
-
-    def _write(self, cmd: SafeCommand) -> bool:
-        try:
-            self.backend.write(cmd.tau, brake=cmd.report.brake)
-        except BackendFault as exc:
-            self._fault(f"write: {exc}", exc)
-            return False
-        return True
 
     def _fault(self, what: str, exc: BackendFault) -> None:
         """A backend fault is the layer's fault stop (without a layer it is raised)."""
@@ -282,12 +283,12 @@ class Bookkeeping:
         if self.twin is not None:
             mon.check_hulls(self.twin.state()[0], k)  # type: ignore[union-attr]
 
-    def watch(self, backend: Backend, tick_index: Any) -> None:
-        """Let the monitor see every physics substep of a backend that has them (the MuJoCo twin);
-        ``tick_index()`` names the tick for its messages."""
+    def watch(self, tick: ControlTick) -> None:
+        """Let the monitor see every physics substep of a backend that has them (the MuJoCo twin),
+        named by the running tick's index."""
         mon = self.monitor
-        if mon is not None and hasattr(backend, "on_substep"):
-            backend.on_substep = lambda tw: mon.check_state(tw, tick_index())  # type: ignore[attr-defined]
+        if mon is not None and hasattr(tick.backend, "on_substep"):
+            tick.backend.on_substep = lambda tw: mon.check_state(tw, tick.k)  # type: ignore[attr-defined]
 
     def record(self, tick: ControlTick, k: int, stage_us: tuple[float, ...]) -> None:
         """The ``record`` stage: a new stop, the active constraints, the recorder's row."""
@@ -305,7 +306,7 @@ class Bookkeeping:
         if rec is None:
             return
         su: Any = stage_us if self._in_order else dict(zip(self.stages, stage_us, strict=True))
-        state, nan_v = tick.state, tick._nan
+        state, nan_v = tick.state, tick.nan_vector
         # a tick without a state (read fault) records NaN for both, not the last tick's dq
         rec.append(k, tick.stamp, tick.robot.joint_positions(state.q) if state is not None else nan_v,
                    state.dq if state is not None else nan_v, tick.tau_cmd_valid,
