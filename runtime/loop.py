@@ -23,12 +23,13 @@ Timing (as ros2_control does it):
   sending (``service``) runs afterwards in the slack before the deadline, bounded so that it leaves
   a guard, and is reported on its own.
 
-Nothing a policy does takes the loop down (the tick's guard): an exception, late answers (over ``policy_budget_s``
-on ``policy_late_ticks`` consecutive ticks: wall time in real time, CPU time with the simulated
-clock; a single late answer, as one preemption by the OS causes, is counted, not a stop) or a bad
-vector (NaN, wrong shape: the safety layer's input guard) ends in the safety layer's stop for the
-cause ``invalid_command``, with the reason logged. A :class:`~tether.runtime.backend.BackendFault` from read/write is
-``layer.fault(reason)``; a tick without a state feeds the layer no state, so it brakes (blind stop).
+Nothing a policy does takes the loop down (the tick's guard): an exception, late answers (over
+``policy_budget_s`` on ``policy_late_ticks`` consecutive ticks: wall time in real time, CPU time
+with the simulated clock; a single late answer, as one preemption by the OS causes, is counted, not
+a stop) or a bad vector (NaN, wrong shape: the safety layer's input guard) ends in the safety
+layer's stop for the cause ``invalid_command``, with the reason logged. A
+:class:`~tether.runtime.backend.BackendFault` from read/write is ``layer.fault(reason)``; a tick
+without a state feeds the layer no state, so it brakes (blind stop).
 
 SIGINT/SIGTERM during :meth:`ControlLoop.run`: a controlled stop (the configured category for the
 cause ``user``, 2 by default) is latched and the loop keeps ticking until the stop reaches rest (at
@@ -86,7 +87,6 @@ def check_rate(rate_hz: float) -> float:
     if not RATE_MIN_HZ <= rate_hz <= RATE_MAX_HZ:
         raise LoopConfigError(f"rate {rate_hz:g} Hz is outside {RATE_MIN_HZ:g}-{RATE_MAX_HZ:g} Hz")
     return float(rate_hz)
-
 
 
 def duration_ticks(duration_s: float, rate_hz: float) -> int:
