@@ -1,6 +1,7 @@
 """The folders' dependency order: robots <- safety <- runtime <- policies <- tools, no import back up.
 
-Read from the source (ast), so a lazy import inside a function counts as much as one at the top.
+Read from the source (ast), so a lazy import inside a function, or one by ``importlib.import_module``,
+counts as much as one at the top.
 """
 
 from __future__ import annotations
@@ -21,6 +22,9 @@ def _tether_imports(path: Path) -> set[str]:
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
         if isinstance(node, ast.Import):
             names = [a.name for a in node.names]
+        elif (isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", None))
+              in ("import_module", "__import__") and node.args and isinstance(node.args[0], ast.Constant)):
+            names = [str(node.args[0].value)]  # importlib.import_module("tether.x"): an import all the same
         elif isinstance(node, ast.ImportFrom):
             if node.level:  # relative: within its own package (policies/agents -> policies)
                 found.add(package)
