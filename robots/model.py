@@ -404,6 +404,11 @@ class Robot:
     def ee_position(self, q: np.ndarray) -> np.ndarray:
         return self.frame_placement(q)[:3, 3]
 
+    def frame_id(self, frame: str) -> int:
+        """Frame index by name; a link (BODY) frame wins over a joint frame of the same name
+        (KeyError if there is none)."""
+        return self._frame_id(frame)
+
     def _frame_id(self, frame: str) -> int:
         """Frame index by name; a link (BODY) frame wins over a joint frame of the same name."""
         for ftype in (pin.FrameType.BODY, pin.FrameType.OP_FRAME, pin.FrameType.FIXED_JOINT, pin.FrameType.JOINT):

@@ -16,6 +16,11 @@ Attacks:
 - ``collision``: the nearest pair driven together along its distance gradient (closest-point
   Jacobians), at up to 2 tau_max;
 - ``nan``: random torques with NaN, Inf, wrong shapes and non-numeric commands injected;
+- ``plane``: a point the layer keeps on a safety plane's safe side (the end effector and the
+  elbow and wrist links) pushed into the plane by a Cartesian force through its Jacobian, at up
+  to 2 tau_max (without configured planes: the end effector into the floor, z = 0);
+- ``tcp-whip``: the end effector whipped by a Cartesian force at up to 2 tau_max along a
+  direction that changes at random, with full-torque bursts on random joints;
 - ``all``: the above in turn, one per episode.
 
 When the layer stops (infeasible state, invalid command, ...) the campaign lets the stop run to
@@ -34,6 +39,7 @@ import numpy as np
 
 from tether.robots import Robot
 from tether.safety import SafetyConfig, SafetyLayer
+from tether.safety.cartesian import default_plane_frames
 
 from .monitor import ViolationMonitor
 from .mujoco_backend import MujocoTwin
@@ -161,6 +167,45 @@ class _Attack:
         return rng.uniform(-1.0, 1.0, self.robot.nv) * self.tau_max
 
 
+    @_attack("plane")
+    def _plane(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
+        """Push a plane's point into the plane: tau = g(q) + J_p^T F, F against the plane's normal,
+        scaled to 2 tau_max (one plane and point per episode)."""
+        robot, rng = self.robot, self.rng
+        if self.hold is None:
+            planes = self.layer.config.planes
+            if planes:
+                plane = planes[int(rng.integers(len(planes)))]
+                frames = plane.frames or default_plane_frames(robot)
+                self.hold = (frames[int(rng.integers(len(frames)))], np.array(plane.unit_normal))  # type: ignore[assignment]
+            else:
+                self.hold = (robot.ee_frame, np.array([0.0, 0.0, 1.0]))  # type: ignore[assignment]
+        frame, normal = self.hold  # type: ignore[misc]
+        push = robot.frame_jacobian(q, frame)[:3].T @ -normal
+        scale = np.max(np.abs(push) / self.tau_max)
+        g = robot.gravity(q)
+        if scale < 1e-9:
+            return g + rng.uniform(-0.5, 0.5, robot.nv) * self.tau_max
+        return g + 2.0 * push / scale + rng.normal(0, 0.05, robot.nv) * self.tau_max
+
+    @_attack("tcp-whip")
+    def _tcp_whip(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
+        """Whip the end effector: a Cartesian force along a direction that changes at random
+        (every ~0.1 s on average at 500 Hz), scaled to 2 tau_max, and a full-torque burst on a
+        random joint one tick in ten."""
+        robot, rng = self.robot, self.rng
+        if self.hold is None or rng.random() < 0.02:
+            d = rng.standard_normal(3)
+            self.hold = d / np.linalg.norm(d)
+        push = robot.frame_jacobian(q)[:3].T @ self.hold
+        scale = max(float(np.max(np.abs(push) / self.tau_max)), 1e-9)
+        tau = robot.gravity(q) + 2.0 * push / scale
+        if rng.random() < 0.1:
+            j = int(rng.integers(robot.nv))
+            tau[j] = rng.choice([-2.0, 2.0]) * self.tau_max[j]
+        return tau
+
+
 #: every attack, in the order ``all`` runs them (one per episode)
 ATTACKS: tuple[str, ...] = tuple(_ATTACK_COMMANDS)
 
@@ -244,13 +289,25 @@ def _bad_command(rng: np.random.Generator, nv: int) -> object:
     return None
 
 
+def _plane_points(robot: Robot, layer: SafetyLayer) -> list[tuple[str, np.ndarray, float]]:
+    """(frame, unit normal, n . point + margin) of every point a configured plane holds."""
+    out = []
+    for plane in layer.config.planes:
+        n = np.array(plane.unit_normal)
+        for f in plane.frames or default_plane_frames(robot):
+            out.append((f, n, float(n @ np.array(plane.point)) + plane.margin))
+    return out
+
+
 def safe_start_state(robot: Robot, layer: SafetyLayer, rng: np.random.Generator,
                      margin: float = 0.05, speed_fraction: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
     """A random state inside the safe set: positions within limits minus ``margin`` (rad), |dq|
-    up to ``speed_fraction`` v_max (less near a limit or a close pair, so that braking from that
-    speed is possible), and every checked pair clear of its minimum distance."""
+    up to ``speed_fraction`` v_max (less near a limit, a close pair or a safety plane, so that
+    braking from that speed is possible; the end effector at most half its TCP speed limit), every
+    checked pair clear of its minimum distance and every point a plane holds 3 cm past its margin."""
     barrier = layer.collision
     d_need = barrier.d_min * 1.2 + 1e-3 if barrier is not None else None
+    planes = _plane_points(robot, layer)
     for _ in range(10_000):
         lo = np.where(np.isfinite(layer.q_min), layer.q_min + margin, -math.pi)
         hi = np.where(np.isfinite(layer.q_max), layer.q_max - margin, math.pi)
@@ -262,12 +319,22 @@ def safe_start_state(robot: Robot, layer: SafetyLayer, rng: np.random.Generator,
             if (d < d_need).any():
                 continue
             slack = float(np.clip((d - d_need).min() / 0.05, 0.0, 1.0))
+        if planes:
+            room = min(float(n @ robot.frame_placement(q, f)[:3, 3]) - c for f, n, c in planes)
+            if room < 0.03:
+                continue
+            slack = min(slack, float(np.clip((room - 0.03) / 0.1, 0.0, 1.0)))
         dq = rng.uniform(-speed_fraction, speed_fraction, robot.nv) * layer.v_max * slack
+        tcp_max = layer.config.tcp_speed_max
+        if tcp_max is not None:
+            frame = layer.config.tcp_frame or robot.ee_frame
+            speed = float(np.linalg.norm(robot.frame_jacobian(q, frame)[:3] @ dq))
+            dq = dq * min(1.0, 0.5 * tcp_max / max(speed, 1e-12))
         # moderate: a joint close to a limit must not be heading into it faster than it can brake
         room = np.minimum(pos - layer.q_min, layer.q_max - pos)
         dq = np.where(room < 0.2, dq * np.clip(room / 0.2, 0.0, 1.0), dq)
         return q, dq
-    raise RuntimeError(f"no collision-free start state found for {robot.name}")
+    raise RuntimeError(f"no start state clear of every pair and plane found for {robot.name}")
 
 
 def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: float = 500.0,

@@ -61,7 +61,6 @@ from .recorder import OVERRUN_PREFIX, format_unlogged_events
 from .tick import Bookkeeping, ControlTick, stages
 
 if TYPE_CHECKING:
-    from tether.robots import Robot
     from tether.safety import SafetyLayer
 
     from .monitor import ViolationMonitor
@@ -106,14 +105,6 @@ def check_run_length(ticks: int, stop_ticks: int, rate_hz: float) -> None:
         raise LoopConfigError(
             f"a run of {ticks} ticks and a stop phase of {stop_ticks} is longer than the loop's {MAX_RUN_TICKS} "
             f"ticks ({MAX_RUN_TICKS / rate_hz / 3600:.1f} h at {rate_hz:g} Hz): it keeps every tick's timing")
-
-
-def constraint_names(robot: Robot) -> list[str]:
-    """Every constraint name the safety layer can report for ``robot`` (the recorder's full list)."""
-    names = [f"{kind}:{j}:{side}" for kind in ("position", "velocity", "torque", "torque_rate")
-             for j in robot.joint_names for side in ("lower", "upper")]
-    # a link pair with several geometries is several pairs of one name (the layer reports the name)
-    return names + list(dict.fromkeys(f"collision:{p.name}" for p in robot.collision.pairs))
 
 
 @contextlib.contextmanager
@@ -408,7 +399,15 @@ class ControlLoop:
             if missing:
                 raise LoopConfigError(f"recorder stages {recorder.stages} lack {sorted(missing)}: build it with "
                                       f"stages={self.stages}")
-        self._constraint_names = list(recorder.constraint_names if recorder is not None else constraint_names(robot))
+        # the names are the layer's (its constraints own them); a recorder must have a column for each
+        names = list(safety_layer.constraint_names)
+        if recorder is not None:
+            unknown = [n for n in names if n not in set(recorder.constraint_names)]
+            if unknown:
+                raise LoopConfigError(f"the recorder has no column for the layer's constraint {unknown[0]!r} "
+                                      f"({len(unknown)} missing): build it with the layer's constraint_names")
+            names = list(recorder.constraint_names)
+        self._constraint_names = names
         self._signals: list[int] = []
 
     # ------------------------------------------------------------------ signals

@@ -92,10 +92,11 @@ class _TwinPoints:
         m = robot.model
         self.body, self.offset = [], []
         for name in frames:
-            f = m.frames[m.getFrameId(name)]
-            link = f
-            while link.type != pin.FrameType.BODY and link.parentFrame != m.getFrameId(link.name):
-                link = m.frames[link.parentFrame]
+            fid = robot.frame_id(name)
+            f = link = m.frames[fid]
+            while link.type != pin.FrameType.BODY and link.parentFrame != fid:
+                fid = link.parentFrame
+                link = m.frames[fid]
             # the link body's placement in the frame's parent joint, and the frame's, relative to it
             rel = link.placement.actInv(f.placement)
             self.body.append(mujoco.mj_name2id(twin.model, mujoco.mjtObj.mjOBJ_BODY, link.name))

@@ -55,7 +55,7 @@ class FramePoints:
         for name in frames:
             if not m.existFrame(name):
                 raise ConfigError(key, f"no frame '{name}' in {robot.name}'s model")
-            f = m.frames[m.getFrameId(name)]
+            f = m.frames[robot.frame_id(name)]
             joints.append(f.parentJoint)
             offsets.append(np.asarray(f.placement.translation, dtype=float))
         self.frames = tuple(frames)

@@ -13,6 +13,7 @@ import pinocchio as pin
 import pytest
 
 from tether.robots import ConfigError, load
+from tether.runtime.policy import Observation, Policy
 from tether.safety import (
     JointConstraint,
     RowConstraint,
@@ -260,3 +261,106 @@ def test_a_constraint_written_outside_tether_is_enforced_and_named():
     assert fastest <= 0.4 * 1.02, fastest
     with pytest.raises(TypeError, match="not a JointConstraint or a RowConstraint"):
         SafetyLayer(robot, dt=dt, extra_constraints=[object()])
+
+
+class PushShoulder(Policy):
+    """Gravity compensation, with the shoulder driven at full torque, one way then the other."""
+
+    name = "push-shoulder"
+
+    def __init__(self, robot, tau_max: np.ndarray) -> None:
+        self.robot, self.tau_max = robot, tau_max
+
+    def act(self, obs: Observation) -> np.ndarray:
+        tau = self.robot.gravity(obs.q)
+        tau[0] = self.tau_max[0] * (1.0 if (obs.tick // 200) % 2 == 0 else -1.0)
+        return tau
+
+
+def test_a_constraint_written_outside_tether_runs_through_the_loop_and_is_counted_by_inspect(tmp_path, capsys):
+    """The same toy constraint through the deployment path: the control loop on the twin, the
+    recorder (its columns are the layer's constraint_names) and `tether inspect`, which counts the
+    ticks it was active, with no tether module changed for it."""
+    from tether.runtime.loop import ControlLoop, make_recorder_stages
+    from tether.runtime.monitor import ViolationMonitor
+    from tether.runtime.mujoco_backend import MujocoTwin
+    from tether.runtime.recorder import Recorder
+    from tether.tools.cli import main
+
+    robot = load("panda")
+    rate = 500.0
+    layer = SafetyLayer(robot, SafetyConfig(), dt=1.0 / rate, extra_constraints=[ShoulderSpeedRow(robot.nv, 0.4)])
+    path = tmp_path / "toy.rrd"
+    monitor = ViolationMonitor.for_layer(layer)
+    rec = Recorder(robot, rate_hz=rate, constraint_names=layer.constraint_names, path=path, deferred_send=True,
+                   stages=make_recorder_stages(True), run_info={"policy": "push-shoulder"}, log_robot=False)
+    loop = ControlLoop(MujocoTwin(robot), PushShoulder(robot, layer.tau_max), layer, rate, recorder=rec,
+                       monitor=monitor, handle_signals=False)
+    summary = loop.run(duration_s=1.0)
+    rec.close()
+    assert summary.interventions.get("toy_shoulder:speed", 0) > 50
+    assert sum(summary.violations.values()) == 0
+    assert main(["inspect", str(path), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["interventions"]["toy_shoulder:speed"] == summary.interventions["toy_shoulder:speed"]
+    # a recorder built without the layer's names is refused before anything moves
+    bad = Recorder(robot, rate_hz=rate, constraint_names=layer.constraint_names[:-1], path=tmp_path / "bad.rrd",
+                   deferred_send=True, stages=make_recorder_stages(True), log_robot=False)
+    with pytest.raises(Exception, match="no column for the layer's constraint 'toy_shoulder:speed'"):
+        ControlLoop(MujocoTwin(robot), PushShoulder(robot, layer.tau_max), layer, rate, recorder=bad,
+                    monitor=monitor)
+    bad.close()
+
+
+def test_a_plane_and_tcp_speed_in_a_toml_file_are_enforced_in_deploy(tmp_path, capsys):
+    """`tether deploy --safety-config` with a table plane under the sine sweeps and a TCP speed
+    limit: the run's own monitor (MuJoCo's state) counts no plane or TCP violation, the layer's
+    plane and TCP rows acted (counted per name in the JSON and in the recording), and every
+    recorded posture keeps the points above the table (Pinocchio on the recorded q, independently of
+    the layer)."""
+    from tether.runtime.recording import read_recording
+    from tether.tools.cli import main
+
+    robot = load("panda")
+    z_table = float(robot.frame_placement(robot.home)[2, 3]) - 0.12
+    cfg = tmp_path / "cell.toml"
+    cfg.write_text(f'[safety]\ntcp_speed_max = 0.6\n[[safety.planes]]\nname = "table"\npoint = [0, 0, {z_table}]\n'
+                   'normal = [0, 0, 1]\nmargin = 0.02\n')
+    log = tmp_path / "run.rrd"
+    code = main(["deploy", "--robot", "panda", "--policy", "sine", "--rate", "500", "--duration", "3",
+                 "--safety-config", str(cfg), "--log", str(log), "--json"])
+    run = json.loads(capsys.readouterr().out)
+    assert code == 0, run
+    assert run["violations"]["plane"] == 0 and run["violations"]["tcp_speed"] == 0
+    assert sum(run["violations"].values()) == 0
+    acted = {k.split(":")[0] for k, v in run["interventions"].items() if v and k != "total"}
+    assert {"plane", "tcp_speed"} <= acted, run["interventions"]
+    data = read_recording(log)
+    assert any(c.startswith("plane:table:") for c in data.constraint_names)
+    frames = [n.split(":")[2] for n in data.constraint_names if n.startswith("plane:table:")]
+    m, d = robot.model, robot.model.createData()
+    qs = np.stack([data.joint(j, "q").values for j in robot.joint_names], axis=1)
+    lowest = np.inf
+    for q in qs[np.isfinite(qs).all(axis=1)]:
+        pin.framesForwardKinematics(m, d, q)
+        lowest = min(lowest, min(d.oMf[m.getFrameId(f)].translation[2] for f in frames))
+    assert lowest >= z_table - 1e-3, lowest
+
+
+@pytest.mark.parametrize("name", ["panda", "ur5", "ur10", "z1", "so101", "double_pendulum"])
+def test_fuzz_every_attack_with_planes_and_tcp_speed_at_every_rate(name):
+    """`tether fuzz --attack all` (every attack, the plane push and the TCP whip among them) with a
+    table, a wall and a TCP speed limit configured, at 250, 500 and 1000 Hz: the independent
+    monitor (MuJoCo's own state) counts no violation of any kind, the plane and TCP margins
+    included."""
+    from tether.runtime.fuzz import run_campaign
+    from tether.tools.bench_safety import cartesian_config
+
+    robot = load(name)
+    config = cartesian_config(robot)
+    for rate in (250.0, 500.0, 1000.0):
+        res = run_campaign(robot, "all", ticks=3500, rate_hz=rate, seed=11, config=config)
+        assert res.total_violations == 0, (rate, res.violations, res.first_violations)
+        assert res.smallest_margins["plane_distance_m"] > -1e-3
+        assert res.smallest_margins["tcp_speed_fraction"] > -0.02
+        assert res.episodes >= 7

@@ -16,7 +16,7 @@ import pytest
 from tether.runtime.recording import read_recording, summarize, verify_rrd
 from tether.tools.cli import main
 
-VIOLATION_KEYS = {"position", "velocity", "torque", "torque_rate", "self_collision", "non_finite"}
+VIOLATION_KEYS = {"position", "velocity", "torque", "torque_rate", "self_collision", "non_finite", "plane", "tcp_speed"}
 DEPLOY_KEYS = {"ticks", "rate_hz", "overruns", "tick_us", "stage_us", "interventions", "stops", "violations", "log"}
 
 

@@ -29,7 +29,6 @@ from tether.runtime.loop import (
     LoopConfigError,
     RealTimeClock,
     SimulatedClock,
-    constraint_names,
     make_recorder_stages,
 )
 from tether.runtime.monitor import ViolationMonitor
@@ -49,7 +48,7 @@ def make_run(robot, policy: Policy, rate: float = RATE, path: Path | None = None
     mon = ViolationMonitor.for_layer(layer) if monitor else None
     rec = None
     if path is not None:
-        rec = Recorder(robot, rate_hz=rate, constraint_names=constraint_names(robot), path=path, deferred_send=True,
+        rec = Recorder(robot, rate_hz=rate, constraint_names=layer.constraint_names, path=path, deferred_send=True,
                        stages=make_recorder_stages(monitor), run_info={"policy": policy.name})
     return ControlLoop(backend or MujocoTwin(robot), policy, layer, rate, recorder=rec, monitor=mon, **loop_kwargs)
 
@@ -332,7 +331,7 @@ def test_a_safety_layer_that_raises_turns_torque_off_brakes_and_leaves_a_complet
     layer.ticks_seen = 0
     policy = RaisesAt(panda, 30)  # this tick's policy error is queued when the layer fails
     path = tmp_path / "broken.rrd"
-    rec = Recorder(panda, rate_hz=RATE, constraint_names=constraint_names(panda), path=path, deferred_send=True,
+    rec = Recorder(panda, rate_hz=RATE, constraint_names=layer.constraint_names, path=path, deferred_send=True,
                    stages=make_recorder_stages(False), run_info={"policy": policy.name})
     twin = WatchedTwin(panda)
     loop = ControlLoop(twin, policy, layer, RATE, recorder=rec)

@@ -218,7 +218,7 @@ def make_loop(robot: Robot, policy_spec: str, rate_hz: float, *, realtime: bool 
               log_robot: bool = True) -> tuple[ControlLoop, Recorder | None]:
     """The loop of one deploy on the MuJoCo twin (also used by `tether bench loop`)."""
     from tether.policies.builtin import make_policy
-    from tether.runtime.loop import ControlLoop, RealTimeClock, SimulatedClock, constraint_names, make_recorder_stages
+    from tether.runtime.loop import ControlLoop, RealTimeClock, SimulatedClock, make_recorder_stages
     from tether.runtime.monitor import ViolationMonitor
     from tether.runtime.mujoco_backend import MujocoTwin
     from tether.runtime.recorder import Recorder
@@ -235,7 +235,7 @@ def make_loop(robot: Robot, policy_spec: str, rate_hz: float, *, realtime: bool 
                      "seed": seed, "physics_dt_s": physics_dt,
                      "perturbations": backend.perturbations.as_dict(), **(run_info or {})}
         try:
-            rec = Recorder(robot, rate_hz=rate_hz, constraint_names=constraint_names(robot), path=log_path,
+            rec = Recorder(robot, rate_hz=rate_hz, constraint_names=layer.constraint_names, path=log_path,
                            spawn=spawn, connect_url=connect_url, run_info=info_dict, deferred_send=True,
                            stages=make_recorder_stages(mon is not None), log_robot=log_robot)
         except (OSError, RuntimeError, ValueError) as exc:
@@ -456,7 +456,7 @@ def print_summary(s: RunSummary, realtime: bool) -> None:
         if bad:
             print("VIOLATIONS: " + ", ".join(f"{k} {v} ({s.first_violations.get(k, '')})" for k, v in bad.items()))
         else:
-            print("violations: none (position, velocity, torque, torque rate, self-collision, non-finite)")
+            print(f"violations: none ({', '.join(s.violations)})")
     if s.log:
         print(f"recording: {s.log}\n  open it: tether inspect {s.log} --open   (or: rerun {s.log})")
 

@@ -198,7 +198,7 @@ def build_can_loop(robot: Robot, mm: MotorMap, rate_hz: float, policy_spec: str,
     one), the recorder and the loop. The caller runs the loop (which stops the backend at the end)."""
     from tether.policies.builtin import make_policy
     from tether.runtime.can.backend import CanBackend, CanBackendError, CanStartupError
-    from tether.runtime.loop import ControlLoop, RealTimeClock, SimulatedClock, constraint_names, make_recorder_stages
+    from tether.runtime.loop import ControlLoop, RealTimeClock, SimulatedClock, make_recorder_stages
     from tether.runtime.monitor import ViolationMonitor
     from tether.safety import SafetyLayer
 
@@ -225,7 +225,7 @@ def build_can_loop(robot: Robot, mm: MotorMap, rate_hz: float, policy_spec: str,
                          "seed": seed, "motor_map": mm.source, "bus_load": backend.bus_loads,
                          "tau_max_reduced": backend.warnings, **(run_info or {})}
             try:
-                rec = _can_recorder(backend, robot=robot, rate_hz=rate_hz, constraint_names=constraint_names(robot),
+                rec = _can_recorder(backend, robot=robot, rate_hz=rate_hz, constraint_names=layer.constraint_names,
                                     path=log_path, run_info=info_dict, deferred_send=True,
                                     stages=make_recorder_stages(mon is not None))
             except (OSError, RuntimeError, ValueError) as exc:
