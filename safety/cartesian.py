@@ -70,35 +70,83 @@ class FramePoints:
         self.support = support[self.joints].reshape(-1, robot.nv)
 
 
-class _RowBuffers:
-    """The rows a Cartesian kernel writes (G, and h, scale, h_full, t_full, room, distance as the rows
-    of one matrix), with the :class:`Rows` views of their first ``kept`` rows built once per count."""
+class CartesianRows:
+    """The Cartesian constraints' shared part: their points (one :class:`FramePoints` for all of
+    them), their arrays packed for :func:`tether.safety.kernels.cartesian_rows`, which computes every
+    point's kinematics and every row once per tick (:meth:`run`), and the buffers it writes."""
 
-    def __init__(self, m: int, nv: int) -> None:
-        self.G = np.zeros((m, nv))
-        self.vec = np.zeros((6, m))
+    def __init__(self, robot: Robot, placements: JointPlacements, plane_frames: Sequence[str],
+                 tcp_frame: str | None, tau_max: np.ndarray, rate_max: np.ndarray, braking_fraction: float) -> None:
+        frames = list(dict.fromkeys([*plane_frames, *([tcp_frame] if tcp_frame else [])]))
+        key = "safety.planes.frames" if tcp_frame is None or tcp_frame in plane_frames else "safety.tcp_frame"
+        self.points = FramePoints(robot, frames, key)
+        self.placements = placements
+        self.tcp_point = frames.index(tcp_frame) if tcp_frame else 0
+        self.braking_fraction = float(braking_fraction)
+        self.tau_max = np.asarray(tau_max, dtype=float)
+        self.rate_max = np.asarray(rate_max, dtype=float)
+        self.nv = robot.nv
+        self.planes: SafetyPlanes | None = None
+        self.tcp: TcpSpeedLimit | None = None
+        self._tick = -1
+        self.kept = (0, 0)  # plane rows, TCP rows that can bind at the last run
+        self.nearest = 0  # the plane row nearest its plane at the last run
+
+    def pack(self) -> None:
+        """The kernel's arrays, once both constraints are attached (see kernels.cartesian_rows)."""
+        pts, planes, tcp = self.points, self.planes, self.tcp
+        mp = len(planes.row_point) if planes is not None else 0
+        mt = len(tcp.directions) if tcp is not None else 0
+        empty = np.zeros(0)
+        self._ints = np.concatenate([[len(pts.joints), mp, mt, self.tcp_point], pts.joints,
+                                     planes.row_point if planes is not None else np.zeros(0, dtype=np.int64),
+                                     pts.support.ravel()]).astype(np.int64)
+        self._floats = np.concatenate([
+            pts.offsets.ravel(),
+            *((planes.normals.ravel(), planes.offsets, planes.margins, planes.d_full) if planes is not None
+              else (empty,)),
+            tcp.directions.ravel() if tcp is not None else empty, self.tau_max, self.rate_max,
+            [planes.min_row_deceleration if planes is not None else 0.0,
+             tcp.component_fraction * tcp.speed_plan if tcp is not None else 0.0,
+             tcp.component_fraction * tcp.tcp_speed_max if tcp is not None else 0.0]])
+        m = max(mp + mt, 1)
+        self.G = np.zeros((m, self.nv))
+        self.vec = np.zeros((6, m))  # h, scale, h_full, t_full, room of the kept rows; distances / speed
+        self.vec[5] = np.inf
         self.idx = np.zeros(m, dtype=np.int64)
-        self._rows_of: dict[int, Rows] = {}
+        self._rows_of: dict[tuple[int, int], Rows] = {}
+        self.mp = mp
 
-    def rows(self, kept: int) -> Rows:
-        rows = self._rows_of.get(kept)
+    def run(self, s: TickState) -> None:
+        """Compute this tick's rows (once per tick, whichever constraint asks first)."""
+        if s.tick == self._tick:
+            return
+        pl = self.placements
+        kp, kt, self.nearest = kernels.cartesian_rows(pl.sync(), pl.J, pl.dJ, pl.work, self._ints, self._floats, s.dt,
+                                                      self.braking_fraction, self.G, self.vec, self.idx)
+        self.kept = (kp, kt)
+        self._tick = s.tick
+
+    def rows(self, start: int, count: int) -> Rows:
+        """Views of ``count`` kept rows from ``start`` (built once per pair)."""
+        rows = self._rows_of.get((start, count))
         if rows is None:
-            h, scale, h_full, t_full, room = (self.vec[i, :kept] for i in range(5))
-            rows = self._rows_of[kept] = Rows(self.G[:kept], h, self.idx[:kept], scale, h_full, t_full, room)
+            e = start + count
+            h, scale, h_full, t_full, room = (self.vec[i, start:e] for i in range(5))
+            rows = self._rows_of[(start, count)] = Rows(self.G[start:e], h, self.idx[start:e], scale, h_full, t_full,
+                                                        room)
         return rows
 
 
 class SafetyPlanes(RowConstraint):
     """Keeps each plane's points ``margin`` m on the positive side of the plane n . (p - point) = 0
-    (n: the unit normal, toward the safe side). Rows are named ``plane:<plane>:<frame>``."""
+    (n: the unit normal, toward the safe side). Rows are named ``plane:<plane>:<frame>``; their
+    maths: :func:`tether.safety.kernels.plane_rows`."""
 
     kind = "plane"
 
-    def __init__(self, robot: Robot, placements: JointPlacements, planes: Sequence[SafetyPlane],
-                 tau_max: np.ndarray, rate_max: np.ndarray, braking_fraction: float,
-                 position_tolerance: float) -> None:
+    def __init__(self, robot: Robot, planes: Sequence[SafetyPlane], position_tolerance: float) -> None:
         self.planes = tuple(planes)
-        self.placements = placements
         frames: list[str] = []
         rows: list[tuple[int, int]] = []  # (plane, point) of each row
         defaults = default_plane_frames(robot)
@@ -107,39 +155,34 @@ class SafetyPlanes(RowConstraint):
                 if name not in frames:
                     frames.append(name)
                 rows.append((i, frames.index(name)))
-        self.points = pts = FramePoints(robot, frames, "safety.planes.frames")
+        self.frames = tuple(frames)
         row_plane = np.array([r[0] for r in rows], dtype=np.int64)
-        row_point = np.array([r[1] for r in rows], dtype=np.int64)
-        normals = np.array([p.unit_normal for p in self.planes], dtype=float).reshape(-1, 3)[row_plane]
-        offsets = np.array([float(np.dot(p.unit_normal, p.point)) for p in self.planes])[row_plane]
-        margins = np.array([p.margin for p in self.planes], dtype=float)[row_plane]
+        self.row_point = np.array([r[1] for r in rows], dtype=np.int64)
+        self.normals = np.array([p.unit_normal for p in self.planes], dtype=float).reshape(-1, 3)[row_plane]
+        self.offsets = np.array([float(np.dot(p.unit_normal, p.point)) for p in self.planes])[row_plane]
+        self.margins = np.array([p.margin for p in self.planes], dtype=float)[row_plane]
+        self.d_full = FULL_CLEARANCE_FRACTION * self.margins
         self.names = tuple(f"plane:{self.planes[i].name}:{frames[k]}" for i, k in rows)
         self.row_name_ids = np.arange(len(rows), dtype=np.int64)
-        self.braking_fraction = float(braking_fraction)
         self.position_tolerance = float(position_tolerance)
         self.min_row_deceleration = 0.1  # m/s^2: below it a row's distance is insensitive to torque
-        # the kernel's arrays, packed (see kernels.plane_rows)
-        self._k, self._m = len(frames), len(rows)
-        self._ints = np.concatenate([pts.joints, row_point, pts.support.ravel().astype(np.int64)])
-        self._floats = np.concatenate([pts.offsets.ravel(), normals.ravel(), offsets, margins,
-                                       FULL_CLEARANCE_FRACTION * margins, np.asarray(tau_max, dtype=float),
-                                       np.asarray(rate_max, dtype=float)])
-        self._out = _RowBuffers(len(rows), robot.nv)
-        self.distances = self._out.vec[5]  # m, each row's point to its plane at the last rows()
-        self.distances[:] = np.inf
-        self._nearest = 0  # the row nearest its plane at the last rows()
+        self.shared: CartesianRows | None = None
+
+    @property
+    def distances(self) -> np.ndarray:
+        """m, each row's point to its plane at the last :meth:`rows`."""
+        return self.shared.vec[5, : len(self.row_point)]  # type: ignore[union-attr]
 
     def rows(self, s: TickState, data: pin.Data) -> Rows:
-        out, pl = self._out, self.placements
-        kept, self._nearest = kernels.plane_rows(pl.sync(), pl.J, pl.dJ, pl.work, self._ints, self._floats, self._k,
-                                                 self._m, s.dt, self.braking_fraction, self.min_row_deceleration,
-                                                 out.G, out.vec, out.idx)
-        return out.rows(kept)
+        shared = self.shared
+        shared.run(s)  # type: ignore[union-attr]
+        return shared.rows(0, shared.kept[0])  # type: ignore[union-attr]
 
     def outside_reason(self, s: TickState) -> str | None:
-        r = self._nearest
-        if self.distances[r] < -self.position_tolerance:
-            return f"{self.names[r]} {-self.distances[r] * 1e3:.1f} mm past the plane"
+        r = self.shared.nearest  # type: ignore[union-attr]
+        d = self.distances[r]
+        if d < -self.position_tolerance:
+            return f"{self.names[r]} {-d * 1e3:.1f} mm past the plane"
         return None
 
 
@@ -160,41 +203,30 @@ class TcpSpeedLimit(RowConstraint):
     ``tcp_speed_max cos(theta)``, planned against ``speed_plan`` (<= the limit: the reserve for the
     one-tick prediction error, as the joint velocity barrier's) likewise. Faster than
     ``tcp_speed_max (1 + tolerance)`` is outside the safe set. Its rows are named
-    ``tcp_speed:<frame>``."""
+    ``tcp_speed:<frame>``; their maths: :func:`tether.safety.kernels.tcp_speed_rows`."""
 
     kind = "tcp_speed"
 
-    def __init__(self, robot: Robot, placements: JointPlacements, frame: str, tcp_speed_max: float,
-                 speed_plan: float, tau_max: np.ndarray, rate_max: np.ndarray, braking_fraction: float,
-                 tolerance: float) -> None:
-        self.placements = placements
-        self.points = pts = FramePoints(robot, [frame], "safety.tcp_frame")
+    def __init__(self, frame: str, tcp_speed_max: float, speed_plan: float, tolerance: float) -> None:
         self.frame = frame
         self.tcp_speed_max = float(tcp_speed_max)
         self.speed_plan = float(speed_plan)
         self.directions, self.component_fraction = speed_directions()
         self.tolerance = float(tolerance)
-        self.braking_fraction = float(braking_fraction)
-        m = len(self.directions)
         self.names = (f"tcp_speed:{frame}",)
-        self.row_name_ids = np.zeros(m, dtype=np.int64)  # every direction's row has the one name
-        # the kernel's arrays, packed (see kernels.tcp_speed_rows)
-        self._ints = np.concatenate([pts.joints, pts.support.ravel().astype(np.int64)])
-        self._floats = np.concatenate([pts.offsets.ravel(), self.directions.ravel(), np.asarray(tau_max, dtype=float),
-                                       np.asarray(rate_max, dtype=float)])
-        self._out = _RowBuffers(m, robot.nv)
+        self.row_name_ids = np.zeros(len(self.directions), dtype=np.int64)  # every direction's row has the one name
+        self.shared: CartesianRows | None = None
 
     @property
     def speed(self) -> float:
         """m/s at the last :meth:`rows`."""
-        return float(self._out.vec[5, 0])
+        return float(self.shared.vec[5, self.shared.mp])  # type: ignore[union-attr]
 
     def rows(self, s: TickState, data: pin.Data) -> Rows:
-        out, pl, f = self._out, self.placements, self.component_fraction
-        kept = kernels.tcp_speed_rows(pl.sync(), pl.J, pl.dJ, pl.work, self._ints, self._floats, len(self.directions),
-                                      s.dt, self.braking_fraction, f * self.speed_plan, f * self.tcp_speed_max, out.G,
-                                      out.vec, out.idx)
-        return out.rows(kept)
+        shared = self.shared
+        shared.run(s)  # type: ignore[union-attr]
+        kp, kt = shared.kept  # type: ignore[union-attr]
+        return shared.rows(kp, kt)  # type: ignore[union-attr]
 
     def outside_reason(self, s: TickState) -> str | None:
         if self.speed > self.tcp_speed_max * (1.0 + self.tolerance):
@@ -203,20 +235,26 @@ class TcpSpeedLimit(RowConstraint):
 
 
 def cartesian_constraints(robot: Robot, data: pin.Data, work: np.ndarray, planes: Sequence[SafetyPlane],
-                          tcp_speed_max: float | None,
-                          tcp_frame: str | None, speed_margin: float, tau_max: np.ndarray, rate_max: np.ndarray,
-                          braking_fraction: float, position_tolerance: float,
-                          velocity_tolerance: float) -> list[RowConstraint]:
+                          tcp_speed_max: float | None, tcp_frame: str | None, speed_margin: float,
+                          tau_max: np.ndarray, rate_max: np.ndarray, braking_fraction: float,
+                          position_tolerance: float, velocity_tolerance: float) -> list[RowConstraint]:
     """The configured Cartesian constraints (none by default), reading the placements of ``data``
-    (the layer's Pinocchio Data) and the tick's terms from ``work`` (the layer's work buffer)."""
+    (the layer's Pinocchio Data) and the tick's terms from ``work`` (the layer's work buffer); they
+    share one :class:`CartesianRows`."""
     out: list[RowConstraint] = []
     if not planes and tcp_speed_max is None:
         return out
-    placements = JointPlacements(robot, data, work)
-    if planes:
-        out.append(SafetyPlanes(robot, placements, planes, tau_max, rate_max, braking_fraction, position_tolerance))
+    plane_c = SafetyPlanes(robot, planes, position_tolerance) if planes else None
+    tcp_c = None
     if tcp_speed_max is not None:
-        frame = tcp_frame or robot.ee_frame
-        out.append(TcpSpeedLimit(robot, placements, frame, tcp_speed_max, tcp_speed_max * (1.0 - speed_margin),
-                                 tau_max, rate_max, braking_fraction, velocity_tolerance))
+        tcp_c = TcpSpeedLimit(tcp_frame or robot.ee_frame, tcp_speed_max, tcp_speed_max * (1.0 - speed_margin),
+                              velocity_tolerance)
+    shared = CartesianRows(robot, JointPlacements(robot, data, work), plane_c.frames if plane_c else (),
+                           tcp_c.frame if tcp_c else None, tau_max, rate_max, braking_fraction)
+    shared.planes, shared.tcp = plane_c, tcp_c
+    shared.pack()
+    for c in (plane_c, tcp_c):
+        if c is not None:
+            c.shared = shared
+            out.append(c)
     return out

@@ -59,6 +59,7 @@ class TickState:
     frac: float = 1.0  # the braking fraction a and jerk were planned with (a / frac: all the limits give)
     h_rigid: np.ndarray | None = None  # C dq + g alone (h without the joints' damping and friction)
     qdd_unknown: np.ndarray | None = None  # rad/s^2 the model cannot predict (friction at rest), per joint
+    tick: int = 0  # the layer's tick count (what is computed once per tick is keyed on it)
 
 
 class Bounds:

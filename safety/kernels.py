@@ -1259,45 +1259,29 @@ def point_terms(J, dJ, dq, support, P):  # noqa: ANN001,ANN201
 
 
 @njit(cache=True)
-def plane_rows(placements, J, dJ, work, ints, floats, k, m, T, frac, min_scale, G_out, vec_out,
-               idx_out):  # noqa: ANN001,ANN201
-    """The safety planes' rows of a tick in one call. Row r keeps point ``row_point[r]`` at least
+def plane_rows(P, Jp, C, work, row_point, normals, plane_offsets, margins, d_full, tau_max, rate_max, T, frac,
+               min_scale, G_out, vec_out, idx_out, distances_out):  # noqa: ANN001,ANN201
+    """The safety planes' rows (SafetyPlanes). Row r keeps point ``row_point[r]`` (world position,
+    Jacobian and velocity-product acceleration in ``P``, ``Jp``, ``C``: :func:`point_terms`) at least
     ``margins[r]`` on the side of ``normals[r]`` of the plane n . p = ``plane_offsets[r]``: distance
-    d = n . p - offset, d' = n . v_p, d'' = n . (J_p qdd + c_p) (the plane does not move), bounded by
-    :func:`approach_rows`; then :func:`binding_rows`.
-
-    The constraint's arrays come packed (each array argument costs its unboxing, every call):
-    ``ints`` = joints (k) | row_point (m) | support (k x nv); ``floats`` = offsets (k x 3) |
-    normals (m x 3) | plane_offsets | margins | d_full (m each) | tau_max | rate_max (nv each); the
-    tick's terms from ``work`` (W_* rows, M^-1). The rows that can bind this tick, most urgent first,
-    go to ``G_out`` and ``vec_out`` rows 0-4 (h, scale, h_full, t_full, room) with their row index in
-    ``idx_out``; every row's distance to ``vec_out[5]``. Returns how many rows can bind, and the
-    row nearest its plane."""
+    d = n . p - offset, d' = n . J_p dq, d'' = n . (J_p qdd + c_p) (the plane does not move), bounded
+    by :func:`approach_rows`; then :func:`binding_rows`. Every row's distance goes to
+    ``distances_out``; the rows that can bind this tick, most urgent first, to ``G_out``, ``vec_out``
+    rows 0-4 (h, scale, h_full, t_full, room) and ``idx_out`` (their row). Returns (how many, the
+    row nearest its plane)."""
+    m = row_point.shape[0]
     n = work.shape[1]
-    joints, row_point = ints[:k], ints[k:k + m]
-    support = ints[k + m:k + m + k * n].reshape((k, n))
-    o = 0
-    offsets = floats[o:o + 3 * k].reshape((k, 3))
-    o += 3 * k
-    normals = floats[o:o + 3 * m].reshape((m, 3))
-    o += 3 * m
-    plane_offsets, margins, d_full = floats[o:o + m], floats[o + m:o + 2 * m], floats[o + 2 * m:o + 3 * m]
-    o += 3 * m
-    tau_max, rate_max = floats[o:o + n], floats[o + n:o + 2 * n]
     dq, tau_prev, Minv = work[W_DQ], work[W_TAU_PREV], work[W_MINV:]
-    P = frame_points(placements, joints, offsets)
-    Jp, V, C = point_terms(J, dJ, dq, support, P)
     Jd = np.zeros((m, n))
     c = np.zeros(m)
-    distances = vec_out[5]
     for r in range(m):
         p = row_point[r]
         n0, n1, n2 = normals[r, 0], normals[r, 1], normals[r, 2]
-        distances[r] = n0 * P[p, 0] + n1 * P[p, 1] + n2 * P[p, 2] - plane_offsets[r]
+        distances_out[r] = n0 * P[p, 0] + n1 * P[p, 1] + n2 * P[p, 2] - plane_offsets[r]
         for i in range(n):
             Jd[r, i] = n0 * Jp[p, 0, i] + n1 * Jp[p, 1, i] + n2 * Jp[p, 2, i]
         c[r] = n0 * C[p, 0] + n1 * C[p, 1] + n2 * C[p, 2]
-    G, h, scale, h_full, t_full = approach_rows(Jd, c, distances[:m], margins, dq, tau_max, rate_max, work[W_JUMP],
+    G, h, scale, h_full, t_full = approach_rows(Jd, c, distances_out, margins, dq, tau_max, rate_max, work[W_JUMP],
                                                 work[W_PREV], Minv, work[W_FREE], frac, T, d_full)
     keep = np.empty(m, dtype=np.int64)
     kept = binding_rows(G, h, scale, tau_prev, rate_max * T, min_scale, m, keep)
@@ -1309,38 +1293,29 @@ def plane_rows(placements, J, dJ, work, ints, floats, k, m, T, frac, min_scale, 
         vec_out[1, a] = scale[r]
         vec_out[2, a] = h_full[r]
         vec_out[3, a] = t_full[r]
-        vec_out[4, a] = distances[r] - d_full[r]
-    return kept, int(np.argmin(distances[:m]))
+        vec_out[4, a] = distances_out[r] - d_full[r]
+    return kept, int(np.argmin(distances_out))
 
 
 @njit(cache=True)
-def tcp_speed_rows(placements, J, dJ, work, ints, floats, m, T, frac, component_plan, component_max, G_out, vec_out,
-                   idx_out):  # noqa: ANN001,ANN201
-    """The TCP speed rows of a tick: the point's velocity component along each fixed unit direction
-    e_k (``directions``, (m, 3)) is kept under ``component_plan`` like a joint velocity
-    (:func:`velocity_bound`, at the jerk the rate limits give along e_k, times ``frac``):
-    (e' J_p M^-1) tau <= bound - e . (J_p qdd_free + c_p). Along fixed directions the held
-    acceleration cannot turn the velocity out of the bound between ticks (a bound on the speed's own
-    rate can: the acceleration across the velocity adds to the speed). The full form plans toward
-    ``component_max`` with all the jerk.
-
-    Packed as :func:`plane_rows`: ``ints`` = joint (1) | support (nv); ``floats`` = offset (3) |
-    directions (m x 3) | tau_max | rate_max (nv each). Outputs likewise, |v| in ``vec_out[5, 0]``;
-    returns how many rows can bind this tick (:func:`binding_rows`), most urgent first."""
+def tcp_speed_rows(p, Jp, V, C, work, directions, tau_max, rate_max, T, frac, component_plan, component_max, G_out,
+                   vec_out, idx_out):  # noqa: ANN001,ANN201
+    """The TCP speed rows (TcpSpeedLimit) of point ``p`` (see :func:`point_terms`): its velocity
+    component along each fixed unit direction e_k (``directions``, (m, 3)) is kept under
+    ``component_plan`` like a joint velocity (:func:`velocity_bound`, at the jerk the rate limits
+    give along e_k, times ``frac``): (e' J_p M^-1) tau <= bound - e . (J_p qdd_free + c_p). Along
+    fixed directions the held acceleration cannot turn the velocity out of the bound between ticks
+    (a bound on the speed's own rate can: the acceleration across the velocity adds to the speed).
+    The full form plans toward ``component_max`` with all the jerk. Outputs as :func:`plane_rows`;
+    returns how many rows can bind this tick."""
     n = work.shape[1]
-    joints, support = ints[:1], ints[1:1 + n].reshape((1, n))
-    offsets = floats[:3].reshape((1, 3))
-    directions = floats[3:3 + 3 * m].reshape((m, 3))
-    tau_max, rate_max = floats[3 + 3 * m:3 + 3 * m + n], floats[3 + 3 * m + n:3 + 3 * m + 2 * n]
-    dq, tau_prev, Minv, qdd_free, qdd_prev = work[W_DQ], work[W_TAU_PREV], work[W_MINV:], work[W_FREE], work[W_PREV]
-    P = frame_points(placements, joints, offsets)
-    Jp, V, C = point_terms(J, dJ, dq, support, P)
-    vec_out[5, 0] = math.sqrt(V[0, 0] ** 2 + V[0, 1] ** 2 + V[0, 2] ** 2)
+    m = directions.shape[0]
+    tau_prev, Minv, qdd_free, qdd_prev = work[W_TAU_PREV], work[W_MINV:], work[W_FREE], work[W_PREV]
     JM = np.zeros((3, n))  # J_p M^-1: the point's acceleration per unit torque
     for a in range(3):
         for k in range(n):
             for i in range(n):
-                JM[a, k] += Jp[0, a, i] * Minv[i, k]
+                JM[a, k] += Jp[p, a, i] * Minv[i, k]
     G = np.empty((m, n))
     h = np.empty(m)
     scale = np.empty(m)
@@ -1348,12 +1323,12 @@ def tcp_speed_rows(placements, J, dJ, work, ints, floats, m, T, frac, component_
     t_full = np.empty(m)
     for r in range(m):
         e0, e1, e2 = directions[r, 0], directions[r, 1], directions[r, 2]
-        v_e = e0 * V[0, 0] + e1 * V[0, 1] + e2 * V[0, 2]
-        c_e = e0 * C[0, 0] + e1 * C[0, 1] + e2 * C[0, 2]
+        v_e = e0 * V[p, 0] + e1 * V[p, 1] + e2 * V[p, 2]
+        c_e = e0 * C[p, 0] + e1 * C[p, 1] + e2 * C[p, 2]
         hold = 0.0
         u_now = c_e
         for i in range(n):
-            jt = e0 * Jp[0, 0, i] + e1 * Jp[0, 1, i] + e2 * Jp[0, 2, i]
+            jt = e0 * Jp[p, 0, i] + e1 * Jp[p, 1, i] + e2 * Jp[p, 2, i]
             hold += jt * qdd_free[i]
             u_now += jt * qdd_prev[i]
         a_e = 0.0
@@ -1380,6 +1355,49 @@ def tcp_speed_rows(placements, J, dJ, work, ints, floats, m, T, frac, component_
         vec_out[3, a] = t_full[r]
         vec_out[4, a] = 0.0
     return kept
+
+
+@njit(cache=True)
+def cartesian_rows(placements, J, dJ, work, ints, floats, T, frac, G_out, vec_out, idx_out):  # noqa: ANN001,ANN201
+    """The Cartesian constraints' rows of a tick in one call (each array argument costs its unboxing,
+    every call): the points' kinematics once (:func:`frame_points`, :func:`point_terms`), then
+    :func:`plane_rows` and :func:`tcp_speed_rows`, the planes' rows that can bind first in the
+    outputs and the TCP's right after them.
+
+    Packed (tether.safety.cartesian.CartesianRows): ``ints`` = k points, m_p plane rows, m_t speed
+    directions, the TCP's point | joints (k) | row_point (m_p) | support (k x nv); ``floats`` =
+    offsets (k x 3) | normals (m_p x 3) | plane_offsets | margins | d_full (m_p each) | directions
+    (m_t x 3) | tau_max | rate_max (nv each) | min_scale, component_plan, component_max. Every plane
+    row's distance goes to ``vec_out[5, :m_p]``, the TCP's speed to ``vec_out[5, m_p]``. Returns
+    (plane rows, TCP rows, the plane row nearest its plane)."""
+    n = work.shape[1]
+    k, mp, mt, tcp = ints[0], ints[1], ints[2], ints[3]
+    joints, row_point = ints[4:4 + k], ints[4 + k:4 + k + mp]
+    support = ints[4 + k + mp:4 + k + mp + k * n].reshape((k, n))
+    o = 0
+    offsets = floats[o:o + 3 * k].reshape((k, 3))
+    o += 3 * k
+    normals = floats[o:o + 3 * mp].reshape((mp, 3))
+    o += 3 * mp
+    plane_offsets, margins, d_full = floats[o:o + mp], floats[o + mp:o + 2 * mp], floats[o + 2 * mp:o + 3 * mp]
+    o += 3 * mp
+    directions = floats[o:o + 3 * mt].reshape((mt, 3))
+    o += 3 * mt
+    tau_max, rate_max = floats[o:o + n], floats[o + n:o + 2 * n]
+    o += 2 * n
+    min_scale, component_plan, component_max = floats[o], floats[o + 1], floats[o + 2]
+    P = frame_points(placements, joints, offsets)
+    Jp, V, C = point_terms(J, dJ, work[W_DQ], support, P)
+    kept_p, nearest = 0, 0
+    if mp:
+        kept_p, nearest = plane_rows(P, Jp, C, work, row_point, normals, plane_offsets, margins, d_full, tau_max,
+                                     rate_max, T, frac, min_scale, G_out, vec_out, idx_out, vec_out[5, :mp])
+    kept_t = 0
+    if mt:
+        vec_out[5, mp] = math.sqrt(V[tcp, 0] ** 2 + V[tcp, 1] ** 2 + V[tcp, 2] ** 2)
+        kept_t = tcp_speed_rows(tcp, Jp, V, C, work, directions, tau_max, rate_max, T, frac, component_plan,
+                                component_max, G_out[kept_p:], vec_out[:, kept_p:], idx_out[kept_p:])
+    return kept_p, kept_t, nearest
 
 
 # ---------------------------------------------------------------------------- the joint constraints, in one call

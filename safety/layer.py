@@ -467,6 +467,7 @@ class SafetyLayer:
                                       b.ids):
             return None
         s.q, s.positions, s.dq, s.tau_prev = q, positions, dq, self.tau_prev  # type: ignore[assignment]
+        s.tick = self.tick
         if self.collision is not None:
             self.collision.update_distances(d, positions)
         return s

@@ -133,7 +133,7 @@ def test_planes_and_tcp_speed_hold_on_the_twin(name, rate):
     cfg = SafetyConfig(planes=(SafetyPlane(point=(0, 0, z_table), normal=(0, 0, 1), name="table"),),
                        tcp_speed_max=0.5)
     planes = SafetyLayer(robot, cfg, dt=dt).constraints[-2]
-    points = _frame_points(robot, planes.points.frames)
+    points = _frame_points(robot, planes.frames)
     m, d = robot.model, robot.model.createData()
     twin = robot.twin(timestep=0.001)
     rng = np.random.default_rng(1)

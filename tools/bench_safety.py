@@ -101,8 +101,8 @@ def _cartesian_cost(robot: Any, args: argparse.Namespace) -> dict[str, Any]:
     for attack in ATTACKS:
         res = run_campaign(robot, attack, ticks=args.ticks, rate_hz=args.rate, seed=args.seed, config=config,
                            baseline=without_cartesian)
-        cart_us.append(res.filter_us_samples)
-        plain_us.append(res.baseline_us_samples)
+        cart_us.append(res.filter_us_samples[res.acted])  # the ticks where it acted, as filter_us
+        plain_us.append(res.baseline_us_samples[res.acted])
     a, b = _stats(np.concatenate(plain_us)), _stats(np.concatenate(cart_us))
     return {"filter_us": a, "filter_us_with_cartesian": b, "cost_p50": b["p50"] / a["p50"] - 1.0,
             "constraints": [p.name for p in config.planes] + ["tcp_speed"]}
