@@ -649,7 +649,7 @@ class ControlLoop:
                 stops.append({"category": st.category, "reason": st.reason, "tick": k})
                 stop_times.append(now)
                 if rec is not None:
-                    rec.stop_event(k, stamp, st.category, st.reason)
+                    rec.stop_event(k, stamp, st.category, st.reason, cause=st.cause)
                 last_stop = st
             active = rep.active
             if active:

@@ -84,8 +84,13 @@ RUN_INFO_ENTITY = "/meta/run_info"
 REGISTRY_ENTITY = "/meta/registry"
 
 # Stop events are text log lines in this exact form, so the summary can be rebuilt from the recording.
-_STOP_FORMAT = "stop category={category}: {reason}"
-STOP_EVENT_RE = re.compile(r"^stop category=(\d+): (.*)$", re.DOTALL)
+_STOP_FORMAT = "stop category={category}{cause}: {reason}"
+#: groups: category, cause (None in recordings written before causes were logged), reason
+STOP_EVENT_RE = re.compile(r"^stop category=(\d+)(?: cause=([\w-]+))?: (.*)$", re.DOTALL)
+#: stop causes that are the run's own doing (its end, an interrupt), not a problem: logged as INFO
+ORDINARY_STOP_CAUSES = frozenset({"user"})
+#: events of a constraint's first activity in a run (the rest of its activity is in /safety/active/<kind>)
+FIRST_ACTIVE_PREFIX = "constraint first active"
 OVERRUN_PREFIX = "overrun"
 # past MAX_EVENTS_PER_KIND events of a kind the loop logs one line with the count of the rest
 _UNLOGGED_FORMAT = "{n} more {kind} events not logged one by one"
@@ -157,8 +162,16 @@ SAFETY_SERIES = {
 }
 
 
-def format_stop_event(category: int, reason: str) -> str:
-    return _STOP_FORMAT.format(category=int(category), reason=reason)
+def format_stop_event(category: int, reason: str, cause: str | None = None) -> str:
+    return _STOP_FORMAT.format(category=int(category), cause=f" cause={cause}" if cause else "", reason=reason)
+
+
+def stop_event_level(category: int, cause: str | None) -> str:
+    """INFO for a stop the run asked for (its end, an interrupt), ERROR for category 0 (torque off at
+    once) or a fault, WARN for any other stop (infeasible, watchdog, an invalid command or state)."""
+    if cause in ORDINARY_STOP_CAUSES:
+        return "INFO"
+    return "ERROR" if int(category) == 0 or cause == "fault" else "WARN"
 
 
 # --------------------------------------------------------------------------- rerun processes
@@ -558,6 +571,21 @@ class Recorder:
         self._moving: list[_MovingJoint] = []
         self._last_active = np.full(len(self.constraint_names), -1, dtype=np.int8)  # -1: nothing sent yet
         self._robot_chunks: list[rr.chunk.Chunk] = []
+        # What the closing layout and summary need, gathered batch by batch in the send jobs
+        self.kind = str((run_info or {}).get("kind", "deploy"))
+        self._robot = robot
+        self._run_info = dict(run_info or {})
+        self._ever_active = np.zeros(nc, dtype=bool)
+        self._active_ticks = np.zeros(nc, dtype=np.int64)
+        self._first_active_tick = np.full(nc, -1, dtype=np.int64)
+        self._postures: list[np.ndarray] = []  # a few rows of q per batch: the 3D view's bounding box
+        self._stops: list[dict[str, Any]] = []
+        self._intervention_ticks = 0
+        self._min_distance: tuple[float, int, int] | None = None  # (m, tick, pair code)
+        self._tick_span: list[float] = []  # first tick, first sim time, last tick, last sim time
+        self._static_bytes: int | None = None
+        self.log_bytes_per_tick: float | None = None  # file growth per tick past the static part (close)
+        self.camera: Any = None  # the 3D view's camera of the closing layout (layouts.Camera)
 
         self._rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.recording_id)
         # Everything that can reject the arguments runs before the file or viewer is opened.
@@ -570,6 +598,10 @@ class Recorder:
         with contextlib.suppress(Exception):  # a display name only
             self._rec.send_recording_name(f"{self.robot_name} @ {self.rate_hz:g} Hz")
         self._log_static(robot, static_joints, run_info or {})
+        if self.path is not None:  # the robot's meshes and the run info: what each tick's bytes add to
+            self._rec.flush(timeout_sec=10.0)
+            with contextlib.suppress(OSError):
+                self._static_bytes = self.path.stat().st_size
         # the first time columns and scalar column of a process cost ~6 ms (rerun / pyarrow set-up):
         # here, not in the first batch's sends in the loop's slack (a 2 ms stall at 1 kHz)
         _scalar_column(pa.array(np.zeros(1)), self._unit_offsets[:2])
@@ -699,28 +731,24 @@ class Recorder:
         self._registry_dirty = False
 
     def _blueprint(self) -> rrb.Blueprint:
-        def series(name: str, paths: Sequence[str]) -> rrb.TimeSeriesView:
-            return rrb.TimeSeriesView(name=name, origin="/", contents=[f"+ {p}" for p in paths] or ["- /**"])
+        """The layout while the run goes on (a live viewer, a file cut off before close): every
+        constraint kind's activity, the camera on the robot's home posture. :meth:`close` sends the
+        final one."""
+        from .layouts import robot_camera, run_blueprint
 
-        views_3d: list[rrb.View] = []
-        if self.urdf_robot_name is not None:
-            root = entity_path(ROBOT_ROOT, self.urdf_robot_name)
-            # origin = the importer's root entity, whose CoordinateFrame is the root link: the view's target frame.
-            views_3d.append(rrb.Spatial3DView(
-                name=self.robot_name, origin=root,
-                overrides={f"{root}/collision_geometries": rrb.EntityBehavior(visible=False)}))
-        right = rrb.Vertical(
-            rrb.Tabs(series("q", [joint_series_entity("q")]), series("dq", [joint_series_entity("dq")])),
-            series("tau_cmd vs tau_safe", [joint_series_entity("tau_cmd"), joint_series_entity("tau_safe")]),
-            rrb.Horizontal(series("nearest distance [m]", [SAFETY_SERIES["nearest_distance"]]),
-                           series("constraint activity", ["/safety/active/**"])),
-            rrb.Tabs(rrb.TextLogView(name="events", origin=EVENTS_ENTITY),
-                     series("timing [us]", [TIMING_ENTITY]),
-                     series("intervention", [SAFETY_SERIES["intervention_norm"], SAFETY_SERIES["stop_state"]])),
-            row_shares=[2, 2, 1.5, 1.5],
-        )
-        layout = rrb.Horizontal(*views_3d, right, column_shares=[1, 1]) if views_3d else right
-        return rrb.Blueprint(layout, rrb.TimePanel(timeline="sim_time"))
+        camera = None
+        home = getattr(self._robot, "home", None)
+        if home is not None:
+            with contextlib.suppress(Exception):  # a robot description without a Pinocchio model
+                camera = robot_camera(self._robot, np.asarray(home, dtype=np.float64)[None, :])
+        lim = self._limits()
+        return run_blueprint(self._layout_info(), kind=self.kind, acted=None, camera=camera,
+                             tau_max=None if lim is None else lim.tau_max, limits=lim is not None)
+
+    def _layout_info(self) -> dict[str, Any]:
+        root = entity_path(ROBOT_ROOT, self.urdf_robot_name) if self.urdf_robot_name else None
+        return {"joint_names": self.joint_names, "constraint_names": self.constraint_names, "robot": self.robot_name,
+                "robot_entity": root, **self._run_info}
 
     # ------------------------------------------------------------------ per tick
     def append(
@@ -875,9 +903,14 @@ class Recorder:
         self._rec.send_columns(EVENTS_ENTITY, indexes=_time_columns([int(tick)], [float(sim_time_s)]),
                                columns=rr.TextLog.columns(text=[str(text)], level=[str(level).upper()]))
 
-    def stop_event(self, tick: int, sim_time_s: float, category: int, reason: str, level: str = "WARN") -> None:
-        """A stop, in the text form :mod:`tether.runtime.recording` parses back."""
-        self.event(tick, sim_time_s, level, format_stop_event(category, reason))
+    def stop_event(self, tick: int, sim_time_s: float, category: int, reason: str, level: str | None = None,
+                   cause: str | None = None) -> None:
+        """A stop, in the text form :mod:`tether.runtime.recording` parses back; ``level`` defaults
+        to what the cause says of it (:func:`stop_event_level`)."""
+        self._stops.append({"category": int(category), "cause": cause, "reason": str(reason), "tick": int(tick),
+                            "time_s": float(sim_time_s)})
+        self.event(tick, sim_time_s, level or stop_event_level(category, cause),
+                   format_stop_event(category, reason, cause))
 
     # ------------------------------------------------------------------ sending
     def _batch_full(self) -> None:
@@ -1012,7 +1045,33 @@ class Recorder:
             self._rec.send_columns(ent, indexes=_time_columns(b.tick[rows], b.sim[rows]),
                                    columns=[_scalar_rows(values, self._unit_offsets)])
         any_changed = changed.any(axis=0)
-        return [functools.partial(send, ent, cols) for ent, cols in self._activity_groups if any_changed[cols].any()]
+        return [functools.partial(self._note_batch, b, n),
+                *(functools.partial(send, ent, cols) for ent, cols in self._activity_groups if any_changed[cols].any())]
+
+    def _note_batch(self, b: _Buffers, n: int) -> None:
+        """What the closing summary and layout need from a batch, and an event for each constraint
+        active for the first time in the run (at the tick it became active)."""
+        a = b.active[:n]
+        ever = a.any(axis=0)
+        self._active_ticks += a.sum(axis=0)
+        new = np.flatnonzero(ever & ~self._ever_active)
+        self._ever_active |= ever
+        for j in new:
+            row = int(np.argmax(a[:, j]))
+            tick = int(b.tick[row])
+            self._first_active_tick[j] = tick
+            self.event(tick, float(b.sim[row]), "INFO", f"{FIRST_ACTIVE_PREFIX}: {self.constraint_names[j]}")
+        norm, dist, pair = b.safety[:n, 0], b.safety[:n, 1], b.safety[:n, 2]
+        self._intervention_ticks += int(np.count_nonzero(norm > 0))
+        finite = np.isfinite(dist)
+        if finite.any():
+            k = int(np.flatnonzero(finite)[np.argmin(dist[finite])])
+            if self._min_distance is None or dist[k] < self._min_distance[0]:
+                self._min_distance = (float(dist[k]), int(b.tick[k]), int(pair[k]))
+        self._postures.append(b.q[: n: max(1, n // 16)].copy())
+        if not self._tick_span:
+            self._tick_span = [float(b.tick[0]), float(b.sim[0]), 0.0, 0.0]
+        self._tick_span[2:] = [float(b.tick[n - 1]), float(b.sim[n - 1])]
 
     def _transform_job(self, m: _MovingJoint, b: _Buffers, rows: np.ndarray,
                        idx: list[rr.TimeColumn]) -> Callable[[], None]:
@@ -1049,9 +1108,109 @@ class Recorder:
             return
         try:
             self.flush(timeout_s)
+            if self.path is not None and self._static_bytes is not None and self._rows_total:
+                # the ticks' share: what the file grew by past its static part (the closing layout,
+                # summary and footer are once per file, like the meshes)
+                with contextlib.suppress(OSError):
+                    self.log_bytes_per_tick = (self.path.stat().st_size - self._static_bytes) / self._rows_total
+            try:
+                self._log_closing()
+            except Exception as exc:  # noqa: BLE001 - the layout is a convenience: the data is what must be written
+                log.warning("Recorder: closing layout and summary not written (%s)", exc)
+            self._rec.flush(timeout_sec=timeout_s)
         finally:
             self._closed = True
             self._rec.disconnect()  # closes the file sink: writes the footer
+
+    # ------------------------------------------------------------------ closing layout and summary
+    @property
+    def constraints_that_acted(self) -> list[str]:
+        """The constraints active on at least one tick sent so far, in ``constraint_names`` order."""
+        return [c for c, e in zip(self.constraint_names, self._ever_active, strict=True) if e]
+
+    def _limits(self) -> Any:
+        lim = getattr(self._robot, "limits", None)
+        nj = len(self.joint_names)
+        if lim is None or any(len(getattr(lim, k, ())) != nj for k in ("q_min", "q_max", "tau_max")):
+            return None
+        return lim
+
+    def _log_closing(self) -> None:
+        """The limit lines (a row at the run's first and last tick), the summary document and the
+        layout built from what the run did."""
+        from .layouts import (
+            DISTANCE_LIMITS_ENTITY,
+            Q_LIMITS_ENTITY,
+            SUMMARY_ENTITY,
+            TAU_LIMITS_ENTITY,
+            robot_camera,
+            run_blueprint,
+        )
+
+        rec, lim = self._rec, self._limits()
+        span = self._tick_span
+        influence = self._run_info.get("collision_influence_distance_m")
+        d_min = self._run_info.get("collision_min_distance_m")
+        if span:
+            idx = _time_columns([int(span[0]), int(span[2])], [span[1], span[3]])
+            lines: list[tuple[str, list[str], np.ndarray, list[float]]] = []
+            if lim is not None:
+                q_lines = np.concatenate([lim.q_min, lim.q_max])
+                tau_lines = np.concatenate([-np.asarray(lim.tau_max), lim.tau_max])
+                lines.append((Q_LIMITS_ENTITY, [f"{j} q_min" for j in self.joint_names]
+                              + [f"{j} q_max" for j in self.joint_names], q_lines, [1.0]))
+                lines.append((TAU_LIMITS_ENTITY, [f"{j} -tau_max" for j in self.joint_names]
+                              + [f"{j} +tau_max" for j in self.joint_names], tau_lines, [1.0]))
+            if influence is not None and d_min is not None:
+                lines.append((DISTANCE_LIMITS_ENTITY, ["influence distance", "minimum distance"],
+                              np.array([influence, d_min], dtype=np.float64), [1.0]))
+            for ent, names, values, width in lines:
+                colors = [(200, 60, 60)] * len(names)
+                rec.log(ent, rr.SeriesLines(names=names, colors=colors, widths=width * len(names)), static=True)
+                rows = np.tile(np.asarray(values, dtype=np.float64), (2, 1))
+                rec.send_columns(ent, indexes=idx, columns=[_scalar_rows(rows, self._unit_offsets)])
+        rec.log(SUMMARY_ENTITY, rr.TextDocument(self.summary_markdown(), media_type="text/markdown"), static=True)
+        if self.urdf_robot_name is None:
+            return
+        camera = None
+        if self._postures:
+            with contextlib.suppress(Exception):  # a robot description without a Pinocchio model
+                camera = robot_camera(self._robot, np.concatenate(self._postures))
+        self.camera = camera
+        self.blueprint = run_blueprint(self._layout_info(), kind=self.kind, acted=self.constraints_that_acted,
+                                       camera=camera, tau_max=None if lim is None else lim.tau_max, limits=bool(span))
+        rr.send_blueprint(self.blueprint, make_active=True, make_default=True, recording=rec)
+
+    def summary_markdown(self) -> str:
+        """The run as the recorder saw it: ticks, interventions, the constraints that acted, stops,
+        the closest collision approach."""
+        n = self._rows_total
+        title = f"# {self.robot_name} {self.kind}: {self._run_info.get('policy', '')} @ {self.rate_hz:g} Hz"
+        out = [title.replace(":  @", " @"), ""]
+        if self._tick_span:
+            t0, t1 = self._tick_span[1], self._tick_span[3]
+            out.append(f"- **ticks**: {n} ({int(self._tick_span[0])}-{int(self._tick_span[2])}), "
+                       f"{t1 - t0 + 1 / self.rate_hz:.3f} s of run time")
+        else:
+            out.append(f"- **ticks**: {n}")
+        share = f" ({100 * self._intervention_ticks / n:.1f} %)" if n else ""
+        out.append(f"- **interventions**: {self._intervention_ticks} of {n} ticks with a changed command{share}")
+        acted = np.flatnonzero(self._ever_active)
+        out.append(f"- **constraints that acted**: {len(acted)} of {len(self.constraint_names)}")
+        if not self._stops:
+            out.append("- **stops**: none")
+        for st in self._stops:
+            out.append(f"- **stop** at tick {st['tick']} ({st['time_s']:.3f} s): category {st['category']}"
+                       f"{', cause ' + st['cause'] if st['cause'] else ''}: {st['reason']}")
+        if self._min_distance is not None:
+            dist, tick, code = self._min_distance
+            pair = self.pair_names[code] if 0 <= code < len(self.pair_names) else "?"
+            out.append(f"- **closest collision approach**: {dist * 1e3:.1f} mm ({pair}) at tick {tick}")
+        if len(acted):
+            out += ["", "| constraint | active ticks | first active at tick |", "|---|---:|---:|"]
+            for j in sorted(acted, key=lambda j: -self._active_ticks[j]):
+                out.append(f"| {self.constraint_names[j]} | {self._active_ticks[j]} | {self._first_active_tick[j]} |")
+        return "\n".join(out) + "\n"
 
     @property
     def closed(self) -> bool:

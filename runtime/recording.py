@@ -72,6 +72,7 @@ class Stop:
     reason: str
     tick: int
     time_s: float
+    cause: str | None = None  # None in recordings written before causes were logged
 
 
 @dataclass
@@ -169,7 +170,7 @@ class RecordingData:
         for e in self.events:
             m = STOP_EVENT_RE.match(e.text)
             if m:
-                out.append(Stop(int(m.group(1)), m.group(2), e.tick, e.time_s))
+                out.append(Stop(int(m.group(1)), m.group(3), e.tick, e.time_s, m.group(2)))
         return out
 
 
@@ -361,7 +362,8 @@ def summarize(path_or_data: str | Path | RecordingData) -> dict[str, Any]:
         "rate_hz": rate,
         "interventions": interventions,
         "intervention_ticks": int(np.count_nonzero(data.safety("intervention_norm").values > 0)),
-        "stops": [{"category": s.category, "reason": s.reason, "tick": s.tick, "time_s": s.time_s} for s in data.stops],
+        "stops": [{"category": s.category, "cause": s.cause, "reason": s.reason, "tick": s.tick, "time_s": s.time_s}
+                  for s in data.stops],
         "overruns": _overrun_count(data.events),
         "events": {"count": len(data.events), "by_level": levels},
         "min_collision_distance_m": min_dist,

@@ -97,7 +97,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"tether {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        return _stdout_closed(EXIT_OK)
+    try:
+        sys.stdout.flush()  # a reader that went away (`| head`) shows here at the latest
+    except BrokenPipeError:
+        return _stdout_closed(int(code or 0))
     return int(code or 0)
+
+
+def _stdout_closed(code: int) -> int:
+    """The reader of stdout went away (``tether inspect x.rrd | head``): what it read was all it
+    wanted, so no traceback; stdout goes to /dev/null so that the interpreter's own flush at exit
+    does not raise again."""
+    import os
+
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    os.close(devnull)
+    return code
 
 
 if __name__ == "__main__":

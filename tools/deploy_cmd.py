@@ -152,6 +152,13 @@ def check_run_length_args(duration_s: float, stop_timeout_s: float, rate_hz: flo
         raise CommandError(f"--duration / --stop-timeout: {exc}") from None
 
 
+def collision_distances(layer: Any) -> dict[str, float]:
+    """The layer's collision influence and minimum distances, for the recording's distance plot."""
+    cfg = layer.config
+    return {"collision_influence_distance_m": float(cfg.collision_influence_distance),
+            "collision_min_distance_m": float(cfg.collision_min_distance)}
+
+
 def check_log_path(path: str | os.PathLike[str]) -> Path:
     """A recording path that can be written: ends in .rrd, not a directory, its folder writable.
 
@@ -233,7 +240,8 @@ def make_loop(robot: Robot, policy_spec: str, rate_hz: float, *, realtime: bool 
     if log_path is not None or spawn or connect_url:
         info_dict = {"policy": policy_spec, "backend": backend.name, "clock": "realtime" if realtime else "simulated",
                      "seed": seed, "physics_dt_s": physics_dt,
-                     "perturbations": backend.perturbations.as_dict(), **(run_info or {})}
+                     "perturbations": backend.perturbations.as_dict(), "kind": "deploy",
+                     **collision_distances(layer), **(run_info or {})}
         try:
             rec = Recorder(robot, rate_hz=rate_hz, constraint_names=constraint_names(robot), path=log_path,
                            spawn=spawn, connect_url=connect_url, run_info=info_dict, deferred_send=True,
@@ -321,10 +329,12 @@ def run_deploy(args: argparse.Namespace) -> int:
     finally:
         if rec is not None:
             rec.close()  # also when building or a Ctrl-C before the loop took over failed
+    out = summary.as_dict()
+    out["log_bytes_per_tick"] = rec.log_bytes_per_tick if rec is not None else None
     if args.json:
-        emit_json(summary.as_dict())
+        emit_json(out)
     else:
-        print_summary(summary, args.realtime)
+        print_summary(summary, args.realtime, out["log_bytes_per_tick"])
     if summary.interrupted:
         return EXIT_INTERRUPTED
     if summary.violations and any(summary.violations.values()):
@@ -405,10 +415,11 @@ def run_deploy_can(args: argparse.Namespace) -> int:
             rec.close()
     out = summary.as_dict()
     out["can"] = backend.stats()
+    out["log_bytes_per_tick"] = rec.log_bytes_per_tick if rec is not None else None
     if args.json:
         emit_json(out)
     else:
-        print_summary(summary, True)
+        print_summary(summary, True, out["log_bytes_per_tick"])
         hil_cmd.print_can(out["can"])
     if summary.interrupted:
         return EXIT_INTERRUPTED
@@ -430,7 +441,7 @@ def _fmt_us(p: dict[str, float] | None) -> str:
     return "n/a" if not p else f"p50 {p['p50']:.0f} us, p99 {p['p99']:.0f} us, max {p['max']:.0f} us"
 
 
-def print_summary(s: RunSummary, realtime: bool) -> None:
+def print_summary(s: RunSummary, realtime: bool, log_bytes_per_tick: float | None = None) -> None:
     how = "real time" if realtime else f"simulated time, {s.realtime_factor or 0:.1f}x real time"
     rate = f"{s.rate_hz:.1f} Hz" if s.rate_hz else "n/a"
     print(f"ran {s.ticks} ticks at {rate} (nominal {s.nominal_rate_hz:g} Hz; {how}; {s.wall_s:.1f} s wall)")
@@ -458,5 +469,6 @@ def print_summary(s: RunSummary, realtime: bool) -> None:
         else:
             print("violations: none (position, velocity, torque, torque rate, self-collision, non-finite)")
     if s.log:
-        print(f"recording: {s.log}\n  open it: tether inspect {s.log} --open   (or: rerun {s.log})")
+        size = f" ({log_bytes_per_tick:.0f} bytes per tick past the robot's meshes)" if log_bytes_per_tick else ""
+        print(f"recording: {s.log}{size}\n  open it: tether inspect {s.log} --web   (or --open, or: rerun {s.log})")
 

@@ -223,7 +223,9 @@ def build_can_loop(robot: Robot, mm: MotorMap, rate_hz: float, policy_spec: str,
         if log_path is not None:
             info_dict = {"policy": policy_spec, "backend": "can", "clock": "realtime" if realtime else "simulated",
                          "seed": seed, "motor_map": mm.source, "bus_load": backend.bus_loads,
-                         "tau_max_reduced": backend.warnings, **(run_info or {})}
+                         "tau_max_reduced": backend.warnings, "kind": "hil" if sim is not None else "deploy",
+                         "collision_influence_distance_m": float(layer.config.collision_influence_distance),
+                         "collision_min_distance_m": float(layer.config.collision_min_distance), **(run_info or {})}
             try:
                 rec = _can_recorder(backend, robot=robot, rate_hz=rate_hz, constraint_names=constraint_names(robot),
                                     path=log_path, run_info=info_dict, deferred_send=True,
@@ -399,10 +401,11 @@ def run_hil(args: argparse.Namespace) -> int:
         sim.stop()
     out = summary.as_dict()
     out["can"] = {**backend.stats(), "simulator": sim.stats()}
+    out["log_bytes_per_tick"] = rec.log_bytes_per_tick if rec is not None else None
     if args.json:
         emit_json(out)
     else:
-        print_summary(summary, realtime)
+        print_summary(summary, realtime, out["log_bytes_per_tick"])
         print_can(out["can"])
     if summary.interrupted:
         return EXIT_INTERRUPTED
