@@ -140,17 +140,38 @@ def _write_csv(path: Path, fields: Sequence[str], rows: list[dict[str, Any]]) ->
             w.writerow(row)
 
 
+RUN_INFO_ENTITY = "/meta/run_info"
+SUMMARY_ENTITY = "/meta/summary"
+TRAINING_KIND = "training"
+
+
 class _Curves:
-    """Training curves to a Rerun recording: one scalar series per entity on a ``step`` sequence timeline."""
+    """Training curves to a Rerun recording: one scalar series per entity on a ``step`` sequence timeline,
+    in the training layout (:func:`tether.runtime.layouts.training_blueprint`)."""
 
     def __init__(self, path: Path, run_info: dict[str, Any]) -> None:
         import rerun as rr
 
+        from tether.runtime.layouts import training_blueprint
+
         self.rr = rr
         self.rec = rr.RecordingStream("tether", recording_id=f"train-{os.getpid()}-{time.time_ns()}")
-        self.rec.save(path)
-        self.rec.log("/meta/run_info", rr.TextDocument(json.dumps(run_info, indent=1), media_type="text/markdown"),
+        self.rec.save(path, default_blueprint=training_blueprint())
+        cfg = run_info.get("config", {})
+        body = json.dumps({"kind": TRAINING_KIND, **run_info}, indent=1, default=str)
+        md = (f"# tether training: {cfg.get('robot')} {cfg.get('task', {}).get('task', '')} with "
+              f"{str(cfg.get('algo', '')).upper()}, {cfg.get('steps')} steps, seed {cfg.get('seed')}\n\n"
+              f"```json\n{body}\n```\n")
+        self.rec.log(RUN_INFO_ENTITY, rr.TextDocument(md, media_type="text/markdown"), rr.AnyValues(json=body),
                      static=True)
+        self.rec.log(SUMMARY_ENTITY, rr.TextDocument("training is running (the summary is written at its end)",
+                                                     media_type="text/markdown"), static=True)
+
+    def finish(self, summary: Mapping[str, Any]) -> None:
+        """The run's summary, as a document in the layout and as JSON for ``tether inspect``."""
+        self.rec.log(SUMMARY_ENTITY, self.rr.TextDocument(training_summary_markdown(summary),
+                                                          media_type="text/markdown"),
+                     self.rr.AnyValues(json=json.dumps(_jsonable(summary), default=str)), static=True)
 
     def log(self, step: int, values: Mapping[str, float | None]) -> None:
         self.rec.set_time("step", sequence=int(step))
@@ -161,6 +182,85 @@ class _Curves:
     def close(self) -> None:
         self.rec.flush()
         self.rec.disconnect()
+
+
+def _eval_line(ev: Mapping[str, Any] | None) -> str:
+    if not ev:
+        return "none"
+    return (f"step {int(ev['step'])}: success {float(ev['success_rate']):.2f}, mean return "
+            f"{float(ev['mean_return']):.1f}")
+
+
+def training_summary_markdown(summary: Mapping[str, Any]) -> str:
+    wall = summary.get("wall_s")
+    lines = [f"# training: {summary.get('steps')} steps, {summary.get('episodes')} episodes",
+             "", f"- **wall time**: {wall / 60:.1f} min" if wall is not None else "- **wall time**: n/a",
+             f"- **best evaluation**: {_eval_line(summary.get('best_eval'))}",
+             f"- **last evaluation**: {_eval_line(summary.get('last_eval'))}"]
+    if summary.get("stopped"):
+        lines.append(f"- **stopped**: {summary['stopped']}")
+    if summary.get("resumed_from_step") is not None:
+        lines.append(f"- **resumed from step** {summary['resumed_from_step']}")
+    return "\n".join(lines) + "\n"
+
+
+def _static_json(path: str | os.PathLike[str], entity: str) -> dict[str, Any] | None:
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(str(path))
+    rows: list[tuple[bytes, str]] = []
+    for store in reader.recordings():
+        for chunk in reader.store(store=store).stream():
+            if not chunk.is_static or str(chunk.entity_path) != entity:
+                continue
+            rb = chunk.to_record_batch()
+            if "json" not in rb.schema.names:
+                continue
+            for rid, v in zip(rb.column("rerun.controls.RowId").to_pylist(), rb.column("json").to_pylist(),
+                              strict=True):
+                if v:
+                    rows.append((rid, v[0]))
+    if not rows:
+        return None
+    try:
+        return json.loads(max(rows)[1])
+    except (TypeError, ValueError):
+        return None
+
+
+def is_training_recording(path: str | os.PathLike[str]) -> bool:
+    """A ``training.rrd`` (its run info says so, or it has training curves)."""
+    info = _static_json(path, RUN_INFO_ENTITY)
+    if info is not None and "kind" in info:
+        return info["kind"] == TRAINING_KIND
+    return any(e.startswith(("/train/", "/eval/")) for e in read_curves(path))
+
+
+def summarize_training(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """A training recording's summary: steps, best and last evaluation, wall time. From the
+    summary the run wrote at its end where there is one, else (a run cut off) from the curves."""
+    curves = read_curves(path)
+    done = _static_json(path, SUMMARY_ENTITY)
+    steps = max((int(s[-1]) for s, _ in curves.values() if len(s)), default=0)
+    evals: list[dict[str, Any]] = []
+    if "/eval/success_rate" in curves:
+        st, succ = curves["/eval/success_rate"]
+        ret = dict(zip(*curves.get("/eval/mean_return", (np.zeros(0), np.zeros(0))), strict=True))
+        evals = [{"step": int(a), "success_rate": float(b), "mean_return": float(ret.get(a, math.nan))}
+                 for a, b in zip(st, succ, strict=True)]
+    best = max(evals, key=lambda e: (e["success_rate"], e["mean_return"])) if evals else None
+    ret_steps, returns = curves.get("/train/return", (np.zeros(0), np.zeros(0)))
+    out = {
+        "path": str(path), "kind": TRAINING_KIND, "complete": done is not None,
+        "steps": int(done["steps"]) if done else steps,
+        "episodes": int(done["episodes"]) if done and done.get("episodes") is not None else len(returns),
+        "wall_s": done.get("wall_s") if done else None,
+        "stopped": done.get("stopped") if done else None,
+        "best_eval": best, "last_eval": evals[-1] if evals else None, "evaluations": len(evals),
+        "last_episode_return": float(returns[-1]) if len(returns) else None,
+        "curves": sorted(curves),
+    }
+    return out
 
 
 def read_curves(path: str | os.PathLike[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -270,7 +370,7 @@ def train_run(cfg: RunConfig, out_dir: str | os.PathLike[str], *, resume: bool =
         (out / RUN_FILE).write_text(json.dumps(run_info, indent=1) + "\n")
 
     state: dict[str, Any] = {"wall0": time.perf_counter(), "wall_before": 0.0, "evals": [], "episodes": [],
-                             "stop": None}
+                             "stop": None, "best_eval": None}
     trainer_holder: list[Trainer] = []
 
     def wall() -> float:
@@ -294,7 +394,7 @@ def train_run(cfg: RunConfig, out_dir: str | os.PathLike[str], *, resume: bool =
         vals = {k: _num(str(row[k])) for k in ("return", "length", "success", "interventions")}
         recent.append(vals)
         curves.log(int(row["step"]), {"/train/return": vals["return"], "/train/length": vals["length"],
-                                      "/train/interventions": vals["interventions"]})
+                                      "/train/interventions": vals["interventions"], "/train/success": vals["success"]})
     for row in eval_rows:
         curves.log(int(row["step"]), {f"/eval/{k}": _num(str(row[k])) for k in
                                       ("success_rate", "mean_return", "interventions_per_episode")})
@@ -310,6 +410,8 @@ def train_run(cfg: RunConfig, out_dir: str | os.PathLike[str], *, resume: bool =
     last_eval: dict[str, Any] | None = None
     if eval_rows:
         last_eval = {k: _num(str(v)) for k, v in eval_rows[-1].items()}
+        state["best_eval"] = max(({k: _num(str(v)) for k, v in r.items()} for r in eval_rows),
+                                 key=lambda e: (e["success_rate"], e["mean_return"]))
     best: dict[str, Any] | None = None
     if cfg.keep_best and (out / BEST_DIR / MANIFEST_FILE).is_file():
         best_meta = json.loads((out / BEST_DIR / MANIFEST_FILE).read_text())["extra"]["train"]
@@ -331,7 +433,8 @@ def train_run(cfg: RunConfig, out_dir: str | os.PathLike[str], *, resume: bool =
             pw.writerow(row)
             recent.append({"return": info["return"], "success": 1.0 if info["success"] else 0.0})
             curves.log(info["step"], {"/train/return": info["return"], "/train/length": info["length"],
-                                      "/train/interventions": st["interventions"]})
+                                      "/train/interventions": st["interventions"],
+                                      "/train/success": 1.0 if info["success"] else 0.0})
         elif event == "log":
             step = info["step"]
             trainer = trainer_holder[0]
@@ -342,6 +445,9 @@ def train_run(cfg: RunConfig, out_dir: str | os.PathLike[str], *, resume: bool =
                 ev["step"] = step
                 ev["wall_s"] = round(wall(), 3)
                 last_eval = ev
+                top = state["best_eval"]
+                if top is None or (ev["success_rate"], ev["mean_return"]) > (top["success_rate"], top["mean_return"]):
+                    state["best_eval"] = ev
                 ew.writerow({k: ev.get(k) for k in EVAL_FIELDS})
                 ef.flush()
                 curves.log(step, {f"/eval/{k}": ev[k] for k in ("success_rate", "mean_return",
@@ -374,6 +480,10 @@ def train_run(cfg: RunConfig, out_dir: str | os.PathLike[str], *, resume: bool =
         if resume:
             trainer.load_checkpoint(out / CHECKPOINT_DIR)
         result = trainer.run(cfg.steps)
+        curves.finish({"steps": result.steps, "episodes": result.episodes, "wall_s": wall(),
+                       "steps_per_s": result.steps_per_s, "stopped": state["stop"],
+                       "resumed_from_step": start_step if resume else None, "best_eval": state["best_eval"],
+                       "last_eval": last_eval})
     finally:
         pf.close()
         ef.close()
@@ -390,7 +500,9 @@ def train_run(cfg: RunConfig, out_dir: str | os.PathLike[str], *, resume: bool =
         "stopped": state["stop"],
         "resumed_from_step": start_step if resume else None,
         "last_eval": last_eval,
+        "best_eval": state["best_eval"],
         "out": str(out),
+        "recording": str(out / RECORDING),
     }
     export_artifact(out, agent, robot, env, cfg, summary, command)
     summary["artifact"] = str(out)

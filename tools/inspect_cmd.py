@@ -22,7 +22,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("inspect", help="summarize a recording (.rrd) or open it in the Rerun viewer",
                        description="Read a tether recording back and print its summary: duration, ticks, rate, "
                                    "interventions per constraint, stops, closest collision approach, timing.")
-    p.add_argument("path", help="a recording written by `tether deploy` (.rrd)")
+    p.add_argument("path", help="a recording written by `tether deploy`, `tether hil` or `tether fuzz --log`, "
+                                "or a training run's training.rrd")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     view = p.add_mutually_exclusive_group()
     view.add_argument("--open", action="store_true", help="open the recording in the native Rerun viewer")
@@ -48,14 +49,29 @@ def load_summary(path: Path) -> dict[str, Any]:
     return s
 
 
+def load_training_summary(path: Path) -> dict[str, Any] | None:
+    """The summary of a training recording, or None where ``path`` is not one."""
+    from tether.policies.training import is_training_recording, summarize_training
+
+    if not path.is_file():
+        return None
+    try:
+        return summarize_training(path) if is_training_recording(path) else None
+    except (ValueError, OSError, RuntimeError):
+        return None  # load_summary says what is wrong with the file
+
+
 def run_inspect(args: argparse.Namespace) -> int:
     path = Path(args.path)
     for flag in ("port", "web_port"):
         if not 1 <= getattr(args, flag) <= 65535:
             raise CommandError(f"--{flag.replace('_', '-')} must be a TCP port (1-65535)")
-    s = load_summary(path)
+    training = load_training_summary(path)
+    s = training if training is not None else load_summary(path)
     if args.json:
         emit_json(s)
+    elif training is not None:
+        print_training_summary(training)
     else:
         print_summary(s)
     if args.open:
@@ -139,3 +155,20 @@ def print_summary(s: dict[str, Any]) -> None:
     if ev["count"]:
         print(f"events: {ev['count']} ({', '.join(f'{k} {v}' for k, v in ev['by_level'].items())})")
     print(f"open it: tether inspect {s['path']} --open   (or --web, or: rerun {s['path']})")
+
+
+def _eval(ev: dict[str, Any] | None) -> str:
+    if not ev:
+        return "none"
+    return f"step {int(ev['step'])}: success {ev['success_rate']:.2f}, mean return {ev['mean_return']:.1f}"
+
+
+def print_training_summary(s: dict[str, Any]) -> None:
+    wall = f"{s['wall_s'] / 60:.1f} min" if s.get("wall_s") is not None else "n/a"
+    print(f"{s['path']}: training run, {s['steps']} steps, {s['episodes']} episodes, wall time {wall}"
+          + ("" if s["complete"] else "  [no end-of-run summary: the run did not finish]"))
+    print(f"best evaluation: {_eval(s['best_eval'])}")
+    print(f"last evaluation: {_eval(s['last_eval'])} ({s['evaluations']} evaluations)")
+    if s.get("stopped"):
+        print(f"stopped: {s['stopped']}")
+    print(f"open it: tether inspect {s['path']} --web   (or --open)")

@@ -275,6 +275,9 @@ def run_train(args: argparse.Namespace) -> int:
                   f"{summary['artifact_eval']['success_rate']:.2f})")
         print(f"policy artifact: {out}\n  evaluate it: tether eval --policy {shlex.quote(str(out))} --episodes 50\n"
               f"  deploy it:   tether deploy --robot {cfg.robot} --policy {shlex.quote(str(out))} --duration 5")
+        rrd = shlex.quote(summary["recording"])
+        print(f"training curves: {summary['recording']}\n  open it:     tether inspect {rrd} --web   (or --open; "
+              f"its summary: tether inspect {rrd})")
     return EXIT_OK
 
 
