@@ -37,6 +37,10 @@ SUMMARY_ENTITY = "/meta/summary"
 TAU_CMD_AXIS_SCALE = 1.5
 #: metres of padding around the link origins' bounding box (the links' own volume)
 BBOX_PAD_M = 0.12
+#: the eye's distance from the box's centre, in half-diagonals of the box
+EYE_DISTANCE_RADII = 1.45
+#: a per-joint plot's axis reaches this share of the limit range past each limit
+LIMIT_AXIS_PAD = 0.08
 
 
 @dataclass
@@ -77,9 +81,10 @@ def robot_camera(robot: Any, positions: np.ndarray, pad_m: float = BBOX_PAD_M) -
     lo, hi = pts.min(axis=0) - pad_m, pts.max(axis=0) + pad_m
     center = 0.5 * (lo + hi)
     radius = 0.5 * float(np.linalg.norm(hi - lo))
-    # rerun's default vertical field of view is ~55 deg: a sphere of `radius` fits at radius / sin(27.5 deg)
+    # the box's half-diagonal bounds every posture at once; one posture fills much less of it, so the
+    # eye sits closer than the whole sphere would need
     direction = np.array([1.0, -0.8, 0.55])
-    eye = center + direction / np.linalg.norm(direction) * radius / math.sin(math.radians(27.5))
+    eye = center + direction / np.linalg.norm(direction) * EYE_DISTANCE_RADII * radius
     return Camera(tuple(map(float, eye)), tuple(map(float, center)), tuple(map(float, lo)), tuple(map(float, hi)))
 
 
@@ -92,17 +97,23 @@ def _series_view(name: str, paths: Sequence[str], **kwargs: Any) -> rrb.TimeSeri
 
 
 def _per_joint_grid(title: str, quantity_entity: str, limits_entity: str | None, joints: Sequence[str],
-                    unit: str) -> rrb.Grid:
-    """One small plot per joint: its series of ``quantity_entity`` and its two bounds."""
+                    unit: str, bounds: tuple[Sequence[float], Sequence[float]] | None = None) -> rrb.Grid:
+    """One small plot per joint: its series of ``quantity_entity`` and its two bounds, on an axis
+    from just below the lower bound to just above the upper one (``bounds``: per joint)."""
     nj = len(joints)
     views = []
     for k, joint in enumerate(joints):
+        axis = None
+        if bounds is not None and all(math.isfinite(float(b[k])) for b in bounds):
+            lo, hi = float(bounds[0][k]), float(bounds[1][k])
+            pad = LIMIT_AXIS_PAD * (hi - lo)
+            axis = rrb.ScalarAxis(range=(lo - pad, hi + pad), zoom_lock=False)
         overrides: dict[str, Any] = {quantity_entity: rr.SeriesLines.from_fields(visible_series=_one_series(nj, k))}
         paths = [quantity_entity]
         if limits_entity is not None:
             paths.append(limits_entity)
             overrides[limits_entity] = rr.SeriesLines.from_fields(visible_series=_one_series(nj, k, 2))
-        views.append(_series_view(f"{joint} {unit}", paths, overrides=overrides,
+        views.append(_series_view(f"{joint} {unit}", paths, overrides=overrides, axis_y=axis,
                                   plot_legend=rrb.PlotLegend(visible=False)))
     return rrb.Grid(*views, name=title, grid_columns=2 if nj > 4 else 1)
 
@@ -121,12 +132,13 @@ def activity_masks(constraint_names: Sequence[str], acted: Sequence[str]) -> dic
 
 def run_blueprint(info: Mapping[str, Any], *, kind: str = "deploy", acted: Sequence[str] | None = (),
                   camera: Camera | None = None, tau_max: Sequence[float] | None = None,
+                  q_bounds: tuple[Sequence[float], Sequence[float]] | None = None,
                   limits: bool = False) -> rrb.Blueprint:
     """The layout of a deploy, HIL or fuzz recording (``info``: the recorder's run info).
 
-    ``acted``: the constraints that were ever active (the only ones the activity plot shows; None:
-    not known yet, every kind's plot); ``limits``: the recording has the limit lines
-    (:data:`Q_LIMITS_ENTITY` ...)."""
+    ``acted``: the constraints that were ever active (the only ones the activity plots show; None:
+    not known yet, every kind's plot); ``q_bounds``: (q_min, q_max) per joint, the q plots' axes;
+    ``limits``: the recording has the limit lines (:data:`Q_LIMITS_ENTITY` ...)."""
     from .recorder import EVENTS_ENTITY, RUN_INFO_ENTITY, SAFETY_SERIES, TIMING_ENTITY, constraint_activity_entity
     from .recorder import joint_series_entity as joint_entity
 
@@ -143,10 +155,16 @@ def run_blueprint(info: Mapping[str, Any], *, kind: str = "deploy", acted: Seque
             name=f"{robot} ({kind})", origin=root, eye_controls=eye,
             overrides={f"{root}/collision_geometries": rrb.EntityBehavior(visible=False)}))
 
+    tau_bounds = None
+    if tau_max is not None and len(tau_max) == len(joints):
+        tau_bounds = ([-abs(float(t)) for t in tau_max], [abs(float(t)) for t in tau_max])
+    if q_bounds is not None and not all(len(b) == len(joints) for b in q_bounds):
+        q_bounds = None
     plots: list[rrb.View | rrb.Container] = [
-        _per_joint_grid("q vs limits", joint_entity("q"), Q_LIMITS_ENTITY if limits else None, joints, "q [rad]"),
+        _per_joint_grid("q vs limits", joint_entity("q"), Q_LIMITS_ENTITY if limits else None, joints, "q [rad]",
+                        q_bounds),
         _per_joint_grid("tau_safe vs tau_max", joint_entity("tau_safe"), TAU_LIMITS_ENTITY if limits else None,
-                        joints, "tau_safe [Nm]"),
+                        joints, "tau_safe [Nm]", tau_bounds),
     ]
     cmd_axis = None
     if tau_max is not None and len(tau_max):
@@ -157,16 +175,20 @@ def run_blueprint(info: Mapping[str, Any], *, kind: str = "deploy", acted: Seque
     plots.append(_series_view("dq [rad/s]", [joint_entity("dq")]))
 
     masks = activity_masks(info.get("constraint_names", []), acted or ())
-    middle: list[rrb.View] = []
+    middle: list[rrb.View | rrb.Container] = []
     if acted is None:
         middle.append(_series_view("constraint activity (the run's end shows only those that acted)",
                                    ["/safety/active/**"], axis_y=rrb.ScalarAxis(range=(-0.05, 1.05), zoom_lock=True)))
     elif masks:
-        ents = {constraint_activity_entity(k): m for k, m in masks.items()}
-        middle.append(_series_view(
-            f"constraints that acted ({len(acted)})", list(ents),
-            overrides={e: rr.SeriesLines.from_fields(visible_series=m) for e, m in ents.items()},
-            axis_y=rrb.ScalarAxis(range=(-0.05, 1.05), zoom_lock=True)))
+        # one plot per kind, each showing only its constraints that acted (hover a line for its
+        # name; the summary's table and the events list them too)
+        acted_views = [_series_view(
+            f"{k}: {sum(m)} of {len(m)} acted", [constraint_activity_entity(k)],
+            overrides={constraint_activity_entity(k): rr.SeriesLines.from_fields(visible_series=m)},
+            axis_y=rrb.ScalarAxis(range=(-0.05, 1.05), zoom_lock=True), plot_legend=rrb.PlotLegend(visible=False))
+            for k, m in masks.items()]
+        middle.append(acted_views[0] if len(acted_views) == 1 else
+                      rrb.Grid(*acted_views, name=f"constraints that acted ({len(acted or ())})"))
     influence = info.get("collision_influence_distance_m")
     dist_axis = None
     if influence:
@@ -179,7 +201,7 @@ def run_blueprint(info: Mapping[str, Any], *, kind: str = "deploy", acted: Seque
                      [SAFETY_SERIES["intervention_norm"], SAFETY_SERIES["stop_state"]]),
         _series_view("timing [us]", [TIMING_ENTITY], plot_legend=rrb.PlotLegend(rrb.Corner2D.LeftTop)),
     )
-    right = rrb.Vertical(rrb.Tabs(*plots), rrb.Horizontal(*middle), bottom, row_shares=[3, 2, 1.5])
+    right = rrb.Vertical(rrb.Tabs(*plots), rrb.Horizontal(*middle), bottom, row_shares=[4, 2.2, 1.3])
     left = rrb.Vertical(
         *views_3d,
         rrb.Tabs(rrb.TextDocumentView(name="summary", origin=SUMMARY_ENTITY),
@@ -187,8 +209,9 @@ def run_blueprint(info: Mapping[str, Any], *, kind: str = "deploy", acted: Seque
         rrb.TextLogView(name="events", origin=EVENTS_ENTITY),
         row_shares=[3, 1.6, 1.4] if views_3d else [1.6, 1.4],
     )
-    return rrb.Blueprint(rrb.Horizontal(left, right, column_shares=[1, 1.25]), rrb.TimePanel(timeline="sim_time"),
-                         collapse_panels=True)
+    # the time panel collapsed to its play bar: the plots get the height
+    return rrb.Blueprint(rrb.Horizontal(left, right, column_shares=[1, 1.25]),
+                         rrb.TimePanel(timeline="sim_time", state="collapsed"), collapse_panels=True)
 
 
 def training_blueprint() -> rrb.Blueprint:
@@ -209,7 +232,7 @@ def training_blueprint() -> rrb.Blueprint:
                          rrb.TextDocumentView(name="run info", origin="/meta/run_info")),
             ),
         ),
-        rrb.TimePanel(timeline="step"),
+        rrb.TimePanel(timeline="step", state="collapsed"),
         collapse_panels=True,
     )
 

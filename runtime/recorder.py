@@ -743,7 +743,8 @@ class Recorder:
                 camera = robot_camera(self._robot, np.asarray(home, dtype=np.float64)[None, :])
         lim = self._limits()
         return run_blueprint(self._layout_info(), kind=self.kind, acted=None, camera=camera,
-                             tau_max=None if lim is None else lim.tau_max, limits=lim is not None)
+                             tau_max=None if lim is None else lim.tau_max,
+                             q_bounds=None if lim is None else (lim.q_min, lim.q_max), limits=lim is not None)
 
     def _layout_info(self) -> dict[str, Any]:
         root = entity_path(ROBOT_ROOT, self.urdf_robot_name) if self.urdf_robot_name else None
@@ -1178,7 +1179,8 @@ class Recorder:
                 camera = robot_camera(self._robot, np.concatenate(self._postures))
         self.camera = camera
         self.blueprint = run_blueprint(self._layout_info(), kind=self.kind, acted=self.constraints_that_acted,
-                                       camera=camera, tau_max=None if lim is None else lim.tau_max, limits=bool(span))
+                                       camera=camera, tau_max=None if lim is None else lim.tau_max,
+                                       q_bounds=None if lim is None else (lim.q_min, lim.q_max), limits=bool(span))
         rr.send_blueprint(self.blueprint, make_active=True, make_default=True, recording=rec)
 
     def summary_markdown(self) -> str:
