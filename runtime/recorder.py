@@ -581,6 +581,7 @@ class Recorder:
         self._postures: list[np.ndarray] = []  # a few rows of q per batch: the 3D view's bounding box
         self._stops: list[dict[str, Any]] = []
         self._intervention_ticks = 0
+        self._constraint_ticks = 0
         self._min_distance: tuple[float, int, int] | None = None  # (m, tick, pair code)
         self._tick_span: list[float] = []  # first tick, first sim time, last tick, last sim time
         self._static_bytes: int | None = None
@@ -1055,6 +1056,7 @@ class Recorder:
         a = b.active[:n]
         ever = a.any(axis=0)
         self._active_ticks += a.sum(axis=0)
+        self._constraint_ticks += int(np.count_nonzero(a.any(axis=1)))
         new = np.flatnonzero(ever & ~self._ever_active)
         self._ever_active |= ever
         for j in new:
@@ -1196,7 +1198,8 @@ class Recorder:
         else:
             out.append(f"- **ticks**: {n}")
         share = f" ({100 * self._intervention_ticks / n:.1f} %)" if n else ""
-        out.append(f"- **interventions**: {self._intervention_ticks} of {n} ticks with a changed command{share}")
+        out.append(f"- **interventions**: {self._constraint_ticks} of {n} ticks with a constraint active; "
+                   f"{self._intervention_ticks} with a changed command (stops included){share}")
         acted = np.flatnonzero(self._ever_active)
         out.append(f"- **constraints that acted**: {len(acted)} of {len(self.constraint_names)}")
         if not self._stops:

@@ -328,7 +328,13 @@ def summarize(path_or_data: str | Path | RecordingData) -> dict[str, Any]:
     elif n == 1 and info.get("rate_hz"):
         duration = 1.0 / float(info["rate_hz"])
 
-    interventions = {c: int(np.nansum(data.constraint(c).values > 0.5)) for c in data.constraint_names}
+    interventions: dict[str, int] = {}
+    any_active = np.zeros(n, dtype=bool)
+    for c in data.constraint_names:
+        active = data.constraint(c).values > 0.5
+        interventions[c] = int(np.count_nonzero(active))
+        if len(active) == n:
+            any_active |= active
     dist = data.safety("nearest_distance")
     min_dist = pair = min_tick = None
     finite = np.isfinite(dist.values) if len(dist) else np.zeros(0, bool)
@@ -361,7 +367,10 @@ def summarize(path_or_data: str | Path | RecordingData) -> dict[str, Any]:
         "duration_s": duration,
         "rate_hz": rate,
         "interventions": interventions,
+        # ticks where tau_safe differs from tau_cmd (a stop's braking too), and ticks where a constraint
+        # was active (what `tether deploy` counts as interventions)
         "intervention_ticks": int(np.count_nonzero(data.safety("intervention_norm").values > 0)),
+        "constraint_ticks": int(np.count_nonzero(any_active)),
         "stops": [{"category": s.category, "cause": s.cause, "reason": s.reason, "tick": s.tick, "time_s": s.time_s}
                   for s in data.stops],
         "overruns": _overrun_count(data.events),

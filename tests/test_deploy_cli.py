@@ -17,7 +17,8 @@ from tether.runtime.recording import read_recording, summarize, verify_rrd
 from tether.tools.cli import main
 
 VIOLATION_KEYS = {"position", "velocity", "torque", "torque_rate", "self_collision", "non_finite"}
-DEPLOY_KEYS = {"ticks", "rate_hz", "overruns", "tick_us", "stage_us", "interventions", "stops", "violations", "log"}
+DEPLOY_KEYS = {"ticks", "rate_hz", "overruns", "tick_us", "stage_us", "interventions", "stops", "violations", "log",
+               "log_bytes_per_tick"}
 
 
 def tether(*argv: str) -> int:

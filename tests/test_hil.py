@@ -31,7 +31,8 @@ from tether.runtime.recording import read_recording
 from tether.safety import SafetyLayer
 from tether.tools.cli import main
 
-DEPLOY_KEYS = {"ticks", "rate_hz", "overruns", "tick_us", "stage_us", "interventions", "stops", "violations", "log"}
+DEPLOY_KEYS = {"ticks", "rate_hz", "overruns", "tick_us", "stage_us", "interventions", "stops", "violations", "log",
+               "log_bytes_per_tick"}
 CAN_KEYS = {"frames_sent", "frames_received", "missed_replies", "missed_reply_fraction", "cycle_us", "bus_load"}
 
 

@@ -16,6 +16,7 @@ import pytest
 import rerun as rr
 
 from tether.runtime.recorder import (
+    FIRST_ACTIVE_PREFIX,
     LIVE_BATCH_TICKS,
     Recorder,
     _MovingJoint,
@@ -191,8 +192,15 @@ def test_series_are_one_entity_per_quantity_with_a_named_series_per_joint(panda_
 
 def test_events_text_and_stops(panda_run) -> None:
     data = read_recording(panda_run[0])
-    assert [(e.tick, e.level) for e in data.events] == [(1200, "WARN"), (1300, "ERROR"), (2000, "WARN")]
-    assert data.events[1].text == "fault: motor 3 stale"
+    logged = [e for e in data.events if not e.text.startswith(FIRST_ACTIVE_PREFIX)]
+    # a stop's level follows from it: category 0 (torque off at once) is an error
+    assert [(e.tick, e.level) for e in logged] == [(1200, "WARN"), (1300, "ERROR"), (2000, "ERROR")]
+    assert logged[1].text == "fault: motor 3 stale"
+    # and the recorder adds one INFO event per constraint, at the tick it first became active
+    first = {e.text.split(": ", 1)[1]: (e.tick, e.level) for e in data.events if e.text.startswith(FIRST_ACTIVE_PREFIX)}
+    active = panda_run[1]["active"]
+    assert first == {c: (int(np.argmax(active[:, k])), "INFO") for k, c in enumerate(CONSTRAINTS)
+                     if active[:, k].any()}
     assert [(s.category, s.reason, s.tick) for s in data.stops] == [
         (2, "policy raised ValueError('boom')", 1200), (0, "watchdog: 20 commands late", 2000)]
     assert math.isclose(data.stops[0].time_s, 1.2)
@@ -208,8 +216,10 @@ def test_summarize_numbers(panda_run) -> None:
     assert s["interventions"] == expected
     assert s["interventions"]["position:panda_joint4:upper"] == 120
     assert s["stops"] == [
-        {"category": 2, "reason": "policy raised ValueError('boom')", "tick": 1200, "time_s": pytest.approx(1.2)},
-        {"category": 0, "reason": "watchdog: 20 commands late", "tick": 2000, "time_s": pytest.approx(2.0)},
+        {"category": 2, "cause": None, "reason": "policy raised ValueError('boom')", "tick": 1200,
+         "time_s": pytest.approx(1.2)},
+        {"category": 0, "cause": None, "reason": "watchdog: 20 commands late", "tick": 2000,
+         "time_s": pytest.approx(2.0)},
     ]
     assert s["min_collision_distance_m"] == pytest.approx(0.0123)
     assert s["min_collision_tick"] == 1820 and s["min_collision_pair"] == "panda_link5~panda_hand"
@@ -219,7 +229,8 @@ def test_summarize_numbers(panda_run) -> None:
                                         "p99": pytest.approx(np.percentile(x, 99)), "max": pytest.approx(x.max())}
     total = run["stages"].sum(axis=1)
     assert s["tick_us"]["p99"] == pytest.approx(np.percentile(total, 99))
-    assert s["events"]["by_level"] == {"WARN": 2, "ERROR": 1} and s["complete"] is True
+    firsts = sum(1 for k in range(len(CONSTRAINTS)) if run["active"][:, k].any())
+    assert s["events"]["by_level"] == {"WARN": 1, "ERROR": 2, "INFO": firsts} and s["complete"] is True
     json.dumps(s)  # the CLI prints it as JSON
 
 
@@ -230,7 +241,8 @@ def test_run_info_and_blueprint_are_in_the_file(panda_run) -> None:
     assert data.info["stages"] == list(STAGES)
     from rerun.chunk import RrdReader
 
-    assert len(RrdReader(panda_run[0]).blueprints()) == 1  # the default blueprint travels with the file
+    # the layout while running, and the one built at close from what the run did (the viewer shows the last)
+    assert len(RrdReader(panda_run[0]).blueprints()) == 2
 
 
 def test_robot_geometry_and_joint_transforms(panda_run) -> None:

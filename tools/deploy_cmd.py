@@ -455,7 +455,7 @@ def print_summary(s: RunSummary, realtime: bool, log_bytes_per_tick: float | Non
     print("stages: " + "; ".join(f"{k} p50 {v['p50']:.0f} / p99 {v['p99']:.0f} us" for k, v in s.stage_us.items()))
     inter = {k: v for k, v in s.interventions.items() if k != "total"}
     top = sorted(inter.items(), key=lambda kv: -kv[1])[:6]
-    print(f"interventions: {s.interventions['total']} of {s.ticks} ticks"
+    print(f"interventions: {s.interventions['total']} of {s.ticks} ticks with a constraint active"
           + (": " + ", ".join(f"{k} {v}" for k, v in top) + (" ..." if len(inter) > len(top) else "") if top else ""))
     if s.stops:
         for st, t in zip(s.stops, s.stop_times_s, strict=True):

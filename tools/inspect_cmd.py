@@ -139,8 +139,8 @@ def print_summary(s: dict[str, Any]) -> None:
     for stage, p in s["stage_us"].items():
         print(f"  {stage:<8} {_us(p)}")
     active = sorted(((k, v) for k, v in s["interventions"].items() if v), key=lambda kv: -kv[1])
-    print(f"interventions: {s['intervention_ticks']} ticks with a changed command; "
-          f"{len(active)} constraint(s) active")
+    print(f"interventions: {s['constraint_ticks']} of {s['ticks']} ticks with a constraint active "
+          f"({len(active)} constraint(s)); {s['intervention_ticks']} ticks with a changed command (stops included)")
     for name, n in active:
         print(f"  {name:<48} {n:>7} ticks")
     if s["stops"]:
