@@ -103,6 +103,27 @@ def _weights(d: Path) -> dict[str, np.ndarray]:
     return safetensors.numpy.load_file(str(d / "policy.safetensors"))
 
 
+def check_training_recording(rrd: Path, summary: dict, evals: list[dict], capsys) -> None:
+    """The training recording's layout (curves on the step timeline) and what `tether inspect` says of it."""
+    from tether.runtime.layouts import read_blueprint
+
+    views = {v.name: v for v in read_blueprint(rrd)}
+    assert views["return (episodes, evaluation mean)"].entities == ["/train/return", "/eval/mean_return"]
+    assert views["success rate (evaluation)"].entities == ["/eval/success_rate", "/train/success"]
+    assert views["losses"].entities == ["/train/loss/**"] and views["steps/s"].entities == ["/train/steps_per_s"]
+    assert {v.origin for v in views.values() if v.kind == "TextDocument"} == {"/meta/summary", "/meta/run_info"}
+    assert tether("inspect", str(rrd), "--json") == 0
+    s = json.loads(capsys.readouterr().out)
+    best = max(evals, key=lambda e: (float(e["success_rate"]), float(e["mean_return"])))
+    assert s["kind"] == "training" and s["complete"] and s["steps"] == summary["steps"] == 300
+    assert s["best_eval"]["step"] == int(best["step"]) and s["last_eval"]["step"] == 300
+    assert s["last_eval"]["mean_return"] == pytest.approx(float(evals[-1]["mean_return"]))
+    assert s["wall_s"] == pytest.approx(summary["wall_s"], rel=0.05)
+    assert tether("inspect", str(rrd)) == 0
+    out = capsys.readouterr().out
+    assert "training run, 300 steps" in out and "best evaluation: step" in out and "wall time" in out
+
+
 @pytest.mark.timeout(300)
 def test_train_end_to_end_and_resume_continues_exactly(tmp_path, capsys) -> None:
     straight = tmp_path / "straight"
@@ -124,8 +145,10 @@ def test_train_end_to_end_and_resume_continues_exactly(tmp_path, capsys) -> None
     assert {"/train/return", "/eval/success_rate", "/eval/mean_return"} <= set(curves)
     assert curves["/eval/mean_return"][0].tolist() == [100, 200, 300]
     assert np.allclose(curves["/train/return"][1], [float(e["return"]) for e in episodes])
+    assert np.allclose(curves["/train/success"][1], [e["success"] == "True" for e in episodes])
     art = load_artifact(straight, expect_robot="panda", expect_rate_hz=100.0)
     assert art.algorithm == "td3" and art.manifest["extra"]["task"]["shielded"] is True
+    check_training_recording(straight / "training.rrd", summary, evals, capsys)
 
     # interrupt at an episode boundary, resume to the same total: the very same weights
     boundary = max(int(e["step"]) for e in episodes if int(e["step"]) <= 200)
