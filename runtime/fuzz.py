@@ -197,7 +197,8 @@ def safe_start_state(robot: Robot, layer: SafetyLayer, rng: np.random.Generator,
 def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: float = 500.0,
                  seed: int = 0, physics_dt: float = 0.001, config: SafetyConfig | None = None,
                  episode_ticks: int | None = None, stops_at: Mapping[int, int] | None = None,
-                 baseline: Callable[[], _Filter] | None = None) -> FuzzResult:
+                 baseline: Callable[[], _Filter] | None = None,
+                 on_tick: Callable[..., None] | None = None) -> FuzzResult:
     """Run ``ticks`` control ticks of ``attack`` against a SafetyLayer on ``robot``'s twin.
 
     ``stops_at``: {tick: category}: an operator stop of that category just before that tick's
@@ -208,6 +209,9 @@ def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: 
     ``baseline``: a factory of another filter (``f(q, dq, tau_cmd)``, a fresh one each episode) that
     is timed on the same states, before or after the layer on alternate ticks so that neither always
     finds the caches the other warmed; its output is not used (benchmarks' same-run reference).
+
+    ``on_tick(tick, now, q, dq, cmd, out, attack, episode, filter_ns)``: called after each tick's ``filter``
+    (``tether fuzz --log`` records the campaign with it: :mod:`tether.runtime.fuzz_recording`).
     """
     if attack not in (*ATTACKS, "all"):
         raise ValueError(f"unknown attack '{attack}' (choose from {', '.join((*ATTACKS, 'all'))})")
@@ -261,6 +265,8 @@ def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: 
         if other is not None and not baseline_first:
             baseline_ns[tick] = _elapsed_ns(other, q, dq, cmd)
         rep = out.report
+        if on_tick is not None:
+            on_tick(tick, now, q, dq, cmd, out, gen.kind, res.episodes, filter_ns[tick])
         if rep.mode != "pass":
             res.interventions += 1
             acted[tick] = True

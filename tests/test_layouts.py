@@ -199,3 +199,20 @@ def test_inspect_json_into_a_closed_pipe_exits_cleanly(deploy_run) -> None:
         os.close(write_end)
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr and "BrokenPipe" not in proc.stderr
+
+
+def test_fuzz_log_records_the_campaign_in_the_fuzz_layout(tmp_path) -> None:
+    path = tmp_path / "fuzz.rrd"
+    code, res = tether_json("fuzz", "--robot", "panda", "--attack", "all", "--ticks", "1000", "--log", str(path))
+    assert code == 0 and res["log"] == str(path) and 100 < res["log_bytes_per_tick"] <= 1024
+    data = read_recording(path)
+    assert len(data.ticks) == 1000 and data.info["kind"] == "fuzz"
+    episodes = [e.text for e in data.events if e.text.startswith("episode ")]
+    assert episodes == [f"episode {k + 1}: attack {a}" for k, a in
+                        enumerate(("random", "bang-bang", "limits", "collision", "nan"))]
+    assert len(data.stops) == res["stops"] and all(s.cause for s in data.stops)
+    assert sorted(s.cause for s in data.stops) == sorted(c for c, n in res["stops_by_cause"].items()
+                                                         for _ in range(n))
+    views = read_blueprint(path)
+    assert [v.name for v in views if v.kind == "3D"] == ["panda (fuzz)"]
+    assert any(v.entities == ["/safety/nearest_distance", DISTANCE_LIMITS_ENTITY] for v in views)

@@ -21,6 +21,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--stop-every", type=int, default=0, metavar="TICKS",
                    help="also an operator stop every TICKS ticks while the attack drives the arm, categories "
                         "1 and 2 in turn (reset once it has ended, and the attack goes on); default: none")
+    p.add_argument("--log", metavar="PATH.rrd", help="record the campaign to a Rerun recording (fuzz layout: "
+                                                     "each episode's attack and every stop as events)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
 
@@ -43,6 +45,11 @@ def run(args: argparse.Namespace) -> int:
     steps = round(1.0 / args.rate / args.physics_dt)
     if abs(steps * args.physics_dt - 1.0 / args.rate) > 1e-9:
         raise CommandError(f"--physics-dt {args.physics_dt:g} s does not divide the period {1.0 / args.rate:g} s")
+    log_path = None
+    if args.log:
+        from tether.tools.deploy_cmd import check_log_path
+
+        log_path = check_log_path(args.log)
     robot = load(args.robot)
     config = SafetyConfig.from_toml(args.safety_config) if args.safety_config else None
     if not args.json:
@@ -51,9 +58,29 @@ def run(args: argparse.Namespace) -> int:
     if args.stop_every:
         ticks = range(args.stop_every, args.ticks, args.stop_every)
         stops = {t: 1 + (n % 2) for n, t in enumerate(ticks)}
-    res = run_campaign(robot, args.attack, ticks=args.ticks, rate_hz=args.rate, seed=args.seed,
-                       physics_dt=args.physics_dt, config=config, stops_at=stops)
+    rec = on_tick = None
+    if log_path is not None:
+        from tether.runtime.fuzz_recording import fuzz_recorder
+        from tether.safety import SafetyConfig as _Config
+
+        cfg = config or _Config()
+        try:
+            rec, on_tick = fuzz_recorder(robot, log_path, rate_hz=args.rate, attack=args.attack, seed=args.seed,
+                                         collision_distances={
+                                             "collision_influence_distance_m": cfg.collision_influence_distance,
+                                             "collision_min_distance_m": cfg.collision_min_distance})
+        except (OSError, RuntimeError, ValueError) as exc:
+            raise CommandError(str(exc)) from None
+    try:
+        res = run_campaign(robot, args.attack, ticks=args.ticks, rate_hz=args.rate, seed=args.seed,
+                           physics_dt=args.physics_dt, config=config, stops_at=stops, on_tick=on_tick)
+    finally:
+        if rec is not None:
+            rec.close()
     d = res.as_dict()
+    if rec is not None:
+        d["log"] = str(log_path)
+        d["log_bytes_per_tick"] = rec.log_bytes_per_tick
     if args.json:
         emit_json(d)
     else:
@@ -68,4 +95,6 @@ def run(args: argparse.Namespace) -> int:
               f"velocity {m['velocity_fraction']:.3f} of v_max, "
               f"torque {m['torque_fraction']:.3f} of tau_max, collision {m['collision_distance_m'] * 1e3:.1f} mm")
         print("OK: no violation" if res.total_violations == 0 else "FAILED: the guarantee was violated")
+        if rec is not None:
+            print(f"recording: {log_path}\n  open it: tether inspect {log_path} --web   (or --open)")
     return EXIT_OK if res.total_violations == 0 else EXIT_FAILED
