@@ -70,6 +70,8 @@ log = logging.getLogger(__name__)
 
 APPLICATION_ID = "tether"
 STAGES: tuple[str, ...] = ("read", "policy", "safety", "write", "record")
+#: rows of a batch per slack-time piece of the closing summary's bookkeeping
+NOTE_ROWS = 1000
 #: ticks per column batch with a live viewer, and seconds of ticks per batch for a file only
 LIVE_BATCH_TICKS = 1000
 FILE_BATCH_S = 8.0
@@ -467,6 +469,27 @@ def _write_tick(rows: np.ndarray, active: np.ndarray, i: int, tick: float, sim_s
     return True
 
 
+@numba.njit(cache=True, nogil=True)
+def _activity_stats(active: np.ndarray, lo: int, hi: int, counts: np.ndarray, first_row: np.ndarray) -> int:
+    """One pass over rows ``lo:hi`` of a batch's activity: adds each constraint's active rows to
+    ``counts``, sets ``first_row`` (-1: not active in these rows) and returns the rows with any
+    constraint active."""
+    nc = active.shape[1]
+    first_row[:] = -1
+    rows_any = 0
+    for i in range(lo, hi):
+        row_any = False
+        for j in range(nc):
+            if active[i, j]:
+                counts[j] += 1
+                row_any = True
+                if first_row[j] < 0:
+                    first_row[j] = i
+        if row_any:
+            rows_any += 1
+    return rows_any
+
+
 # --------------------------------------------------------------------------- recorder
 
 
@@ -578,6 +601,9 @@ class Recorder:
         self._ever_active = np.zeros(nc, dtype=bool)
         self._active_ticks = np.zeros(nc, dtype=np.int64)
         self._first_active_tick = np.full(nc, -1, dtype=np.int64)
+        self._first_row = np.full(nc, -1, dtype=np.int64)
+        # compiled (or loaded from numba's cache) now, not in the first batch's slack-time send
+        _activity_stats(np.zeros((1, nc), dtype=bool), 0, 1, np.zeros(nc, dtype=np.int64), self._first_row)
         self._postures: list[np.ndarray] = []  # a few rows of q per batch: the 3D view's bounding box
         self._stops: list[dict[str, Any]] = []
         self._intervention_ticks = 0
@@ -1047,23 +1073,29 @@ class Recorder:
             self._rec.send_columns(ent, indexes=_time_columns(b.tick[rows], b.sim[rows]),
                                    columns=[_scalar_rows(values, self._unit_offsets)])
         any_changed = changed.any(axis=0)
-        return [functools.partial(self._note_batch, b, n),
+        # the bookkeeping for the closing summary in pieces of NOTE_ROWS rows (a full batch in one
+        # piece is a stall of ~0.4 ms in the loop's slack on the dev machine)
+        notes = [functools.partial(self._note_rows, b, lo, min(n, lo + NOTE_ROWS)) for lo in range(0, n, NOTE_ROWS)]
+        return [*notes, functools.partial(self._note_batch, b, n),
                 *(functools.partial(send, ent, cols) for ent, cols in self._activity_groups if any_changed[cols].any())]
 
-    def _note_batch(self, b: _Buffers, n: int) -> None:
-        """What the closing summary and layout need from a batch, and an event for each constraint
+    def _note_rows(self, b: _Buffers, lo: int, hi: int) -> None:
+        """Rows ``lo:hi`` of a batch into the run's activity counts, and an event for each constraint
         active for the first time in the run (at the tick it became active)."""
-        a = b.active[:n]
-        ever = a.any(axis=0)
-        self._active_ticks += a.sum(axis=0)
-        self._constraint_ticks += int(np.count_nonzero(a.any(axis=1)))
+        first = self._first_row
+        self._constraint_ticks += _activity_stats(b.active, lo, hi, self._active_ticks, first)
+        ever = first >= 0
         new = np.flatnonzero(ever & ~self._ever_active)
         self._ever_active |= ever
         for j in new:
-            row = int(np.argmax(a[:, j]))
+            row = int(first[j])
             tick = int(b.tick[row])
             self._first_active_tick[j] = tick
             self.event(tick, float(b.sim[row]), "INFO", f"{FIRST_ACTIVE_PREFIX}: {self.constraint_names[j]}")
+
+    def _note_batch(self, b: _Buffers, n: int) -> None:
+        """A batch's interventions, closest approach, a few postures and its tick span, for the
+        closing summary and layout."""
         norm, dist, pair = b.safety[:n, 0], b.safety[:n, 1], b.safety[:n, 2]
         self._intervention_ticks += int(np.count_nonzero(norm > 0))
         finite = np.isfinite(dist)
