@@ -406,13 +406,60 @@ def verify_rrd(path: str | Path, timeout_s: float = 120.0) -> VerifyResult:
     return VerifyResult(proc.returncode == 0, message)
 
 
-def open_viewer(path: str | Path, *, web: bool = False, port: int = 9876, web_port: int = 9090) -> subprocess.Popen:
-    """Open a recording in the native viewer, or serve it to a browser (``web``) on 127.0.0.1 only.
+def open_viewer(path: str | Path | None, *, web: bool = False, port: int = 9876,
+                web_port: int = 9090) -> subprocess.Popen:
+    """Open a recording in the native viewer, or start the web viewer's server (``web``) on 127.0.0.1 only.
 
     For ``web`` the page is at ``http://127.0.0.1:{web_port}``; the returned process serves it until
-    terminated.
+    terminated. Pass ``path=None`` with ``web`` and let the page load the file from a
+    :class:`RecordingFileServer`: rerun 0.41's server spins a core for as long as it holds a file it
+    loaded itself (its receive loop polls with ``yield_now``, rerun PR #10944), and idles without one.
     """
-    cmd = [*rerun_executable(), str(path), "--bind", "127.0.0.1", "--port", str(port)]
+    cmd = [*rerun_executable(), *([str(path)] if path is not None else []), "--bind", "127.0.0.1",
+           "--port", str(port)]
     if web:
         cmd += ["--serve-web", "--web-viewer-port", str(web_port)]
     return subprocess.Popen(cmd, env=rerun_env(), stdin=subprocess.DEVNULL, start_new_session=not web)
+
+
+class RecordingFileServer:
+    """One .rrd served over HTTP on 127.0.0.1 (a free port), for the web viewer's ``?url=`` to load.
+
+    Only that file, at ``/<its name>``; with ``Access-Control-Allow-Origin`` for the viewer's page
+    (served from another port). :meth:`close` stops it.
+    """
+
+    def __init__(self, path: str | Path, host: str = "127.0.0.1") -> None:
+        import http.server
+        import threading
+        import urllib.parse
+
+        self.path = Path(path).resolve()
+        file_path, name = self.path, urllib.parse.quote(self.path.name)
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            def do_GET(self) -> None:  # noqa: N802 - the stdlib's name
+                if self.path.split("?", 1)[0] != f"/{name}":
+                    self.send_error(404)
+                    return
+                size = file_path.stat().st_size
+                self.send_response(200)
+                self.send_header("Content-Type", "application/octet-stream")
+                self.send_header("Content-Length", str(size))
+                self.send_header("Access-Control-Allow-Origin", "*")
+                self.end_headers()
+                with file_path.open("rb") as f:
+                    while chunk := f.read(1 << 20):
+                        self.wfile.write(chunk)
+
+            def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - the stdlib's signature
+                pass
+
+        self._server = http.server.ThreadingHTTPServer((host, 0), Handler)
+        self.url = f"http://{host}:{self._server.server_address[1]}/{name}"
+        self._thread = threading.Thread(target=self._server.serve_forever, name="tether-rrd-http", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        self._server.shutdown()
+        self._server.server_close()

@@ -9,6 +9,9 @@ import socket
 import subprocess
 import sys
 import time
+import urllib.error
+import urllib.parse
+import urllib.request
 from pathlib import Path
 
 import pytest
@@ -184,10 +187,21 @@ def test_inspect_web_serves_on_loopback_only(tmp_path, capsys) -> None:
         listening = subprocess.run(["ss", "-ltnH"], capture_output=True, text=True, check=False).stdout
         ours = [ln.split()[3] for ln in listening.splitlines() if ln.split()[3].endswith((f":{web}", f":{grpc}"))]
         assert ours and all(addr.startswith("127.0.0.1:") for addr in ours), ours
+        # the page loads the file over HTTP from tether itself (the viewer's server then holds no
+        # file: with one it spins a core), on loopback, with CORS for the page's origin
+        line = ""
+        while f"open http://127.0.0.1:{web}/?url=" not in line:
+            line = proc.stderr.readline()
+            assert line, "no 'open ...' line"
+        file_url = urllib.parse.unquote(line.split("?url=", 1)[1].split()[0])
+        assert file_url.startswith("http://127.0.0.1:") and file_url.endswith("/hold.rrd")
+        with urllib.request.urlopen(file_url, timeout=10) as resp:
+            assert resp.headers["Access-Control-Allow-Origin"] == "*" and resp.read() == log.read_bytes()
+        with pytest.raises(urllib.error.HTTPError):
+            urllib.request.urlopen(file_url.rsplit("/", 1)[0] + "/etc/passwd", timeout=10)
     finally:
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=30)
-    assert f"open http://127.0.0.1:{web}/?url=" in err
+        proc.communicate(timeout=30)
 
 
 def test_fuzz_with_operator_stops(capsys) -> None:

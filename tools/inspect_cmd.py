@@ -95,22 +95,26 @@ def _open(path: Path, port: int) -> int:
 
 
 def _serve_web(path: Path, port: int, web_port: int) -> int:
-    from tether.runtime.recording import open_viewer
+    from tether.runtime.recording import RecordingFileServer, open_viewer
 
-    url = urllib.parse.quote(f"rerun+http://127.0.0.1:{port}/proxy", safe="")
     # Ctrl-C and SIGTERM stop the server even where SIGINT came in ignored (a job started with '&'
     # by a script ignores it, and Python then never raises KeyboardInterrupt).
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, signal.default_int_handler)
-    proc = open_viewer(path, web=True, port=port, web_port=web_port)
+    # The page loads the file over HTTP from this process, not from the viewer's gRPC server: that
+    # server spins a core for as long as it holds a file (see open_viewer), and idles without one.
+    files = RecordingFileServer(path)
+    proc = open_viewer(None, web=True, port=port, web_port=web_port)
     # However this process ends (Ctrl-C at any point, an error), the server goes with it: a viewer
     # left behind would keep the ports, and the terminal's pipes, open.
     try:
+        url = urllib.parse.quote(files.url, safe="")
         info(f"serving {path}: open http://127.0.0.1:{web_port}/?url={url}  (Ctrl-C stops)")
         code = proc.wait()
     except KeyboardInterrupt:
         return EXIT_OK
     finally:
+        files.close()
         if proc.poll() is None:
             proc.terminate()
             try:

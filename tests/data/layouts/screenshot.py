@@ -17,6 +17,7 @@ import asyncio
 import base64
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -24,7 +25,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import urllib.parse
 import urllib.request
 from pathlib import Path
 
@@ -57,13 +57,22 @@ def main() -> int:
     args = ap.parse_args()
     grpc, web, devtools = free_port(), free_port(), free_port()
     tether = shutil.which("tether", path=str(Path(sys.executable).parent)) or "tether"
+    errlog = tempfile.NamedTemporaryFile(prefix="tether-inspect-", suffix=".log", delete=False)  # noqa: SIM115
     server = subprocess.Popen([tether, "inspect", str(args.rrd), "--web", "--port", str(grpc), "--web-port", str(web)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+                              stdout=subprocess.DEVNULL, stderr=errlog, start_new_session=True)
     profile = tempfile.mkdtemp(prefix="tether-chromium-")
     browser = None
     try:
-        time.sleep(3.0)
-        url = f"http://127.0.0.1:{web}/?url=" + urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc}/proxy", safe="")
+        url = None  # the page `tether inspect --web` says to open
+        deadline = time.monotonic() + 120
+        while url is None and time.monotonic() < deadline and server.poll() is None:
+            found = re.search(r"open (http://127\.0\.0\.1:\d+/\?url=\S+)", Path(errlog.name).read_text())
+            url = found.group(1) if found else None
+            time.sleep(0.5)
+        if url is None:
+            print("tether inspect --web did not say where to open it", file=sys.stderr)
+            return 1
+        time.sleep(2.0)  # the viewer's server starts after the line is printed
         browser = subprocess.Popen(
             ["chromium", "--headless=new", "--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader",
              "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist", f"--window-size={args.size}",
@@ -99,6 +108,8 @@ def main() -> int:
                 except subprocess.TimeoutExpired:
                     os.killpg(proc.pid, signal.SIGKILL)
         shutil.rmtree(profile, ignore_errors=True)
+        errlog.close()
+        os.unlink(errlog.name)
 
 
 if __name__ == "__main__":

@@ -2,9 +2,9 @@
 
     python tests/data/layouts/serve_idle_cpu.py RUN.rrd [--settle-s 20] [--measure-s 30]
 
-Starts the server, waits ``--settle-s`` (it loads the file), then reads the rerun process's CPU
-time (utime + stime from /proc) over ``--measure-s`` and prints one JSON object: the share of one
-core it used. Ends the server by its pid.
+Starts the server, waits ``--settle-s``, then reads the CPU time (utime + stime from /proc) of the
+rerun process and of ``tether inspect`` itself (it serves the file to the page) over ``--measure-s``
+and prints one JSON object: the share of one core each used. Ends the server by its pid.
 """
 
 from __future__ import annotations
@@ -57,11 +57,12 @@ def main() -> int:
     try:
         time.sleep(args.settle_s)
         (viewer,) = children(server.pid)
-        c0, t0 = cpu_s(viewer), time.monotonic()
+        c0, i0, t0 = cpu_s(viewer), cpu_s(server.pid), time.monotonic()
         time.sleep(args.measure_s)
-        share = (cpu_s(viewer) - c0) / (time.monotonic() - t0)
+        wall = time.monotonic() - t0
         print(json.dumps({"rrd": str(args.rrd), "settle_s": args.settle_s, "measure_s": args.measure_s,
-                          "server_cpu_core_fraction": round(share, 4)}))
+                          "server_cpu_core_fraction": round((cpu_s(viewer) - c0) / wall, 4),
+                          "inspect_process_cpu_core_fraction": round((cpu_s(server.pid) - i0) / wall, 4)}))
         return 0
     finally:
         os.killpg(server.pid, signal.SIGTERM)
