@@ -740,6 +740,8 @@ class ControlLoop:
             event(*e)
         if rec is not None and unknown_names:
             rec.event(n - 1, stamp, "WARN", f"constraint names not in the recording's list: {sorted(unknown_names)}")
+        if rec is not None and mon is not None:
+            rec.violation_events(mon.first, mon.counts, self.rate_hz)
         for kind, c in events.items():
             if c > MAX_EVENTS_PER_KIND and rec is not None:
                 rec.event(n - 1, stamp, "WARN", format_unlogged_events(c - MAX_EVENTS_PER_KIND, kind))

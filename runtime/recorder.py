@@ -93,6 +93,7 @@ STOP_EVENT_RE = re.compile(r"^stop category=(\d+)(?: cause=([\w-]+))?: (.*)$", r
 ORDINARY_STOP_CAUSES = frozenset({"user"})
 #: events of a constraint's first activity in a run (the rest of its activity is in /safety/active/<kind>)
 FIRST_ACTIVE_PREFIX = "constraint first active"
+VIOLATION_PREFIX = "violation"
 OVERRUN_PREFIX = "overrun"
 # past MAX_EVENTS_PER_KIND events of a kind the loop logs one line with the count of the rest
 _UNLOGGED_FORMAT = "{n} more {kind} events not logged one by one"
@@ -930,6 +931,15 @@ class Recorder:
             return
         self._rec.send_columns(EVENTS_ENTITY, indexes=_time_columns([int(tick)], [float(sim_time_s)]),
                                columns=rr.TextLog.columns(text=[str(text)], level=[str(level).upper()]))
+
+    def violation_events(self, first: Mapping[str, str], counts: Mapping[str, int], rate_hz: float) -> None:
+        """An ERROR event per kind of guarantee violation a monitor saw (``first``: kind -> where it
+        was first seen, ``tick N: ...``), at that tick."""
+        for kind, where in first.items():
+            m = re.match(r"tick (\d+)", where)
+            tick = int(m.group(1)) if m else max(self._rows_total - 1, 0)
+            self.event(tick, tick / rate_hz, "ERROR",
+                       f"{VIOLATION_PREFIX}: {kind} on {counts.get(kind, 0)} check(s), first at {where}")
 
     def stop_event(self, tick: int, sim_time_s: float, category: int, reason: str, level: str | None = None,
                    cause: str | None = None) -> None:

@@ -216,3 +216,30 @@ def test_fuzz_log_records_the_campaign_in_the_fuzz_layout(tmp_path) -> None:
     views = read_blueprint(path)
     assert [v.name for v in views if v.kind == "3D"] == ["panda (fuzz)"]
     assert any(v.entities == ["/safety/nearest_distance", DISTANCE_LIMITS_ENTITY] for v in views)
+
+
+def test_a_violation_the_monitor_saw_is_an_error_event_at_its_tick(panda, tmp_path) -> None:
+    from tether.runtime.loop import constraint_names
+    from tether.runtime.monitor import ViolationMonitor
+    from tether.runtime.recorder import VIOLATION_PREFIX, Recorder
+    from tether.safety import SafetyLayer
+
+    mon = ViolationMonitor.for_layer(SafetyLayer(panda, dt=0.002))
+    zero = np.zeros(7)
+    for tick in range(10):
+        mon.check_command(zero, tick)
+    over = zero.copy()
+    over[3] = 2 * panda.limits.tau_max[3]
+    mon.check_command(over, 10)  # past tau_max: a guarantee violated
+    assert mon.counts["torque"] == 1
+    path = tmp_path / "v.rrd"
+    rec = Recorder(panda, rate_hz=500, constraint_names=constraint_names(panda), path=path, log_robot=False)
+    for tick in range(12):
+        rec.append(tick, tick * 0.002, zero, zero, zero, zero, None, 0.0, None, None, (1.0,) * 5)
+    rec.violation_events(mon.first, mon.counts, 500.0)
+    rec.close()
+    events = {e.text.split(" on ", 1)[0]: e for e in read_recording(path).events
+              if e.text.startswith(VIOLATION_PREFIX)}
+    assert set(events) == {f"{VIOLATION_PREFIX}: {k}" for k, n in mon.counts.items() if n}  # torque, its rate too
+    torque = events[f"{VIOLATION_PREFIX}: torque"]
+    assert torque.level == "ERROR" and torque.tick == 10 and mon.first["torque"] in torque.text
