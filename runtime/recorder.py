@@ -26,6 +26,12 @@ Why the design is what it is (rerun-sdk 0.41, measured on the 2-core dev machine
   each joint ourselves on ``/transforms/<joint>`` (``Transform3D`` with ``parent_frame`` = parent link,
   ``child_frame`` = child link): static for fixed/locked joints, temporal for moving ones, so no frame
   has two sources and nothing static shadows a temporal transform.
+- The layout (:mod:`tether.runtime.layouts`) is sent twice: with the sinks (every constraint kind,
+  the camera on the home posture: what a live viewer or a file cut off before close shows) and at
+  close, built from the run (only the constraints that acted, the camera on where the arm went), with
+  the limit lines and the summary document. The per-batch bookkeeping for it runs in the send jobs,
+  in pieces, never in ``append``. ``log_bytes_per_tick`` is the file's growth past its static part
+  (meshes, run info, first layout) per tick, measured before the closing layout is written.
 - Analytics: 0.41 has no ``RERUN_ANALYTICS=0``. The viewer *and* the CLI (even ``rerun rrd verify``)
   read ``$XDG_CONFIG_HOME/rerun/analytics.json``; when it is missing they print a disclaimer and write it
   with ``analytics_enabled: true`` (the ``CI`` env var stops sending but the file is still written).
