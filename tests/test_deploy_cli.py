@@ -110,7 +110,7 @@ def test_deploy_human_output_says_how_to_open_the_recording(tmp_path, monkeypatc
     logs = list((tmp_path / "runs").glob("double_pendulum-hold-*.rrd"))
     assert len(logs) == 1
     assert "interventions: 0 of 250 ticks" in out.out and "stops: none" in out.out
-    assert f"tether inspect {Path('runs') / logs[0].name} --open" in out.out
+    assert f"tether inspect {Path('runs') / logs[0].name} --web" in out.out
     assert "running" in out.err  # progress goes to stderr
 
 
