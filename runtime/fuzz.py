@@ -340,7 +340,8 @@ def safe_start_state(robot: Robot, layer: SafetyLayer, rng: np.random.Generator,
 def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: float = 500.0,
                  seed: int = 0, physics_dt: float = 0.001, config: SafetyConfig | None = None,
                  episode_ticks: int | None = None, stops_at: Mapping[int, int] | None = None,
-                 baseline: Callable[[], _Filter] | None = None) -> FuzzResult:
+                 baseline: Callable[[], _Filter] | None = None,
+                 on_tick: Callable[..., None] | None = None) -> FuzzResult:
     """Run ``ticks`` control ticks of ``attack`` against a SafetyLayer on ``robot``'s twin.
 
     ``stops_at``: {tick: category}: an operator stop of that category just before that tick's
@@ -351,6 +352,9 @@ def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: 
     ``baseline``: a factory of another filter (``f(q, dq, tau_cmd)``, a fresh one each episode) that
     is timed on the same states, before or after the layer on alternate ticks so that neither always
     finds the caches the other warmed; its output is not used (benchmarks' same-run reference).
+
+    ``on_tick(tick, now, q, dq, cmd, out, attack, episode, filter_ns)``: called after each tick's ``filter``
+    (``tether fuzz --log`` records the campaign with it: :mod:`tether.runtime.fuzz_recording`).
     """
     if attack not in (*ATTACKS, "all"):
         raise ValueError(f"unknown attack '{attack}' (choose from {', '.join((*ATTACKS, 'all'))})")
@@ -395,11 +399,16 @@ def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: 
         if stops_at and tick in stops_at:
             layer.stop(stops_at[tick], f"fuzz: operator stop at tick {tick}", now=now)
         timed.tick = tick  # type: ignore[union-attr]
-        rep = tick_.run(tick, now).report
+        out = tick_.run(tick, now)
+        rep = out.report
         book.check(tick_, tick)
         filter_ns[tick] = timed.filter_ns  # type: ignore[union-attr]
         if baseline is not None:
             baseline_ns[tick] = timed.baseline_ns  # type: ignore[union-attr]
+        if on_tick is not None:
+            state = tick_.state
+            on_tick(tick, now, state.q, state.dq, tick_.tau_cmd, out, attacker.attack.kind,  # type: ignore[union-attr]
+                    res.episodes, filter_ns[tick])
         if rep.mode != "pass":
             res.interventions += 1
             acted[tick] = True

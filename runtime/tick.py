@@ -299,7 +299,7 @@ class Bookkeeping:
             self.stops.append({"category": st.category, "reason": st.reason, "tick": k})
             self.stop_times.append(tick.now)
             if rec is not None:
-                rec.stop_event(k, tick.stamp, st.category, st.reason)
+                rec.stop_event(k, tick.stamp, st.category, st.reason, cause=st.cause)
             self._last_stop = st
         active = rep.active
         mask = self._active_mask(active) if active else None

@@ -22,7 +22,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("inspect", help="summarize a recording (.rrd) or open it in the Rerun viewer",
                        description="Read a tether recording back and print its summary: duration, ticks, rate, "
                                    "interventions per constraint, stops, closest collision approach, timing.")
-    p.add_argument("path", help="a recording written by `tether deploy` (.rrd)")
+    p.add_argument("path", help="a recording written by `tether deploy`, `tether hil` or `tether fuzz --log`, "
+                                "or a training run's training.rrd")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     view = p.add_mutually_exclusive_group()
     view.add_argument("--open", action="store_true", help="open the recording in the native Rerun viewer")
@@ -48,14 +49,29 @@ def load_summary(path: Path) -> dict[str, Any]:
     return s
 
 
+def load_training_summary(path: Path) -> dict[str, Any] | None:
+    """The summary of a training recording, or None where ``path`` is not one."""
+    from tether.policies.training import is_training_recording, summarize_training
+
+    if not path.is_file():
+        return None
+    try:
+        return summarize_training(path) if is_training_recording(path) else None
+    except (ValueError, OSError, RuntimeError):
+        return None  # load_summary says what is wrong with the file
+
+
 def run_inspect(args: argparse.Namespace) -> int:
     path = Path(args.path)
     for flag in ("port", "web_port"):
         if not 1 <= getattr(args, flag) <= 65535:
             raise CommandError(f"--{flag.replace('_', '-')} must be a TCP port (1-65535)")
-    s = load_summary(path)
+    training = load_training_summary(path)
+    s = training if training is not None else load_summary(path)
     if args.json:
         emit_json(s)
+    elif training is not None:
+        print_training_summary(training)
     else:
         print_summary(s)
     if args.open:
@@ -79,22 +95,26 @@ def _open(path: Path, port: int) -> int:
 
 
 def _serve_web(path: Path, port: int, web_port: int) -> int:
-    from tether.runtime.recording import open_viewer
+    from tether.runtime.recording import RecordingFileServer, open_viewer
 
-    url = urllib.parse.quote(f"rerun+http://127.0.0.1:{port}/proxy", safe="")
     # Ctrl-C and SIGTERM stop the server even where SIGINT came in ignored (a job started with '&'
     # by a script ignores it, and Python then never raises KeyboardInterrupt).
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, signal.default_int_handler)
-    proc = open_viewer(path, web=True, port=port, web_port=web_port)
+    # The page loads the file over HTTP from this process, not from the viewer's gRPC server: that
+    # server spins a core for as long as it holds a file (see open_viewer), and idles without one.
+    files = RecordingFileServer(path)
+    proc = open_viewer(None, web=True, port=port, web_port=web_port)
     # However this process ends (Ctrl-C at any point, an error), the server goes with it: a viewer
     # left behind would keep the ports, and the terminal's pipes, open.
     try:
+        url = urllib.parse.quote(files.url, safe="")
         info(f"serving {path}: open http://127.0.0.1:{web_port}/?url={url}  (Ctrl-C stops)")
         code = proc.wait()
     except KeyboardInterrupt:
         return EXIT_OK
     finally:
+        files.close()
         if proc.poll() is None:
             proc.terminate()
             try:
@@ -123,8 +143,8 @@ def print_summary(s: dict[str, Any]) -> None:
     for stage, p in s["stage_us"].items():
         print(f"  {stage:<8} {_us(p)}")
     active = sorted(((k, v) for k, v in s["interventions"].items() if v), key=lambda kv: -kv[1])
-    print(f"interventions: {s['intervention_ticks']} ticks with a changed command; "
-          f"{len(active)} constraint(s) active")
+    print(f"interventions: {s['constraint_ticks']} of {s['ticks']} ticks with a constraint active "
+          f"({len(active)} constraint(s)); {s['intervention_ticks']} ticks with a changed command (stops included)")
     for name, n in active:
         print(f"  {name:<48} {n:>7} ticks")
     if s["stops"]:
@@ -139,3 +159,20 @@ def print_summary(s: dict[str, Any]) -> None:
     if ev["count"]:
         print(f"events: {ev['count']} ({', '.join(f'{k} {v}' for k, v in ev['by_level'].items())})")
     print(f"open it: tether inspect {s['path']} --open   (or --web, or: rerun {s['path']})")
+
+
+def _eval(ev: dict[str, Any] | None) -> str:
+    if not ev:
+        return "none"
+    return f"step {int(ev['step'])}: success {ev['success_rate']:.2f}, mean return {ev['mean_return']:.1f}"
+
+
+def print_training_summary(s: dict[str, Any]) -> None:
+    wall = f"{s['wall_s'] / 60:.1f} min" if s.get("wall_s") is not None else "n/a"
+    print(f"{s['path']}: training run, {s['steps']} steps, {s['episodes']} episodes, wall time {wall}"
+          + ("" if s["complete"] else "  [no end-of-run summary: the run did not finish]"))
+    print(f"best evaluation: {_eval(s['best_eval'])}")
+    print(f"last evaluation: {_eval(s['last_eval'])} ({s['evaluations']} evaluations)")
+    if s.get("stopped"):
+        print(f"stopped: {s['stopped']}")
+    print(f"open it: tether inspect {s['path']} --web   (or --open)")
