@@ -208,8 +208,10 @@ def test_fuzz_log_records_the_campaign_in_the_fuzz_layout(tmp_path) -> None:
     data = read_recording(path)
     assert len(data.ticks) == 1000 and data.info["kind"] == "fuzz"
     episodes = [e.text for e in data.events if e.text.startswith("episode ")]
-    assert episodes == [f"episode {k + 1}: attack {a}" for k, a in
-                        enumerate(("random", "bang-bang", "limits", "collision", "nan"))]
+    from tether.runtime.fuzz import ATTACKS
+
+    assert len(episodes) >= len(ATTACKS)  # every attack in turn, one per episode
+    assert episodes == [f"episode {k + 1}: attack {ATTACKS[k % len(ATTACKS)]}" for k in range(len(episodes))]
     assert len(data.stops) == res["stops"] and all(s.cause for s in data.stops)
     assert sorted(s.cause for s in data.stops) == sorted(c for c, n in res["stops_by_cause"].items()
                                                          for _ in range(n))
@@ -219,12 +221,12 @@ def test_fuzz_log_records_the_campaign_in_the_fuzz_layout(tmp_path) -> None:
 
 
 def test_a_violation_the_monitor_saw_is_an_error_event_at_its_tick(panda, tmp_path) -> None:
-    from tether.runtime.loop import constraint_names
     from tether.runtime.monitor import ViolationMonitor
     from tether.runtime.recorder import VIOLATION_PREFIX, Recorder
     from tether.safety import SafetyLayer
 
-    mon = ViolationMonitor.for_layer(SafetyLayer(panda, dt=0.002))
+    layer = SafetyLayer(panda, dt=0.002)
+    mon = ViolationMonitor.for_layer(layer)
     zero = np.zeros(7)
     for tick in range(10):
         mon.check_command(zero, tick)
@@ -233,7 +235,7 @@ def test_a_violation_the_monitor_saw_is_an_error_event_at_its_tick(panda, tmp_pa
     mon.check_command(over, 10)  # past tau_max: a guarantee violated
     assert mon.counts["torque"] == 1
     path = tmp_path / "v.rrd"
-    rec = Recorder(panda, rate_hz=500, constraint_names=constraint_names(panda), path=path, log_robot=False)
+    rec = Recorder(panda, rate_hz=500, constraint_names=layer.constraint_names, path=path, log_robot=False)
     for tick in range(12):
         rec.append(tick, tick * 0.002, zero, zero, zero, zero, None, 0.0, None, None, (1.0,) * 5)
     rec.violation_events(mon.first, mon.counts, 500.0)
