@@ -444,12 +444,12 @@ class _Buffers:
 def _write_tick(rows: np.ndarray, active: np.ndarray, i: int, tick: float, sim_s: float, q: np.ndarray,
                 dq: np.ndarray, tau_cmd: np.ndarray, tau_safe: np.ndarray, mask: np.ndarray, norm: float,
                 dist: float, pair: float, state: float, stages: tuple) -> bool:  # type: ignore[type-arg]
-    """Row ``i`` of a batch (the layout of :class:`_Buffers`) in one call: ~0.8 us against ~2.5 us
-    for the same dozen numpy assignments. False (nothing written) where a length does not fit: a
+    """Row ``i`` of a batch (the layout of :class:`_Buffers`) in one call (a dozen numpy
+    assignments would cost several times more). False (nothing written) where a length does not fit: a
     vector of another length than q, a mask of another length than the batch's, or stage times
     other than one per stage, optionally with their total.
 
-    Compiled only for the types :meth:`Recorder._warm_fast_append` gives it (then compilation is
+    Compiled only for the types :meth:`Recorder._warm_append` gives it (then compilation is
     off: see there), so the types need no check in Python: any other raises TypeError."""
     nj = q.shape[0]
     n_stage = rows.shape[1] - 6 - 4 * nj  # the stages and their total
@@ -583,8 +583,8 @@ class Recorder:
         self._stage_index["total"] = len(self.stages)
         self._stage_lengths = (len(self.stages), len(self.stages) + 1)
         self._no_mask = np.zeros(nc, dtype=bool)
-        self._fast_append = True
-        self._warm_fast_append()
+        self._loop_types = True  # the appends so far came as the types the row writer is compiled for
+        self._warm_append()
         # Names that arrive as strings per tick are stored as small integer codes (cheap dict lookup).
         self.pair_names = [c.split(":", 1)[1] for c in self.constraint_names if c.startswith("collision:")]
         self._pair_codes: dict[Any, int] = {None: -1}
@@ -823,32 +823,32 @@ class Recorder:
         if state is None:
             state = self._new_stop_code(stop_state)
         dist = math.nan if nearest_distance_m is None else nearest_distance_m
-        # the fast path takes what the control loop gives (float64 vectors, a bool mask, a tuple of
-        # stage times): _write_tick is compiled for those types only and refuses any other with a
-        # TypeError, which turns the fast path off for this recorder (a refusal costs ~50 us)
-        written = False
-        if self._fast_append:
+        mask = self._no_mask if active_mask is None else active_mask
+        # one writer, compiled for the types the control loop gives (float64 vectors, a bool mask, a
+        # tuple of stage times); other types (lists, other dtypes, strided views, stage times by
+        # name) are refused by it with a TypeError, and from then on given to it as those types
+        written = None
+        if self._loop_types:
             try:
-                written = _write_tick(b.rows, b.active, i, tick, sim_time_s, q, dq, tau_cmd, tau_safe,
-                                      self._no_mask if active_mask is None else active_mask, intervention_norm,
-                                      dist, pair, state, stage_us)
-            except Exception as exc:  # noqa: BLE001 - e.g. lists, float32, a dict of stage times
-                # A tuple of a length this recorder does not take is refused below whatever the
-                # dispatcher was compiled for (that depends on the other recorders of the process), so
-                # it leaves the fast path on; any other type turns it off.
-                if not (type(stage_us) is tuple and len(stage_us) not in self._stage_lengths):
-                    self._fast_append = False
-                    log.debug("Recorder: compiled append off (%s)", exc)
+                written = _write_tick(b.rows, b.active, i, tick, sim_time_s, q, dq, tau_cmd, tau_safe, mask,
+                                      intervention_norm, dist, pair, state, stage_us)
+            except TypeError:  # a refusal costs far more than the conversion: convert from now on
+                self._loop_types = False
+        if written is None:
+            q, dq, tau_cmd, tau_safe, mask, stage_us = self._as_loop_types(q, dq, tau_cmd, tau_safe, mask, stage_us)
+            if len(stage_us) not in self._stage_lengths:  # a tuple type it was never compiled for
+                raise ValueError(self._misfit(q, dq, tau_cmd, tau_safe, mask, stage_us)) from None
+            written = _write_tick(b.rows, b.active, i, tick, sim_time_s, q, dq, tau_cmd, tau_safe, mask,
+                                  float(intervention_norm), float(dist), pair, state, stage_us)
         if not written:
-            self._write_slow(b, i, tick, sim_time_s, q, dq, tau_cmd, tau_safe, active_mask, intervention_norm,
-                             dist, pair, state, stage_us)
+            raise ValueError(self._misfit(q, dq, tau_cmd, tau_safe, mask, stage_us))
         b.n = i + 1
         self._rows_total += 1
         if b.n == self.capacity:
             self._batch_full()
 
-    def _warm_fast_append(self) -> None:
-        """Compile (or load from numba's cache) the fast append for the loop's types now, not in its
+    def _warm_append(self) -> None:
+        """Compile (or load from numba's cache) the row writer for the loop's types now, not in its
         first tick; then lock it to the types compiled so far (other types: TypeError, see append)."""
         nj, nc, ns = len(self.joint_names), len(self.constraint_names), len(self.stages)
         b = _Buffers(1, nj, nc, ns)
@@ -858,41 +858,37 @@ class Recorder:
             for n in self._stage_lengths:
                 _write_tick(b.rows, b.active, 0, 0, 0.0, v, v, v, v, np.zeros(nc, dtype=bool), 0.0, 0.0, 0, 0,
                             (0.0,) * n)
-        except Exception as exc:  # noqa: BLE001 - numba could not build it: the numpy path, same rows
-            self._fast_append = False
-            log.warning("Recorder: compiled append unavailable (%s); appending with numpy", exc)
         finally:
             _write_tick.disable_compile()
 
-    def _write_slow(self, b: _Buffers, i: int, tick: int, sim_time_s: float, q: Any, dq: Any, tau_cmd: Any,
-                    tau_safe: Any, active_mask: Any, norm: float, dist: float, pair: int, state: int,
-                    stage_us: Mapping[str, float] | Sequence[float]) -> None:
-        """The same row by numpy assignments (any sequence; the errors name what does not fit)."""
-        b.tick[i] = tick
-        b.sim[i] = sim_time_s
-        b.q[i] = q
-        b.dq[i] = dq
-        b.tau_cmd[i] = tau_cmd
-        b.tau_safe[i] = tau_safe
-        if active_mask is None:
-            b.active[i] = False
-        else:
-            b.active[i] = active_mask
-        b.safety[i] = (norm, dist, pair, state)
-        row = b.stage[i]
-        if isinstance(stage_us, tuple):
-            if len(stage_us) not in self._stage_lengths:
-                raise ValueError(f"stage_us has {len(stage_us)} values; expected one per stage {self.stages}"
-                                 " (and optionally the total)")
-            row[: len(stage_us)] = stage_us
-            row[len(stage_us):] = math.nan
-        else:
-            row.fill(math.nan)
-            idx = self._stage_index
-            for key, v in stage_us.items():
-                j = idx.get(key)
+    def _as_loop_types(self, q: Any, dq: Any, tau_cmd: Any, tau_safe: Any, mask: Any,
+                       stage_us: Mapping[str, float] | Sequence[float]) -> tuple[Any, ...]:
+        """The arguments of an append as the types the row writer is compiled for."""
+        def vector(x: Any) -> np.ndarray:
+            return np.ascontiguousarray(x, dtype=np.float64).reshape(-1)
+
+        if isinstance(stage_us, Mapping):
+            row = [math.nan] * (len(self.stages) + 1)
+            for key, value in stage_us.items():
+                j = self._stage_index.get(key)
                 if j is not None:
-                    row[j] = v
+                    row[j] = float(value)
+            times = tuple(row)
+        else:
+            times = tuple(float(v) for v in stage_us)
+        return (vector(q), vector(dq), vector(tau_cmd), vector(tau_safe),
+                np.ascontiguousarray(mask, dtype=bool).reshape(-1), times)
+
+    def _misfit(self, q: Any, dq: Any, tau_cmd: Any, tau_safe: Any, mask: Any, stage_us: Sequence[float]) -> str:
+        """What of an append does not fit this recorder (its row was not written)."""
+        nj = len(self.joint_names)
+        for name, x in (("q", q), ("dq", dq), ("tau_cmd", tau_cmd), ("tau_safe", tau_safe)):
+            if len(x) != nj:
+                return f"{name} has {len(x)} values; the recording has {nj} joints"
+        if len(mask) != len(self.constraint_names):
+            return f"the active mask has {len(mask)} values; the recording has {len(self.constraint_names)} constraints"
+        return (f"stage_us has {len(stage_us)} values; expected one per stage {self.stages}"
+                " (and optionally the total)")
 
     # First sightings of a pair or stop state (rare, so their cost does not matter).
     def _new_pair_code(self, value: Any) -> int:

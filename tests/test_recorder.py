@@ -269,8 +269,8 @@ def test_stage_times_as_a_tuple_must_have_one_per_stage(tmp_path: Path) -> None:
 
 
 def test_append_takes_any_numeric_vectors_and_refuses_wrong_lengths(tmp_path: Path) -> None:
-    # the compiled fast path takes float64 vectors and a tuple of floats; everything else (lists,
-    # other dtypes, stage times by name) takes the numpy path, with the same row as the result
+    # the row writer is compiled for float64 vectors and a tuple of floats; everything else (lists,
+    # other dtypes, a strided view, int stage times) is given to it as those, with the same row as the result
     path = tmp_path / "types.rrd"
     rec = Recorder(urdf_robot("panda"), rate_hz=100, constraint_names=CONSTRAINTS, path=path, capacity=100,
                    log_robot=False)
@@ -296,35 +296,31 @@ def test_append_takes_any_numeric_vectors_and_refuses_wrong_lengths(tmp_path: Pa
     np.testing.assert_array_equal(data.timing("policy").values, [1.0] * n_good + [2.0])
 
 
-def test_compiled_append_refuses_wrong_lengths_itself_and_other_types_turn_it_off(tmp_path: Path) -> None:
-    """The compiled append is locked to the types recorders were built for: a wrong length (a
-    vector, the mask, the stage times of another recorder's stage count) is refused without counting
-    the row and leaves it on; a type it was not compiled for (a list) falls to the numpy path, which
-    writes the same row, and turns it off for that recorder."""
+def test_the_compiled_append_refuses_wrong_lengths_and_takes_other_types_as_the_loops(tmp_path: Path) -> None:
+    """One row writer, locked to the types recorders were built for: a wrong length (a vector, the
+    mask, the stage times of another recorder's stage count) is refused without counting the row;
+    another type (a list, stage times by name) is written as the loop's types would be."""
     robot = urdf_robot("panda")
     q = np.linspace(-1.0, 1.0, 7)
     stages = (1.0,) * len(STAGES)
     # a recorder with one more stage: the compiled append now also takes its 6 and 7 stage times
     more = Recorder(robot, rate_hz=100, constraint_names=CONSTRAINTS, path=tmp_path / "more.rrd", capacity=100,
                     log_robot=False, stages=(*STAGES, "monitor"))
-    with pytest.raises(ValueError):  # 5 stage times for 6 stages
+    with pytest.raises(ValueError, match="one per stage"):  # 5 stage times for 6 stages
         more.append(0, 0.0, q, q, q, q, None, 0.5, None, None, stages)
-    assert more._fast_append
     more.close()
     path = tmp_path / "locked.rrd"
     rec = Recorder(robot, rate_hz=100, constraint_names=CONSTRAINTS, path=path, capacity=100, log_robot=False)
     rec.append(0, 0.0, q, q, q, q, None, 0.5, None, None, stages)
-    for vec, tau, mask, su in ((q[:6], q, None, stages), (q, q[:6], None, stages),
-                               (q, q, np.zeros(len(CONSTRAINTS) - 1, dtype=bool), stages),
-                               (q, q, None, stages + (2.0, 3.0))):  # 7 stage times for 5 stages
-        with pytest.raises(ValueError):
+    for vec, tau, mask, su, message in ((q[:6], q, None, stages, "q has 6 values"),
+                                        (q, q[:6], None, stages, "tau_safe has 6 values"),
+                                        (q, q, np.zeros(len(CONSTRAINTS) - 1, dtype=bool), stages, "active mask"),
+                                        (q, q, None, stages + (2.0, 3.0), "one per stage")):  # 7 for 5 stages
+        with pytest.raises(ValueError, match=message):
             rec.append(1, 0.01, vec, q, q, tau, mask, 0.0, None, None, su)
-        assert rec._fast_append
     rec.append(1, 0.01, q, q, q, q, None, 0.5, None, None, stages + (4.0,))  # with the total
-    assert rec._fast_append
     rec.append(2, 0.02, (-q).tolist(), q, q, q, None, 0.5, None, None, stages)
-    assert not rec._fast_append
-    rec.append(3, 0.03, q, q, q, q, None, 0.5, None, None, stages)  # the numpy path from now on
+    rec.append(3, 0.03, q, q, q, q, None, 0.5, None, None, dict(zip(STAGES, stages, strict=True)))
     rec.close()
     data = read_recording(path)
     assert len(data.ticks) == 4
