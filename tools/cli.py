@@ -25,6 +25,7 @@ COMMAND_MODULES = (
     "tether.tools.deploy_cmd",
     "tether.tools.inspect_cmd",
     "tether.tools.train_cmd",
+    "tether.tools.sweep_cmd",
     "tether.tools.hil_cmd",
     "tether.tools.bench_cmd",
 )
