@@ -1,4 +1,9 @@
-"""`tether fuzz`: adversarial command campaigns against the safety layer in the MuJoCo twin."""
+"""`tether fuzz`: adversarial command campaigns against the safety layer in the MuJoCo twin.
+
+``--robot``, ``--rate`` and ``--seed`` take comma-separated lists: one campaign per combination, run one
+after another or, with ``--ray``, as Ray tasks (a local instance on 127.0.0.1, or ``--address``'s cluster),
+with the same results (a campaign depends on its robot, attack, rate and seed only).
+"""
 
 from __future__ import annotations
 
@@ -11,61 +16,117 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fuzz", help="attack the safety layer in the twin; exit 1 on any violation",
                        description="Run attacks (random, bang-bang, limits, collision, nan, all) through the "
                                    "safety layer in the MuJoCo twin and count guarantee violations.")
-    p.add_argument("--robot", required=True, help="robot name (see `tether robots`)")
+    p.add_argument("--robot", required=True, help="robot name (see `tether robots`); a comma-separated list "
+                                                  "runs a campaign on each")
     p.add_argument("--attack", default="all", help="random | bang-bang | limits | collision | nan | all")
     p.add_argument("--ticks", type=int, default=5000, help="control ticks (default 5000)")
-    p.add_argument("--rate", type=float, default=500.0, help="control rate in Hz, 250-1000 (default 500)")
+    p.add_argument("--rate", default="500", help="control rate in Hz, 250-1000 (default 500); a comma-separated "
+                                                 "list runs a campaign at each")
     p.add_argument("--physics-dt", type=float, default=0.001, help="physics step in s, 1 ms or finer")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", default="0", help="seed (default 0); a comma-separated list runs a campaign with each")
     p.add_argument("--safety-config", help="SafetyConfig TOML")
     p.add_argument("--stop-every", type=int, default=0, metavar="TICKS",
                    help="also an operator stop every TICKS ticks while the attack drives the arm, categories "
                         "1 and 2 in turn (reset once it has ended, and the attack goes on); default: none")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--ray", action="store_true", help="run the campaigns as Ray tasks (one CPU each)")
+    p.add_argument("--address", metavar="ADDR", help="with --ray: an existing cluster (auto | HOST:PORT | "
+                                                     "ray://HOST:PORT; default: a local instance on 127.0.0.1)")
+    p.add_argument("--workers", type=int, metavar="N", help="with --ray on a local instance: campaigns at a time "
+                                                            "(default: this machine's CPUs)")
+    p.add_argument("--json", action="store_true", help="print one JSON object (several campaigns: "
+                                                       "{\"campaigns\": [...], \"total_violations\": N})")
     p.set_defaults(func=run)
+
+
+def _list(value: str, flag: str, parse: type) -> list:
+    try:
+        items = [parse(x) for x in str(value).split(",")]
+    except ValueError:
+        raise CommandError(f"{flag} {value!r}: expected a {parse.__name__} or a comma-separated list of them") from None
+    return list(dict.fromkeys(items))
+
+
+def campaign(cell: dict) -> dict:
+    """One campaign of ``tether fuzz`` (a Ray task with --ray): its result as ``FuzzResult.as_dict()``."""
+    from tether.robots import load
+    from tether.runtime.fuzz import run_campaign
+    from tether.safety import SafetyConfig
+
+    config = SafetyConfig.from_toml(cell["safety_config"]) if cell["safety_config"] else None
+    res = run_campaign(load(cell["robot"]), cell["attack"], ticks=cell["ticks"], rate_hz=cell["rate"],
+                       seed=cell["seed"], physics_dt=cell["physics_dt"], config=config, stops_at=cell["stops"])
+    return res.as_dict()
 
 
 def run(args: argparse.Namespace) -> int:
     from tether.robots import load
-    from tether.runtime.fuzz import ATTACKS, run_campaign
+    from tether.runtime.fuzz import ATTACKS
     from tether.safety import SafetyConfig
 
+    robots = _list(args.robot, "--robot", str)
+    rates = _list(args.rate, "--rate", float)
+    seeds = _list(args.seed, "--seed", int)
     if args.attack not in (*ATTACKS, "all"):
         raise CommandError(f"unknown attack '{args.attack}' (choose from {', '.join((*ATTACKS, 'all'))})")
     if args.ticks < 1:
         raise CommandError("--ticks must be >= 1")
-    if not 250.0 <= args.rate <= 1000.0:
-        raise CommandError(f"--rate {args.rate:g} Hz is outside 250-1000 Hz")
+    for rate in rates:
+        if not 250.0 <= rate <= 1000.0:
+            raise CommandError(f"--rate {rate:g} Hz is outside 250-1000 Hz")
     if args.stop_every < 0:
         raise CommandError("--stop-every must be >= 0 (0: no operator stops)")
     if not 0 < args.physics_dt <= 0.001:
         raise CommandError("--physics-dt must be in (0, 0.001] s")
-    steps = round(1.0 / args.rate / args.physics_dt)
-    if abs(steps * args.physics_dt - 1.0 / args.rate) > 1e-9:
-        raise CommandError(f"--physics-dt {args.physics_dt:g} s does not divide the period {1.0 / args.rate:g} s")
-    robot = load(args.robot)
-    config = SafetyConfig.from_toml(args.safety_config) if args.safety_config else None
-    if not args.json:
-        info(f"fuzzing {robot.name} with '{args.attack}' for {args.ticks} ticks at {args.rate:g} Hz ...")
+    for rate in rates:
+        steps = round(1.0 / rate / args.physics_dt)
+        if abs(steps * args.physics_dt - 1.0 / rate) > 1e-9:
+            raise CommandError(f"--physics-dt {args.physics_dt:g} s does not divide the period {1.0 / rate:g} s")
+    if (args.address or args.workers is not None) and not args.ray:
+        raise CommandError("--address and --workers go with --ray")
+    if args.workers is not None and args.workers < 1:
+        raise CommandError("--workers must be >= 1")
+    for name in robots:
+        load(name)  # an unknown robot: exit 2 before any campaign runs
+    if args.safety_config:
+        SafetyConfig.from_toml(args.safety_config)
     stops = None
     if args.stop_every:
         ticks = range(args.stop_every, args.ticks, args.stop_every)
         stops = {t: 1 + (n % 2) for n, t in enumerate(ticks)}
-    res = run_campaign(robot, args.attack, ticks=args.ticks, rate_hz=args.rate, seed=args.seed,
-                       physics_dt=args.physics_dt, config=config, stops_at=stops)
-    d = res.as_dict()
-    if args.json:
-        emit_json(d)
+    cells = [{"robot": robot, "attack": args.attack, "ticks": args.ticks, "rate": rate, "seed": seed,
+              "physics_dt": args.physics_dt, "safety_config": args.safety_config, "stops": stops}
+             for robot in robots for rate in rates for seed in seeds]
+    if not args.json:
+        info(f"fuzzing {', '.join(robots)} with '{args.attack}' for {args.ticks} ticks at "
+             f"{', '.join(f'{r:g}' for r in rates)} Hz" + (f" ({len(cells)} campaigns on Ray)" if args.ray else "")
+             + " ...")
+    if args.ray:
+        from tether.tools.cluster import check_address, ray_map
+
+        results = ray_map(campaign, cells, address=check_address(args.address), workers=args.workers,
+                          what="tether fuzz --ray")
     else:
-        print(f"ticks {d['ticks']} ({d['episodes']} episodes), {d['ticks_per_s']:.0f} ticks/s")
-        print("violations: " + ", ".join(f"{k} {v}" for k, v in d["violations"].items()))
-        for k, v in d["first_violations"].items():
-            print(f"  first {k}: {v}")
-        print(f"interventions {d['interventions']} ticks; stops {d['stops']} "
-              + (f"({', '.join(f'{k} {v}' for k, v in d['stops_by_cause'].items())})" if d["stops"] else ""))
-        m = d["smallest_margins"]
-        print(f"smallest margins: position {m['position_rad']:.4f} rad, "
-              f"velocity {m['velocity_fraction']:.3f} of v_max, "
-              f"torque {m['torque_fraction']:.3f} of tau_max, collision {m['collision_distance_m'] * 1e3:.1f} mm")
-        print("OK: no violation" if res.total_violations == 0 else "FAILED: the guarantee was violated")
-    return EXIT_OK if res.total_violations == 0 else EXIT_FAILED
+        results = [campaign(cell) for cell in cells]
+    total = sum(sum(d["violations"].values()) for d in results)
+    if args.json:
+        emit_json(results[0] if len(results) == 1 else {"campaigns": results, "total_violations": total})
+    else:
+        for d in results:
+            if len(results) > 1:
+                print(f"== {d['robot']} at {d['rate_hz']:g} Hz, seed {d['seed']}")
+            _print_campaign(d)
+        print("OK: no violation" if total == 0 else "FAILED: the guarantee was violated")
+    return EXIT_OK if total == 0 else EXIT_FAILED
+
+
+def _print_campaign(d: dict) -> None:
+    print(f"ticks {d['ticks']} ({d['episodes']} episodes), {d['ticks_per_s']:.0f} ticks/s")
+    print("violations: " + ", ".join(f"{k} {v}" for k, v in d["violations"].items()))
+    for k, v in d["first_violations"].items():
+        print(f"  first {k}: {v}")
+    print(f"interventions {d['interventions']} ticks; stops {d['stops']} "
+          + (f"({', '.join(f'{k} {v}' for k, v in d['stops_by_cause'].items())})" if d["stops"] else ""))
+    m = d["smallest_margins"]
+    print(f"smallest margins: position {m['position_rad']:.4f} rad, "
+          f"velocity {m['velocity_fraction']:.3f} of v_max, "
+          f"torque {m['torque_fraction']:.3f} of tau_max, collision {m['collision_distance_m'] * 1e3:.1f} mm")
