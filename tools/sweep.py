@@ -106,7 +106,7 @@ def train_options() -> dict[str, tuple[str, bool]]:
 
 def _slug(value: Any) -> str:
     text = str(value).lower() if isinstance(value, bool) else str(value)
-    return re.sub(r"[^A-Za-z0-9.]+", "", text.replace(",", "x")) or "x"
+    return re.sub(r"[^A-Za-z0-9._]+", "", text.replace(",", "x")) or "x"
 
 
 def _check_value(where: str, key: str, value: Any, switch: bool) -> None:

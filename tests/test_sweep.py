@@ -1,0 +1,191 @@
+"""`tether sweep` and `tether fuzz --ray` on a real local Ray instance (2 workers), against serial runs.
+
+The runs are short (1000 steps of the double pendulum, 32-wide networks): they check that a run made as a
+Ray task is the run `tether train` makes (weights bit for bit), that a bad run fails alone, that --resume
+reruns nothing finished, and that fuzz campaigns give the same results on Ray as serially.
+"""
+
+from __future__ import annotations
+
+import json
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from tether.tools.cli import main
+
+SWEEP = """\
+[sweep]
+robot = "double_pendulum"
+steps = 1000
+threads = 1
+hidden = "32,32"
+batch_size = 64
+learning_starts = 200
+eval_every = 500
+eval_episodes = 2
+episode_s = 1.0
+
+[[runs]]
+algo = ["td3", "sac"]
+seed = [0, 1]
+
+[[runs]]
+name = "bad-rate"
+algo = "td3"
+rate = 300
+
+[[runs]]
+name = "no-robot"
+robot = "nobot"
+"""
+
+
+def tether(*argv: str) -> int:
+    return main(list(argv))
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "sweep.toml"
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+def _one_line_error(capsys, command: str) -> str:
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith(f"tether {command}: error: "), err
+    return err
+
+
+@pytest.mark.timeout(600)
+def test_a_sweep_on_ray_makes_the_runs_tether_train_makes_and_resume_reruns_nothing(tmp_path, capsys) -> None:
+    sweep_file = _write(tmp_path, SWEEP)
+    out = tmp_path / "sweep"
+    assert tether("sweep", str(sweep_file), "--out", str(out), "--workers", "2", "--json") == 1  # 2 runs failed
+    result = json.loads(capsys.readouterr().out)
+    runs = {r["name"]: r for r in result["runs"]}
+    good = [n for n, r in runs.items() if r["status"] == "ok"]
+    assert len(good) == 4 and {"bad-rate", "no-robot"} <= set(runs)
+
+    # the bad runs failed alone, each with its message and its log
+    bad, nobot = runs["bad-rate"], runs["no-robot"]
+    assert bad["status"] == "failed" and "does not divide the control period" in bad["error"]
+    assert nobot["status"] == "failed" and "unknown robot 'nobot'" in nobot["error"]
+    assert "unknown robot 'nobot'" in Path(nobot["log"]).read_text()
+    assert nobot["node"]["node_id"], "the worker's failure came back from a Ray task"
+    assert result["failed"] == 2
+
+    # the manifest names Ray, the nodes' CPU models and the tether commit
+    manifest = json.loads((out / "sweep.json").read_text())
+    assert manifest["ray"]["version"] == "2.60.0"
+    assert all(n["address"] == "127.0.0.1" for n in manifest["ray"]["nodes"])
+    assert manifest["ray"]["nodes"][0]["cpu_models"] and "commit" in manifest["tether"]
+    assert {r["node"]["node_id"] for r in manifest["runs"] if r["name"] in good} <= {
+        n["node_id"] for n in manifest["ray"]["nodes"]}
+    configs = {json.dumps(c["configuration"], sort_keys=True): c for c in result["configurations"]}
+    assert sum(c["finished"] for c in configs.values()) == 4 and len(configs) == 4  # td3, sac, bad-rate, no-robot
+    assert result["best"]["name"] in good and Path(result["best"]["artifact"]).is_dir()
+
+    # each run is the run `tether train` makes with the same options, here, serially: the same weights
+    planned = {p["name"]: p["command"] for p in manifest["planned"]}
+    for name in good:
+        argv = planned[name][2:]
+        serial = tmp_path / "serial" / name
+        argv[argv.index("--out") + 1] = str(serial)
+        assert tether("train", *argv, "--json") == 0
+        capsys.readouterr()
+        assert (serial / "policy.safetensors").read_bytes() == (out / name / "policy.safetensors").read_bytes(), name
+        assert (serial / "progress.csv").read_text().count("\n") == (out / name / "progress.csv").read_text().count(
+            "\n")
+
+    # --resume skips every complete run (nothing rewritten) and makes the failed ones again (--retries: twice)
+    stamps = {n: (out / n / "policy.safetensors").stat().st_mtime_ns for n in good}
+    assert tether("sweep", str(sweep_file), "--out", str(out), "--resume", "--serial", "--retries", "1",
+                  "--json") == 1
+    again = {r["name"]: r for r in json.loads(capsys.readouterr().out)["runs"]}
+    assert all(again[n]["skipped"] and again[n]["status"] == "ok" for n in good)
+    assert {n: (out / n / "policy.safetensors").stat().st_mtime_ns for n in good} == stamps
+    assert again["no-robot"]["status"] == "failed" and again["no-robot"]["attempts"] == 2
+
+    # a changed setting is not "complete": that run would be made again
+    from tether.tools.sweep import finished, load_sweep
+
+    specs = {s.name: s for s in load_sweep(sweep_file)}
+    assert finished(out / good[0], specs[good[0]]) is not None
+    (tmp_path / "changed.toml").write_text(SWEEP.replace("steps = 1000", "steps = 1200"))
+    changed = {s.name: s for s in load_sweep(tmp_path / "changed.toml")}
+    assert finished(out / good[0], changed[good[0]]) is None
+
+
+@pytest.mark.timeout(300)
+def test_a_fuzz_campaign_over_three_robots_on_ray_reports_what_the_serial_one_does(capsys) -> None:
+    argv = ["fuzz", "--robot", "double_pendulum,so101,z1", "--attack", "all", "--ticks", "250", "--rate", "250",
+            "--json"]
+    serial_rc = tether(*argv)
+    serial = json.loads(capsys.readouterr().out)["campaigns"]
+    ray_rc = tether(*argv, "--ray", "--workers", "2")
+    on_ray = json.loads(capsys.readouterr().out)["campaigns"]
+    assert serial_rc == ray_rc
+    assert [c["robot"] for c in on_ray] == ["double_pendulum", "so101", "z1"]
+    for a, b in zip(serial, on_ray, strict=True):
+        for key in ("violations", "first_violations", "smallest_margins", "stops", "stops_by_cause", "interventions",
+                    "episodes", "ticks"):
+            assert a[key] == b[key], (a["robot"], key)
+    assert any(c["interventions"] > 0 for c in serial)  # the attacks made the layer act
+
+
+def _loopback(ip: str) -> bool:
+    import ipaddress
+
+    addr = ipaddress.ip_address(ip)
+    return bool((getattr(addr, "ipv4_mapped", None) or addr).is_loopback)  # ::ffff:127.0.0.1 is 127.0.0.1
+
+
+def test_the_local_ray_instance_listens_on_127_0_0_1_only() -> None:
+    import psutil
+
+    from tether.tools.cluster import ray_session
+
+    with ray_session(None, 1) as ray:
+        assert [n["NodeManagerAddress"] for n in ray.nodes()] == ["127.0.0.1"]
+        me = psutil.Process()
+        pids = {me.pid} | {p.pid for p in me.children(recursive=True)}
+        listening = [c.laddr for c in psutil.net_connections(kind="inet")
+                     if c.status == psutil.CONN_LISTEN and c.pid in pids]
+        assert listening and all(_loopback(addr.ip) for addr in listening), listening
+
+
+@pytest.mark.parametrize(("text", "extra", "message"), [
+    ("[sweep]\nrobot = 'panda'\nsteps = 100\nlearning_rate = 0.1\n", [], "unknown key 'learning_rate'"),
+    ("[sweep]\nrobot = 'panda'\nsteps = 100\nout = 'x'\n", [], "unknown key 'out' (the sweep sets it per run)"),
+    ("[sweep]\nrobot = 'panda'\n", [], "steps is not set"),
+    ("[sweep]\nrobot = 'panda'\nsteps = 100\nshielded = 'yes'\n", [], "shielded is a switch"),
+    ("[sweep]\nrobot = 'panda'\nsteps = 100\nseed = []\n", [], "seed is an empty list"),
+    ("[sweep]\nrobot = 'panda'\nsteps = 100\nseed = [1, 1]\n", [], "are the same configuration"),
+    ("[sweep\n", [], "not valid TOML"),
+    ("[grid]\nrobot = 'panda'\n", [], "unknown top-level key 'grid'"),
+    ("[sweep]\nrobot = 'panda'\nsteps = 100\n", ["--serial", "--address", "auto"], "--serial runs in this process"),
+    ("[sweep]\nrobot = 'panda'\nsteps = 100\n", ["--workers", "0"], "--workers must be > 0"),
+    ("[sweep]\nrobot = 'panda'\nsteps = 100\n", ["--address", "nohost"], "--address 'nohost'"),
+])
+def test_a_bad_sweep_file_or_option_exits_2_before_anything_runs(text, extra, message, tmp_path, capsys) -> None:
+    path = tmp_path / "s.toml"
+    path.write_text(text)
+    out = tmp_path / "out"
+    assert tether("sweep", str(path), "--out", str(out), *extra) == 2
+    assert message in _one_line_error(capsys, "sweep")
+    assert not out.exists()
+
+
+def test_a_sweep_refuses_an_out_dir_in_use_and_names_the_runs_from_their_axes(tmp_path, capsys) -> None:
+    from tether.tools.sweep import load_sweep
+
+    path = _write(tmp_path, SWEEP)
+    names = [s.name for s in load_sweep(path)]
+    assert names[:4] == ["double_pendulum_td3_seed-0", "double_pendulum_td3_seed-1", "double_pendulum_sac_seed-0",
+                         "double_pendulum_sac_seed-1"] and names[4:] == ["bad-rate", "no-robot"]
+    (tmp_path / "used").mkdir()
+    (tmp_path / "used" / "f").write_text("x")
+    assert tether("sweep", str(path), "--out", str(tmp_path / "used"), "--serial") == 2
+    assert "is not empty" in _one_line_error(capsys, "sweep")
