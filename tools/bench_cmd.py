@@ -22,6 +22,7 @@ BENCHMARKS = {
     "loop": "control loop in real and simulated time, with and without logging",
     "train": "TD3/SAC update throughput and learning against Stable-Baselines3",
     "can": "CAN cycle (send all, collect all) on the virtual bus at 500 Hz and 1 kHz",
+    "sweep": "an N-run training sweep serially and on a local Ray instance with 1 and 2 workers",
 }
 
 

@@ -395,6 +395,8 @@ def run_sweep(specs: list[RunSpec], out: str | os.PathLike[str], *, ray: Any = N
     def record(spec: RunSpec, res: dict[str, Any]) -> bool:
         """Keep a result; True when the run is to be made again instead."""
         res["attempts"] = attempts[spec.name] + 1
+        if spec.name in tally.started:  # submit to result, as the driver sees it (the run's wall_s is in the task)
+            res["driver_wall_s"] = time.perf_counter() - tally.started[spec.name]
         if res["status"] != "ok" and attempts[spec.name] < retries:
             attempts[spec.name] += 1
             return True
