@@ -83,7 +83,11 @@ def ray_session(address: str | None, num_cpus: int | None, *, what: str = "--ray
     except (ConnectionError, ValueError, RuntimeError) as exc:
         where = "a local Ray instance" if address is None else f"--address {address}"
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CommandError(f"cannot start or reach {where}: {first}") from None
+        hint = ""
+        if address is not None and "RAY_AUTH_MODE" not in os.environ:  # Ray does not send its token to an address
+            hint = ("; a cluster with token authentication (Ray's default) needs RAY_AUTH_MODE=token and the "
+                    "head's token (RAY_AUTH_TOKEN, or ~/.ray/auth_token)")
+        raise CommandError(f"cannot start or reach {where}: {first}{hint}") from None
     if address is None and any(n["address"] != "127.0.0.1" for n in cluster_nodes(ray)):
         ray.shutdown()
         raise CommandError("the local Ray instance did not bind to 127.0.0.1 only; not running on it")
