@@ -189,3 +189,15 @@ def test_a_sweep_refuses_an_out_dir_in_use_and_names_the_runs_from_their_axes(tm
     (tmp_path / "used" / "f").write_text("x")
     assert tether("sweep", str(path), "--out", str(tmp_path / "used"), "--serial") == 2
     assert "is not empty" in _one_line_error(capsys, "sweep")
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--robot", "double_pendulum,nobot"], "unknown robot 'nobot'"),
+    (["--robot", "double_pendulum", "--rate", "250,2000"], "--rate 2000 Hz is outside 250-1000 Hz"),
+    (["--robot", "double_pendulum", "--seed", "0,1.5"], "--seed '0,1.5': expected an integer"),
+    (["--robot", "double_pendulum", "--address", "auto"], "--address and --workers go with --ray"),
+    (["--robot", "double_pendulum", "--ray", "--address", "nohost"], "--address 'nohost'"),
+])
+def test_fuzz_lists_and_ray_options_refuse_bad_input_with_exit_2(argv, message, capsys) -> None:
+    assert tether("fuzz", *argv, "--ticks", "10") == 2
+    assert message in _one_line_error(capsys, "fuzz")

@@ -42,7 +42,8 @@ def _list(value: str, flag: str, parse: type) -> list:
     try:
         items = [parse(x) for x in str(value).split(",")]
     except ValueError:
-        raise CommandError(f"{flag} {value!r}: expected a {parse.__name__} or a comma-separated list of them") from None
+        what = {int: "an integer", float: "a number"}.get(parse, "a value")
+        raise CommandError(f"{flag} {value!r}: expected {what} or a comma-separated list of them") from None
     return list(dict.fromkeys(items))
 
 
@@ -85,6 +86,9 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError("--address and --workers go with --ray")
     if args.workers is not None and args.workers < 1:
         raise CommandError("--workers must be >= 1")
+    from tether.tools.cluster import check_address
+
+    address = check_address(args.address)
     for name in robots:
         load(name)  # an unknown robot: exit 2 before any campaign runs
     if args.safety_config:
@@ -101,9 +105,9 @@ def run(args: argparse.Namespace) -> int:
              f"{', '.join(f'{r:g}' for r in rates)} Hz" + (f" ({len(cells)} campaigns on Ray)" if args.ray else "")
              + " ...")
     if args.ray:
-        from tether.tools.cluster import check_address, ray_map
+        from tether.tools.cluster import ray_map
 
-        results = ray_map(campaign, cells, address=check_address(args.address), workers=args.workers,
+        results = ray_map(campaign, cells, address=address, workers=args.workers,
                           what="tether fuzz --ray")
     else:
         results = [campaign(cell) for cell in cells]
