@@ -201,3 +201,21 @@ def test_a_sweep_refuses_an_out_dir_in_use_and_names_the_runs_from_their_axes(tm
 def test_fuzz_lists_and_ray_options_refuse_bad_input_with_exit_2(argv, message, capsys) -> None:
     assert tether("fuzz", *argv, "--ticks", "10") == 2
     assert message in _one_line_error(capsys, "fuzz")
+
+
+def test_without_ray_the_sweep_says_how_to_install_it_and_serial_needs_no_ray(tmp_path) -> None:
+    import subprocess
+    import sys
+
+    path = tmp_path / "s.toml"
+    path.write_text("[sweep]\nrobot = 'double_pendulum'\nsteps = 50\neval_every = 0\nhidden = '16,16'\nthreads = 1\n")
+    code = ("import sys; sys.modules['ray'] = None\n"  # this interpreter cannot import ray
+            "from tether.tools.cli import main; sys.exit(main(sys.argv[1:]))")
+    proc = subprocess.run([sys.executable, "-c", code, "sweep", str(path), "--out", str(tmp_path / "out")],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "pip install 'ray==2.60.0'" in proc.stderr and "--serial" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and not (tmp_path / "out").exists()
+    proc = subprocess.run([sys.executable, "-c", code, "sweep", str(path), "--out", str(tmp_path / "out"), "--serial",
+                           "--json"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "out" / "run" / "policy.safetensors").is_file()

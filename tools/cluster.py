@@ -36,7 +36,10 @@ LOOPBACK_ONLY_ENV = {"RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
 def ray_installed() -> bool:
     import importlib.util
 
-    return importlib.util.find_spec("ray") is not None
+    try:
+        return importlib.util.find_spec("ray") is not None
+    except (ImportError, ValueError):  # a broken or blocked ray module counts as not installed
+        return False
 
 
 def import_ray(what: str, *, local: bool = False) -> Any:

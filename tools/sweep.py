@@ -184,6 +184,8 @@ def load_sweep(path: str | os.PathLike[str]) -> list[RunSpec]:
                  for k in keys if k in opts]
         run_name = "_".join(([name] if name else []) + parts) or "run"
         key = json.dumps(opts, sort_keys=True)
+        if run_name == LOG_DIR:
+            raise CommandError(f"sweep file {p}: a run cannot be named {LOG_DIR!r} (the sweep's logs go there)")
         if key in seen:
             raise CommandError(f"sweep file {p}: runs {seen[key]!r} and {run_name!r} are the same configuration")
         if run_name in {s.name for s in specs}:
