@@ -142,18 +142,48 @@ def _loopback(ip: str) -> bool:
     return bool((getattr(addr, "ipv4_mapped", None) or addr).is_loopback)  # ::ffff:127.0.0.1 is 127.0.0.1
 
 
-def test_the_local_ray_instance_listens_on_127_0_0_1_only() -> None:
-    import psutil
-
+@pytest.fixture(scope="class")
+def local_ray():
+    """One local Ray instance (2 CPUs) for the tests of a class; the CLI tests start their own."""
     from tether.tools.cluster import ray_session
 
-    with ray_session(None, 1) as ray:
-        assert [n["NodeManagerAddress"] for n in ray.nodes()] == ["127.0.0.1"]
+    with ray_session(None, 2) as ray:
+        yield ray
+
+
+class TestOnOneLocalRayInstance:
+    def test_it_listens_on_127_0_0_1_only(self, local_ray) -> None:
+        import psutil
+
+        assert [n["NodeManagerAddress"] for n in local_ray.nodes()] == ["127.0.0.1"]
         me = psutil.Process()
         pids = {me.pid} | {p.pid for p in me.children(recursive=True)}
         listening = [c.laddr for c in psutil.net_connections(kind="inet")
                      if c.status == psutil.CONN_LISTEN and c.pid in pids]
         assert listening and all(_loopback(addr.ip) for addr in listening), listening
+
+    @pytest.mark.timeout(300)
+    def test_an_interrupt_cancels_the_runs_in_flight_and_keeps_the_finished_ones(self, local_ray, tmp_path) -> None:
+        from tether.policies.artifact import load_artifact
+        from tether.tools.sweep import load_sweep, run_sweep
+
+        # a short run and a long one at once; the interrupt comes when the short one has finished
+        path = _write(tmp_path, SWEEP.split("[[runs]]")[0] + "[[runs]]\nname = 'short'\nsteps = 300\n"
+                      "[[runs]]\nname = 'long'\nsteps = 100000\n")
+        specs = load_sweep(path)
+        seen: list[dict] = []
+
+        def interrupt(result: dict) -> None:
+            seen.append(result)
+            raise KeyboardInterrupt
+
+        with pytest.raises(KeyboardInterrupt):
+            run_sweep(specs, tmp_path / "out", ray=local_ray, workers=2, on_result=interrupt)
+        assert [r["name"] for r in seen] == ["short"] and seen[0]["status"] == "ok"
+        assert load_artifact(tmp_path / "out" / "short").algorithm == "sac"  # intact, its hash checked
+        # the long run was cancelled: the instance has its CPUs back and runs the next task at once
+        assert local_ray.get(local_ray.remote(num_cpus=2)(lambda: 1).remote(), timeout=120) == 1
+        assert not (tmp_path / "out" / "long" / "manifest.json").exists()
 
 
 @pytest.mark.parametrize(("text", "extra", "message"), [
