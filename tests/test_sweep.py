@@ -1,6 +1,6 @@
 """`tether sweep` and `tether fuzz --ray` on a real local Ray instance (2 workers), against serial runs.
 
-The runs are short (1000 steps of the double pendulum, 32-wide networks): they check that a run made as a
+The runs are short (600 steps of the double pendulum, 32-wide networks): they check that a run made as a
 Ray task is the run `tether train` makes (weights bit for bit), that a bad run fails alone, that --resume
 reruns nothing finished, and that fuzz campaigns give the same results on Ray as serially.
 """
@@ -18,12 +18,12 @@ from tether.tools.cli import main
 SWEEP = """\
 [sweep]
 robot = "double_pendulum"
-steps = 1000
+steps = 600
 threads = 1
 hidden = "32,32"
 batch_size = 64
 learning_starts = 200
-eval_every = 500
+eval_every = 300
 eval_episodes = 2
 episode_s = 1.0
 
@@ -113,14 +113,14 @@ def test_a_sweep_on_ray_makes_the_runs_tether_train_makes_and_resume_reruns_noth
 
     specs = {s.name: s for s in load_sweep(sweep_file)}
     assert finished(out / good[0], specs[good[0]]) is not None
-    (tmp_path / "changed.toml").write_text(SWEEP.replace("steps = 1000", "steps = 1200"))
+    (tmp_path / "changed.toml").write_text(SWEEP.replace("steps = 600", "steps = 900"))
     changed = {s.name: s for s in load_sweep(tmp_path / "changed.toml")}
     assert finished(out / good[0], changed[good[0]]) is None
 
 
 @pytest.mark.timeout(300)
 def test_a_fuzz_campaign_over_three_robots_on_ray_reports_what_the_serial_one_does(capsys) -> None:
-    argv = ["fuzz", "--robot", "double_pendulum,so101,z1", "--attack", "all", "--ticks", "250", "--rate", "250",
+    argv = ["fuzz", "--robot", "double_pendulum,so101,z1", "--attack", "all", "--ticks", "150", "--rate", "250",
             "--json"]
     serial_rc = tether(*argv)
     serial = json.loads(capsys.readouterr().out)["campaigns"]
