@@ -169,6 +169,10 @@ def load_sweep(path: str | os.PathLike[str]) -> list[RunSpec]:
         for need in ("robot", "steps"):
             if need not in table:
                 raise CommandError(f"{where}: {need} is not set (tether train needs it)")
+        if "safety_config" in table:  # relative to the sweep file, wherever a run runs
+            paths = table["safety_config"]
+            table["safety_config"] = ([str((p.parent / x).resolve()) for x in paths] if isinstance(paths, list)
+                                      else str((p.parent / paths).resolve()))
         axes = [(k, v if isinstance(v, list) else [v]) for k, v in table.items()]
         for values in itertools.product(*(v for _, v in axes)):
             combos.append(({k: v for (k, _), v in zip(axes, values, strict=True)}, name))
@@ -180,7 +184,8 @@ def load_sweep(path: str | os.PathLike[str]) -> list[RunSpec]:
     seen: dict[str, str] = {}
     for opts, name in combos:
         keys = [k for k in varying if not name or k in _listed_axes(entries, name)]
-        parts = [_slug(opts[k]) if k in ("robot", "algo", "task") else f"{k.replace('_', '-')}-{_slug(opts[k])}"
+        parts = [_slug(opts[k]) if k in ("robot", "algo", "task") else
+                 f"{k.replace('_', '-')}-{_slug(Path(opts[k]).stem if k == 'safety_config' else opts[k])}"
                  for k in keys if k in opts]
         run_name = "_".join(([name] if name else []) + parts) or "run"
         key = json.dumps(opts, sort_keys=True)
