@@ -152,8 +152,12 @@ def local_ray():
 
 
 class TestOnOneLocalRayInstance:
-    def test_it_listens_on_127_0_0_1_only(self, local_ray) -> None:
+    def test_it_listens_on_127_0_0_1_only_and_runs_tasks_at_this_process_priority(self, local_ray) -> None:
+        import os
+
         import psutil
+
+        assert local_ray.get(local_ray.remote(lambda: os.nice(0)).remote()) == os.nice(0)  # not Ray's nice 15
 
         assert [n["NodeManagerAddress"] for n in local_ray.nodes()] == ["127.0.0.1"]
         me = psutil.Process()

@@ -79,8 +79,9 @@ def ray_session(address: str | None, num_cpus: int | None, *, what: str = "--ray
     try:
         if address is None:
             # "local": a new instance even when another one runs on this machine (None would join that one)
+            # workers at nice 0, as `tether train` runs (Ray's default of 15 starves them beside any other job)
             ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, _node_ip_address="127.0.0.1",
-                     object_store_memory=LOCAL_OBJECT_STORE_BYTES, **common)
+                     object_store_memory=LOCAL_OBJECT_STORE_BYTES, _system_config={"worker_niceness": 0}, **common)
         else:
             ray.init(address=address, **common)
     except (ConnectionError, ValueError, RuntimeError) as exc:
