@@ -253,3 +253,13 @@ def test_without_ray_the_sweep_says_how_to_install_it_and_serial_needs_no_ray(tm
                            "--json"], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "out" / "run" / "policy.safetensors").is_file()
+
+
+@pytest.mark.timeout(300)
+def test_bench_sweep_json(capsys) -> None:
+    """`tether bench sweep` (tiny: 2 runs of 50 steps, 1 worker): its figures are there and the ways agree."""
+    assert tether("bench", "sweep", "--runs", "2", "--steps", "50", "--workers", "1", "--json") == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["identical_weights"] is True and r["runs"] == 2 and set(r["ray"]) == {"1"}
+    assert r["ray"]["1"]["speedup_vs_1_worker"] == 1.0 and r["ray"]["1"]["overhead_per_run_s"]["max"] >= 0
+    assert r["serial"]["wall_s"] > 0 and "overhead_vs_serial_per_run_s" in r and r["machine"]["cpus"] >= 1
