@@ -171,6 +171,7 @@ def _print_campaign(d: dict) -> None:
     print(f"smallest margins: position {m['position_rad']:.4f} rad, "
           f"velocity {m['velocity_fraction']:.3f} of v_max, "
           f"torque {m['torque_fraction']:.3f} of tau_max, collision {m['collision_distance_m'] * 1e3:.1f} mm"
-          + (f", plane {m['plane_distance_m'] * 1e3:.1f} mm" if m.get("plane_distance_m") not in (None, math.inf) else "")
+          + (f", plane {m['plane_distance_m'] * 1e3:.1f} mm"
+             if m.get("plane_distance_m") not in (None, math.inf) else "")
           + (f", TCP speed {m['tcp_speed_fraction']:.3f} under its limit"
              if m.get("tcp_speed_fraction") not in (None, math.inf) else ""))
