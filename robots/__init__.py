@@ -13,6 +13,7 @@ from .errors import (
     MissingLimitError,
     RobotDescriptionError,
     RobotError,
+    RobotWarning,
     TetherError,
     UnknownRobotError,
 )
@@ -31,6 +32,7 @@ __all__ = [
     "RobotConfig",
     "RobotDescriptionError",
     "RobotError",
+    "RobotWarning",
     "SelfCollisionModel",
     "TetherError",
     "UnknownRobotError",

@@ -61,6 +61,8 @@ def load(name: str | None = None, *, urdf: str | Path | None = None, srdf: str |
     ``load("panda")``; ``load(urdf="arm.urdf", srdf="arm.srdf", config="arm.toml")``. ``config`` (a
     TOML path, a dict of the same shape, or a RobotConfig) replaces the built-in config.
     """
+    if name is not None and urdf is None and config is None and is_robot_file(name):
+        return load_file(name, srdf=srdf, package_dirs=package_dirs)
     cfg = _as_config(config, name)
     if urdf is not None:
         urdf_path = Path(urdf)
@@ -88,6 +90,36 @@ def load(name: str | None = None, *, urdf: str | Path | None = None, srdf: str |
     if srdf is not None:
         srdf_path = Path(srdf)
     return Robot(cfg, urdf_path, srdf_path, pkg + [Path(p) for p in (package_dirs or [])], ref_posture=ref)
+
+
+#: file suffixes ``--robot`` (and :func:`load`) read as a robot description or a robot TOML
+ROBOT_FILE_SUFFIXES = (".urdf", ".toml")
+
+
+def is_robot_file(spec: str | Path) -> bool:
+    """Whether ``spec`` names a file (a URDF or a robot TOML) rather than a robot by name."""
+    s = str(spec)
+    return s.lower().endswith(ROBOT_FILE_SUFFIXES) or os.sep in s or Path(s).is_file()
+
+
+def load_file(path: str | Path, *, srdf: str | Path | None = None,
+              package_dirs: list[str | Path] | None = None) -> Robot:
+    """A robot from a URDF (``arm.urdf``, named after the file) or a robot TOML (``arm.toml``)."""
+    path = Path(path).expanduser()
+    if not path.is_file():
+        raise RobotDescriptionError(str(path), "no such file (--robot takes a robot name, a URDF path or a "
+                                               "robot TOML; see `tether robots`)")
+    if path.suffix.lower() == ".toml":
+        cfg = RobotConfig.from_toml(path)
+        if cfg.urdf is None and cfg.loader is None:
+            from .errors import ConfigError
+
+            raise ConfigError("robot.urdf", "a robot TOML needs robot.urdf (or robot.loader, an "
+                                            "example-robot-data name)", str(path))
+        return load(cfg.name, config=cfg, srdf=srdf, package_dirs=package_dirs)
+    if path.suffix.lower() != ".urdf":
+        raise RobotDescriptionError(str(path), f"unknown robot file type '{path.suffix}' (expected .urdf or .toml)")
+    return load(urdf=path, srdf=srdf, package_dirs=package_dirs)
 
 
 def _as_config(config: str | Path | Mapping[str, Any] | RobotConfig | None, name: str | None) -> RobotConfig | None:

@@ -8,8 +8,10 @@ and unit range, and an error names the key. Example::
     loader = "panda"                  # an example-robot-data loader, or: urdf = "...", srdf = "..."
     ee_frame = "panda_hand_tcp"
     home = "default"                  # a reference configuration (SRDF group_state or below)
+    payload_kg = 3.0                  # rated payload (kg); `deploy --payload` above it is refused
 
     [joints]
+    controlled = []                        # when given: exactly these joints are controlled, the rest locked
     lock = { panda_finger_joint1 = 0.0 }   # held at a value (m or rad); gripper and mimic joints
     include = []                           # joints locked by default that should be controlled
 
@@ -70,6 +72,8 @@ class RobotConfig:
     package_dirs: tuple[Path, ...] = ()
     ee_frame: str | None = None
     home: str | None = None
+    payload_kg: float | None = None
+    controlled: tuple[str, ...] = ()
     lock: dict[str, float | None] = field(default_factory=dict)
     include: tuple[str, ...] = ()
     lock_mimic: bool = True
@@ -104,7 +108,8 @@ class RobotConfig:
         r = _Reader(data, source)
         r.only(data, "", {"robot", "joints", "limits", "dynamics", "reference_configurations", "collision"})
         robot = r.table(data, "robot", required=True)
-        r.only(robot, "robot", {"name", "loader", "urdf", "srdf", "package_dirs", "ee_frame", "home"})
+        r.only(robot, "robot", {"name", "loader", "urdf", "srdf", "package_dirs", "ee_frame", "home",
+                                  "payload_kg"})
         name = r.string(robot, "robot.name", required=True)
         loader = r.string(robot, "robot.loader")
         urdf = r.path(robot, "robot.urdf", base_dir)
@@ -116,7 +121,8 @@ class RobotConfig:
         )
 
         joints = r.table(data, "joints")
-        r.only(joints, "joints", {"lock", "include", "lock_mimic"})
+        r.only(joints, "joints", {"controlled", "lock", "include", "lock_mimic"})
+        controlled = tuple(r.str_list(joints, "joints.controlled"))
         lock_tbl = r.table(joints, "joints.lock")
         lock: dict[str, float | None] = {}
         for jn, v in lock_tbl.items():
@@ -175,6 +181,8 @@ class RobotConfig:
             package_dirs=package_dirs,
             ee_frame=r.string(robot, "robot.ee_frame"),
             home=r.string(robot, "robot.home"),
+            payload_kg=r.number(robot, "robot.payload_kg", None, lo=0.0),
+            controlled=controlled,
             lock=lock,
             include=include,
             lock_mimic=lock_mimic,

@@ -56,9 +56,14 @@ class MissingLimitError(RobotError):
         self.limit = limit
         super().__init__(
             f"robot '{robot}': joint '{joint}' has no {limit} limit in its URDF; a robot without it cannot "
-            f"be safety-wrapped. Supply one in the robot config: [joints.{joint}] {limit_key(limit)} = ..."
+            f"be safety-wrapped. Supply one in a robot TOML: [limits.joint.{joint}] {limit_key(limit)} = ... "
+            "(`tether robots init URDF > arm.toml` writes one)"
         )
 
 
 def limit_key(limit: str) -> str:
     return {"effort": "tau_max", "velocity": "v_max", "position": "q_min / q_max"}.get(limit, limit)
+
+
+class RobotWarning(UserWarning):
+    """Something in a description tether skipped (printed as one line by the command line)."""

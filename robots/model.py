@@ -100,6 +100,7 @@ class Robot:
         cfg, joints = self.config, self._urdf.joints
         movable = [n for n, j in joints.items() if j.type in MOVABLE_TYPES]
         for key, names in (
+            ("joints.controlled", cfg.controlled),
             ("joints.lock", cfg.lock),
             ("joints.include", cfg.include),
             ("limits.joint", cfg.joint_overrides),
@@ -122,11 +123,15 @@ class Robot:
         """Controlled joints = movable joints minus locked ones (config locks, mimic followers)."""
         cfg, joints = self.config, self._urdf.joints
         lock: dict[str, float | None] = dict(cfg.lock)
+        if cfg.controlled:  # an explicit list: every other movable joint is held
+            for n, j in joints.items():
+                if j.type in MOVABLE_TYPES and n not in cfg.controlled:
+                    lock.setdefault(n, None)
         if cfg.lock_mimic:
             for n, j in joints.items():
-                if j.mimic is not None and n not in cfg.include and n not in lock:
+                if j.mimic is not None and j.type in MOVABLE_TYPES and n not in cfg.include and n not in lock:
                     lock[n] = None
-        for n in cfg.include:
+        for n in (*cfg.include, *cfg.controlled):
             lock.pop(n, None)
         for n, j in joints.items():
             if j.type in ("floating", "planar") and n not in lock:
@@ -459,6 +464,7 @@ class Robot:
             "urdf": str(self.urdf_path),
             "srdf": str(self.srdf_path) if self.srdf_path else None,
             "config": self.config.source,
+            "payload_kg": self.config.payload_kg,
         }
 
     def __repr__(self) -> str:

@@ -25,6 +25,7 @@ import mujoco
 import numpy as np
 
 from .errors import RobotDescriptionError
+from .meshes import with_mujoco_meshes
 
 if TYPE_CHECKING:
     from .model import Robot
@@ -121,7 +122,7 @@ class Twin:
     # ------------------------------------------------------------------ build
     def _build_spec(self, robot: Robot, hard_stops: bool, timestep: float) -> mujoco.MjSpec:
         try:
-            spec = mujoco.MjSpec.from_string(robot.urdf_xml)
+            spec = mujoco.MjSpec.from_string(with_mujoco_meshes(robot.urdf_xml))
         except ValueError as exc:
             raise RobotDescriptionError(str(robot.urdf_path), f"MuJoCo cannot parse the URDF: {exc}") from None
         spec.compiler.fusestatic = False

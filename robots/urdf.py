@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import RobotDescriptionError
+from .errors import RobotDescriptionError, RobotWarning
 
 MOVABLE_TYPES = {"revolute", "continuous", "prismatic"}
 KNOWN_TYPES = MOVABLE_TYPES | {"fixed", "floating", "planar"}
@@ -218,6 +219,7 @@ def read_srdf(path: str | Path | None, urdf: UrdfDescription) -> SrdfDescription
         raise RobotDescriptionError(str(path), f"root element is <{root.tag}>, expected <robot>")
     links = set(urdf.links)
     states: dict[str, dict[str, float]] = {}
+    ignored: dict[str, list[str]] = {}
     for gs in root.findall("group_state"):
         name = gs.attrib.get("name")
         if not name:
@@ -225,18 +227,31 @@ def read_srdf(path: str | Path | None, urdf: UrdfDescription) -> SrdfDescription
         values: dict[str, float] = {}
         for jel in gs.findall("joint"):
             jn = jel.attrib.get("name", "")
-            if jn not in urdf.joints:
-                raise RobotDescriptionError(str(path), f"group_state '{name}' names unknown joint '{jn}'")
+            if jn not in urdf.joints or urdf.joints[jn].type not in MOVABLE_TYPES:
+                # SRDFs written for a whole robot name joints its sub-models (an arm of a humanoid) lack
+                ignored.setdefault(name, []).append(jn)
+                continue
             v = _float_attr(jel, "value", path, f"group_state '{name}' joint '{jn}'")
             if v is None:
                 raise RobotDescriptionError(str(path), f"group_state '{name}' joint '{jn}' has no value")
             values[jn] = v
         states[name] = values
+    for name, names in ignored.items():
+        shown = ", ".join(names[:4]) + (f" and {len(names) - 4} more" if len(names) > 4 else "")
+        warnings.warn(f"{path.name}: group_state '{name}' names {len(names)} joint(s) that {urdf.path.name} "
+                      f"does not move ({shown}); ignored", RobotWarning, stacklevel=2)
     disabled: set[frozenset[str]] = set()
+    unknown_links: set[str] = set()
     for dc in root.findall("disable_collisions"):
         a, b = dc.attrib.get("link1", ""), dc.attrib.get("link2", "")
-        for ln in (a, b):
-            if ln not in links:
-                raise RobotDescriptionError(str(path), f"disable_collisions names unknown link '{ln}'")
+        missing = {a, b} - links
+        if missing:  # a pair of links outside this (sub-)model can never collide in it
+            unknown_links |= missing
+            continue
         disabled.add(frozenset((a, b)))
+    if unknown_links:
+        shown = ", ".join(sorted(unknown_links)[:4]) + (f" and {len(unknown_links) - 4} more"
+                                                        if len(unknown_links) > 4 else "")
+        warnings.warn(f"{path.name}: disable_collisions names {len(unknown_links)} link(s) that "
+                      f"{urdf.path.name} lacks ({shown}); those pairs ignored", RobotWarning, stacklevel=2)
     return SrdfDescription(path, states, disabled)

@@ -19,6 +19,7 @@ from tether.robots import (
     MissingLimitError,
     RobotConfig,
     RobotDescriptionError,
+    RobotWarning,
     UnknownRobotError,
     load,
 )
@@ -307,8 +308,8 @@ def test_bad_files_name_the_file(tmp_path):
     urdf, srdf, pkg, _ = erd_paths("panda")
     bad_srdf = tmp_path / "bad.srdf"
     bad_srdf.write_text("<robot name='panda'><disable_collisions link1='panda_link1' link2='nolink'/></robot>")
-    with pytest.raises(RobotDescriptionError, match="bad.srdf: disable_collisions names unknown link 'nolink'"):
-        load("panda", srdf=bad_srdf)
+    with pytest.warns(RobotWarning, match="bad.srdf: disable_collisions names 1 link.*nolink.*ignored"):
+        load(urdf=urdf, srdf=bad_srdf, package_dirs=pkg)
     bad_toml = tmp_path / "bad.toml"
     bad_toml.write_text("[robot\nname='x'")
     with pytest.raises(ConfigError, match="bad.toml.*not valid TOML"):

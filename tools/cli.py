@@ -15,6 +15,7 @@ import argparse
 import importlib
 import json
 import sys
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -61,6 +62,12 @@ def info(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
+def _warning_line(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                  file: Any = None, line: str | None = None) -> None:
+    """A warning as one line on stderr (not Python's file:line form with the source line)."""
+    print(f"tether: warning: {message}", file=sys.stderr, flush=True)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tether",
@@ -89,6 +96,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_OK if args.command is None else EXIT_BAD_INPUT
     from tether.robots.errors import TetherError
 
+    warnings.showwarning = _warning_line
     try:
         code = args.func(args)
     except (TetherError, CommandError) as exc:

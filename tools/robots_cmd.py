@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 
-from tether.tools.cli import EXIT_FAILED, EXIT_OK, emit_json, info
+from tether.tools.cli import EXIT_FAILED, EXIT_OK, CommandError, emit_json, info
+
+ROBOT_HELP = "robot name (see `tether robots`), URDF path or robot TOML (see `tether robots init`)"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -12,14 +14,31 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="List supported robots, show one, or check it against its MuJoCo twin.")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--all", action="store_true", help="also list every example-robot-data loader")
+    p.add_argument("--check", action="store_true",
+                   help="load, twin-check and fuzz each robot listed; print the table (loads / twin check / "
+                        "fuzz / why not); exit 1 if a robot that loads fails its check or fuzz")
+    p.add_argument("--only", metavar="NAMES", help="with --check: only these robots (comma-separated names, "
+                                                   "URDF paths or robot TOMLs)")
+    p.add_argument("--fuzz-ticks", type=int, default=2000, metavar="N", help="with --check: fuzz ticks per robot "
+                                                                              "(default 2000)")
+    p.add_argument("--markdown", action="store_true", help="with --check: print the table as Markdown")
     p.set_defaults(func=run_list)
     rs = p.add_subparsers(dest="robots_command", metavar="ACTION")
+    init = rs.add_parser("init", help="print a robot TOML for a URDF (found values, MISSING ones commented)",
+                         description="Print a robot TOML for URDF on stdout: `tether robots init arm.urdf > "
+                                     "arm.toml`, fill in the MISSING values, then --robot arm.toml anywhere.")
+    init.add_argument("urdf", help="the robot's URDF file")
+    init.add_argument("--srdf", help="its SRDF (default: one found beside the URDF)")
+    init.add_argument("--package-dir", action="append", default=[], metavar="DIR",
+                      help="where package:// URIs resolve (repeatable; default: the URDF's parent folders)")
+    init.add_argument("--name", help="robot name (default: the URDF's <robot name>)")
+    init.set_defaults(func=run_init)
     show = rs.add_parser("show", help="joints, limits, collision pairs, reference configurations")
-    show.add_argument("name", help="robot name (see `tether robots`)")
+    show.add_argument("name", help=ROBOT_HELP)
     show.add_argument("--json", action="store_true", help="print one JSON object")
     show.set_defaults(func=run_show)
     check = rs.add_parser("check", help="compare Pinocchio with the MuJoCo twin; exit 1 if a bound is broken")
-    check.add_argument("name", help="robot name")
+    check.add_argument("name", help=ROBOT_HELP)
     check.add_argument("--states", type=int, default=100, help="random states for the dynamics check (default 100)")
     check.add_argument("--postures", type=int, default=200, help="random postures, collision check (default 200)")
     check.add_argument("--seed", type=int, default=0)
@@ -31,6 +50,10 @@ def run_list(args: argparse.Namespace) -> int:
     from tether.robots import SUPPORTED, load
     from tether.robots.catalog import available
 
+    if args.check:
+        return run_table(args)
+    if args.only:
+        raise CommandError("--only goes with --check")
     rows = []
     for name in SUPPORTED:
         r = load(name)
@@ -82,8 +105,6 @@ def run_show(args: argparse.Namespace) -> int:
 def run_check(args: argparse.Namespace) -> int:
     from tether.robots import load
     from tether.robots.check import check_robot
-    from tether.tools.cli import CommandError
-
     if args.states < 1 or args.postures < 1:
         raise CommandError("--states and --postures must be >= 1")
     r = load(args.name)
@@ -104,3 +125,57 @@ def run_check(args: argparse.Namespace) -> int:
               f"p99 {rep.collision_query_us['p99']:.1f} us ({rep.collision_pairs} pairs)")
         print("OK" if rep.ok else "FAILED: " + "; ".join(rep.failures))
     return EXIT_OK if rep.ok else EXIT_FAILED
+
+
+def run_init(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from tether.robots.errors import RobotDescriptionError
+    from tether.robots.template import robot_toml
+
+    urdf = Path(args.urdf)
+    if urdf.suffix.lower() != ".urdf":
+        raise CommandError(f"{args.urdf!r} is not a .urdf file")
+    if not urdf.is_file():
+        raise RobotDescriptionError(str(urdf), "URDF file not found")
+    if args.srdf and not Path(args.srdf).is_file():
+        raise RobotDescriptionError(args.srdf, "SRDF file not found")
+    pkg = [Path(p) for p in args.package_dir] or None
+    print(robot_toml(urdf, srdf=args.srdf, package_dirs=pkg, name=args.name), end="")
+    return EXIT_OK
+
+
+def run_table(args: argparse.Namespace) -> int:
+    from tether.robots import SUPPORTED
+    from tether.robots.catalog import available
+    from tether.tools.robots_table import survey_robot, table_lines
+
+    if args.fuzz_ticks < 1:
+        raise CommandError("--fuzz-ticks must be >= 1")
+    if args.only:
+        names = [n.strip() for n in args.only.split(",") if n.strip()]
+        if not names:
+            raise CommandError("--only needs at least one robot name")
+    else:
+        names = list(SUPPORTED) + ([n for n in available() if n not in SUPPORTED] if args.all else [])
+    rows = []
+    for name in names:
+        if not args.json:
+            info(f"checking {name} ...")
+        rows.append(survey_robot(name, fuzz_ticks=args.fuzz_ticks))
+    failed = [r.name for r in rows if r.loads and not r.works]
+    if args.json:
+        emit_json({"robots": [r.as_dict() for r in rows], "works": sum(r.works for r in rows),
+                   "refused": sum(not r.loads for r in rows), "failed": failed})
+    elif args.markdown:
+        print("\n".join(table_lines(rows)))
+    else:
+        print(f"{'robot':<28}{'DOF':>4}  {'loads':<6}{'twin':<7}{'fuzz':<12}why not")
+        for r in rows:
+            twin = "" if r.twin_ok is None else ("ok" if r.twin_ok else "FAILED")
+            fuzz = "" if r.fuzz_violations is None else f"{r.fuzz_violations}/{r.fuzz_ticks}"
+            print(f"{r.name:<28}{'' if r.dof is None else r.dof:>4}  {'yes' if r.loads else 'no':<6}{twin:<7}"
+                  f"{fuzz:<12}{r.why_not}")
+        print(f"{sum(r.works for r in rows)} of {len(rows)} work end to end; "
+              f"{sum(not r.loads for r in rows)} refused at load")
+    return EXIT_FAILED if failed else EXIT_OK
