@@ -10,6 +10,7 @@ from typing import Any
 from .config import RobotConfig, builtin_config_names, builtin_config_path
 from .errors import RobotDescriptionError, UnknownRobotError
 from .model import Robot
+from .urdf import guess_package_dirs
 
 #: Robots tether supports and tests by name (each has a config in robots/configs/).
 SUPPORTED = ("panda", "ur5", "ur10", "z1", "so101", "double_pendulum")
@@ -68,7 +69,7 @@ def load(name: str | None = None, *, urdf: str | Path | None = None, srdf: str |
         urdf_path = Path(urdf)
         srdf_path = Path(srdf) if srdf is not None else None
         pkg = [Path(p) for p in (package_dirs or [])] + list(cfg.package_dirs if cfg else ())
-        pkg += [urdf_path.resolve().parent.parent, urdf_path.resolve().parent.parent.parent]
+        pkg += guess_package_dirs(urdf_path)
         if cfg is None:
             cfg = RobotConfig(name=name or urdf_path.stem)
         return Robot(cfg, urdf_path, srdf_path, pkg)
@@ -84,7 +85,7 @@ def load(name: str | None = None, *, urdf: str | Path | None = None, srdf: str |
             raise UnknownRobotError(name, available())
     if cfg.urdf is not None:
         pkg = [Path(p) for p in (package_dirs or [])] + list(cfg.package_dirs)
-        pkg += [cfg.urdf.resolve().parent.parent, cfg.urdf.resolve().parent.parent.parent]
+        pkg += guess_package_dirs(cfg.urdf)
         return Robot(cfg, cfg.urdf, cfg.srdf, pkg)
     urdf_path, srdf_path, pkg, ref = erd_paths(cfg.loader or cfg.name)
     if srdf is not None:

@@ -11,17 +11,11 @@ import json
 import warnings
 from pathlib import Path
 
-from .urdf import MOVABLE_TYPES, read_srdf, read_urdf
+from .urdf import MOVABLE_TYPES, guess_package_dirs, read_srdf, read_urdf
 
 
 def _toml_str(s: str | Path) -> str:
     return json.dumps(str(s))  # a JSON string is a valid TOML basic string
-
-
-def _guess_package_dirs(urdf: Path) -> list[Path]:
-    """Folders that ``package://NAME/...`` URIs of a ROS description usually resolve against."""
-    here = urdf.resolve().parent
-    return [here.parent, here.parent.parent]
 
 
 def _find_srdf(urdf: Path) -> Path | None:
@@ -37,7 +31,7 @@ def robot_toml(urdf: str | Path, srdf: str | Path | None = None, package_dirs: l
                name: str | None = None) -> str:
     """The text of a robot TOML for ``urdf`` (see :mod:`tether.robots.config` for every key)."""
     urdf = Path(urdf).expanduser()
-    pkg = list(package_dirs) if package_dirs else _guess_package_dirs(urdf)
+    pkg = list(package_dirs) if package_dirs else guess_package_dirs(urdf)
     desc = read_urdf(urdf, pkg)
     srdf_path = Path(srdf) if srdf is not None else _find_srdf(urdf)
     states: dict[str, dict[str, float]] = {}

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import warnings
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
@@ -72,6 +73,32 @@ def resolve_uri(uri: str, urdf_dir: Path, package_dirs: list[Path]) -> Path | No
     if not p.is_absolute():
         p = urdf_dir / p
     return p.resolve() if p.is_file() else None
+
+
+def guess_package_dirs(urdf: str | Path) -> list[Path]:
+    """Folders that the URDF's ``package://NAME/...`` URIs resolve against, found among its ancestors.
+
+    A ROS description's meshes live in a package folder NAME somewhere above the URDF; the folder
+    holding NAME is a package dir. The URDF's parent's parent (and one above) come last, as a guess.
+    """
+    path = Path(urdf).resolve()
+    try:
+        text = path.read_text(errors="replace")
+    except OSError:
+        return []
+    packages = {m.split("/", 1)[0] for m in re.findall(r"package://([^\"'\s]+)", text)}
+    found: list[Path] = []
+    for pkg in sorted(packages):
+        for anc in path.parents:
+            cand = anc.parent if anc.name == pkg else anc if (anc / pkg).is_dir() else None
+            if cand is not None:
+                if cand not in found:
+                    found.append(cand)
+                break
+    for extra in (path.parent.parent, path.parent.parent.parent):
+        if extra not in found:
+            found.append(extra)
+    return found
 
 
 def _float_attr(el: ET.Element | None, attr: str, path: Path, what: str) -> float | None:

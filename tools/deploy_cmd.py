@@ -48,7 +48,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("deploy", help="run a policy on the MuJoCo twin or CAN actuators behind the safety layer",
                        description="Run a policy at a fixed rate: read -> policy -> safety -> write -> record. "
                                    "Exit 0 done, 1 a guarantee violation was seen, 2 bad input, 130 interrupted.")
-    p.add_argument("--robot", required=True, help="robot name (see `tether robots`)")
+    p.add_argument("--robot", required=True, help="robot name (see `tether robots`), URDF path or robot TOML")
     p.add_argument("--policy", required=True,
                    help="zero | hold | pd:<target> (pd:home, pd:neutral, pd:q1,q2,...) | sine | random | ARTIFACT_DIR")
     p.add_argument("--backend", default="mujoco", help="mujoco (the twin) or can (MIT actuators on CAN buses: needs "
@@ -297,6 +297,10 @@ def run_deploy(args: argparse.Namespace) -> int:
     from tether.safety import SafetyConfig
 
     robot = load(args.robot)
+    rated_kg = robot.config.payload_kg
+    if rated_kg is not None and perturbations.payload_kg > rated_kg:
+        raise CommandError(f"--payload {perturbations.payload_kg:g} kg exceeds {robot.name}'s rated payload "
+                           f"{rated_kg:g} kg (robot.payload_kg)")
     safety_config = SafetyConfig.from_toml(args.safety_config) if args.safety_config else None
     make_policy(args.policy, robot, rate, seed)  # checks the spec before anything is built
     if log_path is None and not args.no_log:

@@ -11,7 +11,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fuzz", help="attack the safety layer in the twin; exit 1 on any violation",
                        description="Run attacks (random, bang-bang, limits, collision, nan, all) through the "
                                    "safety layer in the MuJoCo twin and count guarantee violations.")
-    p.add_argument("--robot", required=True, help="robot name (see `tether robots`)")
+    p.add_argument("--robot", required=True, help="robot name (see `tether robots`), URDF path or robot TOML")
     p.add_argument("--attack", default="all", help="random | bang-bang | limits | collision | nan | all")
     p.add_argument("--ticks", type=int, default=5000, help="control ticks (default 5000)")
     p.add_argument("--rate", type=float, default=500.0, help="control rate in Hz, 250-1000 (default 500)")

@@ -286,7 +286,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        epilog="faults: drop=P, delay_us=US, jitter_us=US, noise=RAD, dead=JOINT@S, error=JOINT@S, "
                               "stuck=JOINT@S, jump=JOINT@S, bus_error=BUS@S (comma-separated; times in s of "
                               "simulated time, 0 = from the start)")
-    p.add_argument("--robot", required=True, help="robot name (see `tether robots`)")
+    p.add_argument("--robot", required=True, help="robot name (see `tether robots`), URDF path or robot TOML")
     p.add_argument("--policy", required=True, help="zero | hold | pd:<target> | sine | random | ARTIFACT_DIR")
     p.add_argument("--rate", metavar="HZ", help="control rate, 100-1000 (default: a policy artifact's own rate, "
                                                 "else the motor map's bus rate)")
@@ -313,7 +313,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Run the simulated actuators of a motor map from the MuJoCo twin in real time, "
                                    "so that a separate `tether deploy --backend can` can drive them.",
                        epilog=VCAN_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
-    q.add_argument("--robot", required=True, help="robot name (see `tether robots`)")
+    q.add_argument("--robot", required=True, help="robot name (see `tether robots`), URDF path or robot TOML")
     add_bus_arguments(q)
     q.add_argument("--faults", metavar="SPEC", help="faults to inject (as for `tether hil`)")
     q.add_argument("--seed", default="0", help="seed of the faults (default 0)")

@@ -17,6 +17,7 @@ from typing import Any
 
 from tether.tools.cli import EXIT_OK, CommandError, emit_json, info
 
+ROBOT_HELP = "robot name (see `tether robots`), URDF path or robot TOML (see `tether robots init`)"
 TASKS = ("reach", "track")
 MAX_THREADS = 1024  # torch.set_num_threads: libgomp aborts allocating ~1e9
 ALGOS = ("ddpg", "td3", "sac")
@@ -29,7 +30,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train a DDPG/TD3/SAC policy on a task in the MuJoCo twin",
                        description="Train a policy on the robot's MuJoCo twin (optionally behind the safety layer); "
                                    "progress on stderr; the output directory is the policy artifact.")
-    p.add_argument("--robot", required=True, help="robot name (see `tether robots`)")
+    p.add_argument("--robot", required=True, help=ROBOT_HELP)
     p.add_argument("--task", default="reach", help=f"{' | '.join(TASKS)} (default reach)")
     p.add_argument("--algo", default="sac", help=f"{' | '.join(ALGOS)} (default sac)")
     p.add_argument("--steps", required=True, help="env steps in total (counting resumed ones)")
@@ -73,7 +74,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--shielded", action="store_true",
                    help="the safety layer filters every torque (as deployed); without it the layer only watches "
                         "and interventions count the ticks it would have changed the command")
-    e.add_argument("--robot", help="refuse unless the artifact is for this robot (default: the artifact's)")
+    e.add_argument("--robot", help="refuse unless the artifact is for this robot: a name, URDF path or robot TOML "
+                                   "(default: the artifact's, by name)")
     e.add_argument("--rate", metavar="HZ", help="refuse unless the artifact runs at this rate (default: its own)")
     e.add_argument("--randomize", default="off", help=f"evaluate under domain randomisation: {' | '.join(RANDOMIZE)}")
     e.add_argument("--json", action="store_true", help="print one JSON object")
@@ -81,6 +83,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 # ------------------------------------------------------------------------ argument checks
+
+def robot_spec(value: str) -> str:
+    """--robot as the run records it: a name as given, a URDF or robot TOML as an absolute path."""
+    from tether.robots.catalog import is_robot_file
+
+    return str(Path(value).expanduser().resolve()) if is_robot_file(value) else value
+
 
 def _number(value: str | None, flag: str, *, integer: bool = False, positive: bool = False,
             nonneg: bool = False, fraction: bool = False, maximum: float | None = None) -> Any:
@@ -178,7 +187,8 @@ def build_run_config(args: argparse.Namespace) -> Any:
     agent: dict[str, Any] = {"hidden_sizes": list(hidden), "batch_size": batch, "gamma": gamma}
     if starts is not None:
         agent["learning_starts"] = starts
-    return RunConfig(robot=args.robot, task=tc, algo=algo, steps=steps, seed=seed, device=device, agent=agent,
+    return RunConfig(robot=robot_spec(args.robot), task=tc, algo=algo, steps=steps, seed=seed, device=device,
+                     agent=agent,
                      updates_per_step=ups, eval_every=eval_every, eval_episodes=eval_episodes, checkpoint_every=ckpt,
                      stop_success=stop_success, stop_return=stop_return, threads=threads,
                      keep_best=bool(args.keep_best))
@@ -293,8 +303,19 @@ def run_eval(args: argparse.Namespace) -> int:
     from tether.robots import load
 
     # the artifact's own claims first (corrupted files, unknown robot), then this machine's robot
-    art = load_artifact(policy_dir, expect_robot=args.robot, expect_rate_hz=rate)
-    robot = load(art.robot_name)
+    from tether.robots.catalog import is_robot_file
+    from tether.robots.errors import UnknownRobotError
+
+    if args.robot is not None and is_robot_file(args.robot):  # a URDF or robot TOML: its robot's name counts
+        robot = load(args.robot)
+        art = load_artifact(policy_dir, expect_robot=robot.name, expect_rate_hz=rate)
+    else:
+        art = load_artifact(policy_dir, expect_robot=args.robot, expect_rate_hz=rate)
+        try:
+            robot = load(art.robot_name)
+        except UnknownRobotError:
+            raise CommandError(f"the policy was trained for robot {art.robot_name!r}, which is not a robot name "
+                               "tether knows: pass --robot with its URDF or robot TOML") from None
     art = load_artifact(policy_dir, expect_robot=robot.name, expect_urdf_sha256=robot.urdf_sha256,
                         expect_joint_names=robot.joint_names, expect_rate_hz=rate)
     cfg = task_config_of(art)
