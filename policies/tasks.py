@@ -492,12 +492,16 @@ class TetherEnv(gym.Env):
     ``q0`` (start configuration) and ``target`` (m: the reach target, or the centre of the circle).
     """
 
-    metadata = {"render_modes": []}  # noqa: RUF012 (gymnasium's convention)
+    metadata = {"render_modes": ["rgb_array", "human"]}  # noqa: RUF012 (gymnasium's convention)
 
     def __init__(self, robot: str | Robot = "panda", task: str | None = None,
                  config: TaskConfig | Mapping[str, Any] | None = None, *, monitor_safety: bool = False,
-                 **overrides: Any) -> None:
+                 render_mode: str | None = None, **overrides: Any) -> None:
         super().__init__()
+        from .render import check_render_mode
+
+        self.render_mode = check_render_mode(render_mode)
+        self._renderer: Any = None
         if isinstance(config, Mapping):
             config = TaskConfig.from_dict(config)
         base = config if config is not None else TaskConfig()
@@ -509,6 +513,7 @@ class TetherEnv(gym.Env):
                 raise TaskError(f"unknown task settings {unknown}")
             base = TaskConfig.from_dict({**base.to_dict(), **overrides})
         self.config = cfg = base
+        self.metadata = {**self.metadata, "render_fps": cfg.control_hz}
         if isinstance(robot, str):
             from tether.robots import load
 
@@ -646,7 +651,21 @@ class TetherEnv(gym.Env):
                 "safety_mode": mode, "stop": stop, "failure": failure, "tau_cmd": tau_cmd, "tau": self._tau_prev}
         return self._observation(), float(reward), terminated, truncated, info
 
+    def render(self) -> np.ndarray | None:
+        """The twin as an RGB frame (``render_mode="rgb_array"``) or in a window (``"human"``)."""
+        if self.render_mode is None or self.backend is None:
+            return None
+        from .render import TwinRenderer
+
+        if self._renderer is None:
+            self._renderer = TwinRenderer(self.render_mode)
+        target = self.episode.target(self._t)[0] if self.episode is not None else None
+        return self._renderer.render(self.backend.model, self.backend.data, target)
+
     def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
         if self.backend is not None and self.backend.started:
             self.backend.stop()
         super().close()

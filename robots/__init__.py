@@ -5,7 +5,14 @@
 >>> robot.joint_names, robot.limits.tau_max, robot.gravity(robot.home)
 """
 
-from .catalog import SUPPORTED, available, load
+import os as _os
+import sys as _sys
+
+if _sys.platform.startswith("linux") and not (_os.environ.get("DISPLAY") or _os.environ.get("WAYLAND_DISPLAY")):
+    # headless: MuJoCo (imported below, reading this once) renders through EGL instead of a window system
+    _os.environ.setdefault("MUJOCO_GL", "egl")
+
+from .catalog import SUPPORTED, available, load  # noqa: E402
 from .collision import CollisionPair, PairDistance, SelfCollisionModel
 from .config import JointOverride, RobotConfig
 from .errors import (
