@@ -37,7 +37,18 @@ def test_bad_render_modes_are_refused_in_one_line(monkeypatch):
         gym.make("tether/Reach-v0", render_mode="human")
 
 
-def test_make_vec_env_by_id_and_sb3_learns_200_steps():
+@pytest.fixture
+def one_torch_thread():
+    """Tiny networks: one thread (two contend on a shared machine's cores for no gain)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_make_vec_env_by_id_and_sb3_learns_200_steps(one_torch_thread):
     from stable_baselines3 import SAC
     from stable_baselines3.common.env_util import make_vec_env
 
