@@ -27,6 +27,8 @@ COMMAND_MODULES = (
     "tether.tools.inspect_cmd",
     "tether.tools.train_cmd",
     "tether.tools.hil_cmd",
+    "tether.tools.export_cmd",
+    "tether.tools.warmup_cmd",
     "tether.tools.bench_cmd",
 )
 
@@ -60,6 +62,12 @@ def _json_safe(obj: Any) -> Any:
 
 def info(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
+
+
+def _safety_commands() -> frozenset[str]:
+    from tether.tools.warmup_cmd import SAFETY_COMMANDS
+
+    return SAFETY_COMMANDS
 
 
 def _warning_line(message: Warning | str, category: type[Warning], filename: str, lineno: int,
@@ -98,6 +106,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     warnings.showwarning = _warning_line
     try:
+        if args.command in _safety_commands():
+            from tether.tools.warmup_cmd import ensure_kernels
+
+            ensure_kernels()  # a fresh install compiles the safety kernels once: say so, not look hung
         code = args.func(args)
     except (TetherError, CommandError) as exc:
         print(f"tether {args.command}: error: {exc}", file=sys.stderr)
