@@ -143,8 +143,14 @@ def _write_csv(path: Path, fields: Sequence[str], rows: list[dict[str, Any]]) ->
 class _Curves:
     """Training curves to a Rerun recording: one scalar series per entity on a ``step`` sequence timeline."""
 
-    def __init__(self, path: Path, run_info: dict[str, Any]) -> None:
+    def __init__(self, path: Path, run_info: dict[str, Any], tensorboard_dir: Path | None = None) -> None:
         import rerun as rr
+
+        self.tb = None
+        if tensorboard_dir is not None:  # the same scalars as TensorBoard events (optional dependency)
+            from .tensorboard import open_writer
+
+            self.tb = open_writer(tensorboard_dir, run_info)
 
         self.rr = rr
         self.rec = rr.RecordingStream("tether", recording_id=f"train-{os.getpid()}-{time.time_ns()}")
@@ -157,8 +163,12 @@ class _Curves:
         for name, v in values.items():
             if v is not None and math.isfinite(float(v)):
                 self.rec.log(name, self.rr.Scalars(float(v)))
+                if self.tb is not None:
+                    self.tb.add_scalar(name.strip("/"), float(v), int(step))
 
     def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
         self.rec.flush()
         self.rec.disconnect()
 
@@ -236,8 +246,10 @@ def check_resume(out: Path, cfg: RunConfig) -> dict[str, Any]:
 
 def train_run(cfg: RunConfig, out_dir: str | os.PathLike[str], *, resume: bool = False,
               progress: Callable[[str, dict[str, Any]], None] | None = None,
-              command: Sequence[str] | None = None) -> dict[str, Any]:
-    """Train, evaluate, checkpoint and export; see the module doc. Returns the run summary (JSON-able)."""
+              command: Sequence[str] | None = None, tensorboard_dir: str | os.PathLike[str] | None = None
+              ) -> dict[str, Any]:
+    """Train, evaluate, checkpoint and export; see the module doc. Returns the run summary (JSON-able).
+    ``tensorboard_dir``: also write the curves there as TensorBoard scalars."""
     import torch
 
     from tether.robots import load
@@ -288,7 +300,7 @@ def train_run(cfg: RunConfig, out_dir: str | os.PathLike[str], *, resume: bool =
         progress_rows = _read_csv(out / PROGRESS_CSV, start_step)
         eval_rows = _read_csv(out / EVAL_CSV, start_step)
         state["wall_before"] = max([float(r["wall_s"]) for r in progress_rows + eval_rows] or [0.0])
-    curves = _Curves(out / RECORDING, run_info)
+    curves = _Curves(out / RECORDING, run_info, Path(tensorboard_dir) if tensorboard_dir is not None else None)
     recent: deque[dict[str, Any]] = deque(maxlen=20)
     for row in progress_rows:
         vals = {k: _num(str(row[k])) for k in ("return", "length", "success", "interventions")}

@@ -62,6 +62,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the artifact in --out is the best evaluation's policy (also kept in --out/best), "
                         "not the last one")
     p.add_argument("--threads", default="2", metavar="N", help="torch threads (default 2)")
+    p.add_argument("--tensorboard", metavar="DIR", help="also write the curves as TensorBoard scalars in DIR "
+                                                        "(pip install 'tether[tensorboard]')")
     p.add_argument("--json", action="store_true", help="print one JSON summary at the end")
     p.set_defaults(func=run_train)
 
@@ -259,13 +261,24 @@ def run_train(args: argparse.Namespace) -> int:
             check_resume(out, cfg)
     except RunError as exc:
         raise CommandError(str(exc)) from None
+    if args.tensorboard is not None:
+        from tether.policies.tensorboard import TensorBoardMissing, check_available
+
+        try:
+            check_available()
+        except TensorBoardMissing as exc:
+            raise CommandError(str(exc)) from None
+        tb = Path(args.tensorboard)
+        if tb.exists() and not tb.is_dir():
+            raise CommandError(f"--tensorboard {args.tensorboard!r} is a file, not a directory")
     command = ["tether", "train", *sys.argv[2:]] if sys.argv[1:2] == ["train"] else None
     bar = None if args.json else ProgressBar(cfg.steps)
     if not args.json:
         info(f"train: {cfg.robot} {cfg.task.task} ({cfg.task.action_mode}, {cfg.task.control_hz:g} Hz"
              f"{', shielded' if cfg.task.shielded else ''}) with {cfg.algo.upper()} for {cfg.steps} steps -> {out}")
     try:
-        summary = train_run(cfg, out, resume=args.resume, progress=bar, command=command)
+        summary = train_run(cfg, out, resume=args.resume, progress=bar, command=command,
+                            tensorboard_dir=args.tensorboard)
     except RunError as exc:
         raise CommandError(str(exc)) from None
     finally:
