@@ -27,6 +27,7 @@ COMMAND_MODULES = (
     "tether.tools.inspect_cmd",
     "tether.tools.train_cmd",
     "tether.tools.hil_cmd",
+    "tether.tools.safety_cmd",
     "tether.tools.export_cmd",
     "tether.tools.warmup_cmd",
     "tether.tools.bench_cmd",
