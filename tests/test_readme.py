@@ -3,6 +3,7 @@ guide is executed here, in order, so that the guide cannot rot."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import shlex
@@ -16,6 +17,12 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
 BIN = Path(sys.executable).parent  # the environment's `tether` and `python`
+
+
+def main(argv: list[str]) -> int:
+    from tether.tools.cli import main as tether_main
+
+    return tether_main(argv)
 
 
 def readme_commands() -> list[str]:
@@ -71,9 +78,26 @@ def _env() -> dict[str, str]:
     return env
 
 
+def run_tether_line(line: str) -> int:
+    """One `tether ...` line of the guide through the CLI's entry point (``> FILE`` redirects stdout)."""
+    tokens = shlex.split(line)
+    assert tokens[0] == "tether", f"a guide command starts with tether: {line!r}"
+    argv, out = tokens[1:], None
+    if ">" in argv:
+        i = argv.index(">")
+        argv, out = argv[:i], argv[i + 1]
+    if out is None:
+        return main(argv)
+    with open(out, "w") as f, contextlib.redirect_stdout(f):
+        return main(argv)
+
+
 @pytest.mark.timeout(900)
-def test_every_guide_example_runs(workdir):
-    """sh blocks: each line through bash, exit 0; python blocks: run; toml blocks: written to their file."""
+def test_every_guide_example_runs(workdir, monkeypatch):
+    """sh blocks: each line through tether's entry point, exit 0; python blocks: run; toml blocks:
+    written to their file (the commands run in-process: a process each would spend most of the
+    test importing torch and pinocchio again)."""
+    monkeypatch.chdir(workdir)
     ran = 0
     for lang, text in guide_blocks():
         if lang == "toml":
@@ -87,9 +111,7 @@ def test_every_guide_example_runs(workdir):
             ran += 1
         elif lang == "sh":
             for line in text.strip().splitlines():
-                proc = subprocess.run(["bash", "-c", f"set -eo pipefail; {line}"], cwd=workdir, env=_env(),
-                                      capture_output=True, text=True, timeout=600)
-                assert proc.returncode == 0, f"`{line}` exited {proc.returncode}:\n{proc.stderr[-3000:]}"
+                assert run_tether_line(line) == 0, f"`{line}` failed"
                 ran += 1
     assert ran >= 15
     # what the examples say they leave behind
