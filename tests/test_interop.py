@@ -128,3 +128,23 @@ def test_sb3_import_refuses_a_pickle_in_the_tensor_file(sb3_zip, tmp_path, capsy
     assert "not a zip file" in capsys.readouterr().err
     assert main(["import-sb3", str(src), "--task", "track", "--robot", "ur5", "--out", str(tmp_path / "z")]) == 2
     assert "observations" in capsys.readouterr().err
+
+
+def test_a_first_run_says_it_compiles_the_safety_kernels(tmp_path):
+    """A fresh kernel cache (NUMBA_CACHE_DIR empty): one line before compiling, one with the time after."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba"), "RERUN_ANALYTICS": "0"}
+    proc = subprocess.run([sys.executable, "-m", "tether.tools.cli", "fuzz", "--robot", "double_pendulum",
+                           "--ticks", "5", "--json"], env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    err = proc.stderr.splitlines()
+    assert err[0].startswith("compiling safety kernels (first run only")
+    assert any(line.startswith("compiled safety kernels in ") and line.endswith("(cached for the next runs)")
+               for line in err)
+    assert json.loads(proc.stdout)["ticks"] == 5
+    again = subprocess.run([sys.executable, "-m", "tether.tools.cli", "fuzz", "--robot", "double_pendulum",
+                            "--ticks", "5", "--json"], env=env, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0 and "compiling" not in again.stderr

@@ -1,7 +1,7 @@
 """`tether warmup`: compile the safety kernels (numba, cached on disk) so that the first real run starts at once.
 
-The commands that run the safety layer call :func:`ensure_kernels` first: when none of the kernels
-has a usable on-disk cache (a fresh install, or kernels changed since), it says so on stderr
+The commands that run the safety layer call :func:`ensure_kernels` first: when most of the kernels
+have no usable on-disk cache (a fresh install, or kernels changed since), it says so on stderr
 ("compiling safety kernels (first run only) ...") and compiles them by running a short fuzz
 campaign, which goes through every path of the layer (limits, collision, stops, invalid commands),
 then prints the time it took.
@@ -55,9 +55,9 @@ def compile_kernels() -> float:
 
 
 def ensure_kernels() -> float | None:
-    """Compile the kernels if none is cached, saying so on stderr; the seconds it took, or None if cached."""
+    """Compile the kernels unless most are cached, saying so on stderr; the seconds it took, or None."""
     cached, total = kernels_cached()
-    if cached:
+    if 2 * cached >= total:  # a few kernels compile at import (explicit signatures), some serve rare paths
         return None
     info(f"compiling safety kernels (first run only; {total} kernels, about a minute) ...")
     elapsed = compile_kernels()
