@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,7 +22,7 @@ import numpy as np
 import pinocchio as pin
 
 from .config import JointOverride, RobotConfig
-from .errors import ConfigError, MissingLimitError, RobotDescriptionError
+from .errors import ConfigError, MissingLimitError, RobotDescriptionError, RobotWarning
 from .urdf import MOVABLE_TYPES, UrdfDescription, read_srdf, read_urdf, write_limits
 
 if TYPE_CHECKING:
@@ -270,12 +271,36 @@ class Robot:
             home_name = "home"
         else:  # the SRDF's first posture, else neutral
             home_name = srdf_names[0] if srdf_names else "neutral"
+        outside = self._outside_limits(refs[home_name])
+        if outside and self.config.home is not None:
+            raise ConfigError("robot.home", f"reference configuration '{home_name}' puts {outside}",
+                              self.config.source)
+        if outside:  # a description's default posture outside its own limits: start where the limits allow
+            inside = next((n for n, q in refs.items() if not self._outside_limits(q)), None)
+            if inside is None:
+                lo, hi = self.limits.q_min, self.limits.q_max
+                mid = np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (lo + hi), 0.0)
+                refs["limits_center"] = self.configuration(mid)
+                inside = "limits_center"
+            warnings.warn(f"robot '{self.name}': its posture '{home_name}' puts {outside}; home is '{inside}' "
+                          "instead", RobotWarning, stacklevel=3)
+            home_name = inside
         for q in refs.values():
             q.setflags(write=False)
         self.reference_configurations: dict[str, np.ndarray] = refs
         self.home_name = home_name
         self.home = refs[home_name]
         self.neutral = refs["neutral"]
+
+    def _outside_limits(self, q: np.ndarray) -> str:
+        """'' if ``q`` is within the position limits, else which joint is where (for messages)."""
+        pos = self.joint_positions(q)
+        bad = np.flatnonzero((pos < self.limits.q_min) | (pos > self.limits.q_max))
+        if not len(bad):
+            return ""
+        i = int(bad[0])
+        return (f"joint '{self.joint_names[i]}' at {pos[i]:.4g} outside [{self.limits.q_min[i]:.4g}, "
+                f"{self.limits.q_max[i]:.4g}]")
 
     def _build_dynamics_parameters(self) -> None:
         def per_joint(value: float | Mapping[str, float] | None, urdf_attr: str) -> np.ndarray:
