@@ -279,7 +279,9 @@ class Robot:
             inside = next((n for n, q in refs.items() if not self._outside_limits(q)), None)
             if inside is None:
                 lo, hi = self.limits.q_min, self.limits.q_max
-                mid = np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (lo + hi), 0.0)
+                bounded = np.isfinite(lo) & np.isfinite(hi)
+                mid = np.zeros(self.nv)
+                mid[bounded] = 0.5 * (lo[bounded] + hi[bounded])
                 refs["limits_center"] = self.configuration(mid)
                 inside = "limits_center"
             warnings.warn(f"robot '{self.name}': its posture '{home_name}' puts {outside}; home is '{inside}' "

@@ -61,8 +61,17 @@ def robot_toml(urdf: str | Path, srdf: str | Path | None = None, package_dirs: l
     out.append("package_dirs = [" + ", ".join(_toml_str(p) for p in pkg) + "]  # where package:// URIs resolve")
     if leaves:
         out.append(f"ee_frame = {_toml_str(leaves[-1])}  # the last leaf link; any frame of the model may go here")
-    if states:
-        out.append(f"home = {_toml_str(next(iter(states)))}  # SRDF group_states: {', '.join(states)}")
+    def inside(values: dict[str, float]) -> bool:
+        joints = desc.joints
+        return all(joints[n].lower is None or joints[n].upper is None or joints[n].lower <= v <= joints[n].upper
+                   for n, v in values.items() if n in joints)
+
+    usable = [n for n, values in states.items() if inside(values)]
+    if usable:
+        out.append(f"home = {_toml_str(usable[0])}  # SRDF group_states: {', '.join(states)}")
+    elif states:
+        out.append(f"# home = {_toml_str(next(iter(states)))}  # every SRDF group_state ({', '.join(states)}) is "
+                   "outside the URDF's position limits")
     else:
         out.append('# home = "ready"                 # a [reference_configurations] name (default: all zeros)')
     out.append("# payload_kg = 0.0               # MISSING: the arm's rated payload (kg); deploy --payload "
