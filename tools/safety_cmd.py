@@ -79,7 +79,7 @@ def defaults_toml() -> str:
             continue
         for line in _wrap(comment):
             out.append(f"# {line}")
-        if value is None:
+        if value is None or (isinstance(value, tuple | list) and not value):
             out.append(f"# {f.name} = ...   (default: none)")
         else:
             out.append(f"{f.name} = {_toml_value(value)}")
