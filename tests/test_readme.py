@@ -143,3 +143,20 @@ def test_hardware_examples_parse_and_refuse_in_one_line_without_hardware(tmp_pat
                               env=_env(), capture_output=True, text=True, timeout=300)
         err = [ln for ln in proc.stderr.strip().splitlines() if not ln.startswith("compil")]
         assert proc.returncode == 2 and len(err) == 1 and "cannot open bus" in err[0], proc.stderr
+
+
+def test_safety_defaults_print_every_key_with_a_comment_and_load_back(tmp_path, capsys):
+    import dataclasses
+
+    from tether.safety import SafetyConfig
+
+    capsys.readouterr()
+    assert main(["safety", "defaults"]) == 0
+    text = capsys.readouterr().out
+    path = tmp_path / "safety.toml"
+    path.write_text(text)
+    assert SafetyConfig.from_toml(path) == SafetyConfig()
+    lines = text.splitlines()
+    for f in dataclasses.fields(SafetyConfig):
+        at = next(i for i, ln in enumerate(lines) if re.match(rf"(# )?(\[safety\.)?{f.name}\b", ln))
+        assert lines[at - 1].startswith("# ") and len(lines[at - 1]) > 4, f"{f.name} has no comment"
