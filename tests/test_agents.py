@@ -705,7 +705,9 @@ def test_no_pickle_based_loading_in_the_policies_package() -> None:
     offenders = []
     for f in POLICIES_DIR.rglob("*.py"):
         text = f.read_text()
-        if re.search(r"torch\.load\(|import pickle|pickle\.load|np\.load\(.*allow_pickle=True", text):
+        # torch.load only with weights_only=True (its restricted loader: tensors and plain containers)
+        if re.search(r"torch\.load\((?!(?:[^()]|\([^()]*\))*weights_only=True)|import pickle|pickle\.load|"
+                     r"np\.load\(.*allow_pickle=True", text):
             offenders.append(f.name)
     assert not offenders
 
