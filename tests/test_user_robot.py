@@ -124,6 +124,10 @@ def test_talos_arm_loads_ignoring_srdf_states_of_the_whole_robot():
     msgs = [str(w.message) for w in caught if issubclass(w.category, RobotWarning)]
     assert any("group_state 'half_sitting'" in m and "ignored" in m for m in msgs)
     robot.twin()
+    # an SRDF posture naming a fixed joint (was an IndexError), and COLLADA meshes for the twin
+    with pytest.warns(RobotWarning, match="'home' names 1 joint.*flying_arm_2__j_link2_ee.*ignored"):
+        borinot = load("borinot")
+    assert borinot.nv == 2 and borinot.twin().model.nmesh > 0
 
 
 def test_robots_all_check_prints_the_table_on_a_subset(capsys):
