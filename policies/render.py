@@ -25,12 +25,21 @@ class RenderError(ValueError):
     """A render mode that cannot work here (unknown, or ``human`` without a display)."""
 
 
+def has_display() -> bool:
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def available_render_modes() -> list[str]:
+    """The modes that work here: ``human`` only with a display (gymnasium's checker tries each one)."""
+    return ["rgb_array", "human"] if has_display() else ["rgb_array"]
+
+
 def check_render_mode(render_mode: str | None) -> str | None:
     if render_mode is None:
         return None
     if render_mode not in RENDER_MODES:
         raise RenderError(f"unknown render_mode {render_mode!r} (choose from {', '.join(RENDER_MODES)})")
-    if render_mode == "human" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+    if render_mode == "human" and not has_display():
         raise RenderError("render_mode 'human' needs a display (DISPLAY or WAYLAND_DISPLAY); use 'rgb_array' "
                           "headless, e.g. with gymnasium's RecordVideo")
     return render_mode

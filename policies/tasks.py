@@ -498,7 +498,7 @@ class TetherEnv(gym.Env):
                  config: TaskConfig | Mapping[str, Any] | None = None, *, monitor_safety: bool = False,
                  render_mode: str | None = None, **overrides: Any) -> None:
         super().__init__()
-        from .render import check_render_mode
+        from .render import available_render_modes, check_render_mode
 
         self.render_mode = check_render_mode(render_mode)
         self._renderer: Any = None
@@ -513,7 +513,7 @@ class TetherEnv(gym.Env):
                 raise TaskError(f"unknown task settings {unknown}")
             base = TaskConfig.from_dict({**base.to_dict(), **overrides})
         self.config = cfg = base
-        self.metadata = {**self.metadata, "render_fps": cfg.control_hz}
+        self.metadata = {**self.metadata, "render_modes": available_render_modes(), "render_fps": cfg.control_hz}
         if isinstance(robot, str):
             from tether.robots import load
 

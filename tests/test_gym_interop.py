@@ -3,6 +3,8 @@ SB3's make_vec_env + learn, and gymnasium's RecordVideo."""
 
 from __future__ import annotations
 
+import os
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -16,6 +18,8 @@ SMALL = {"episode_s": 0.2}  # 20 steps at 100 Hz: the tests are about plumbing, 
 def test_rgb_array_frames_show_the_twin_and_follow_the_arm():
     env = gym.make("tether/Reach-v0", render_mode="rgb_array", **SMALL)
     assert env.metadata["render_fps"] == 100.0 and "rgb_array" in env.metadata["render_modes"]
+    assert ("human" in env.metadata["render_modes"]) == bool(os.environ.get("DISPLAY") or
+                                                             os.environ.get("WAYLAND_DISPLAY"))
     env.reset(seed=0)
     first = env.render()
     assert first.shape == (360, 480, 3) and first.dtype == np.uint8
@@ -26,6 +30,10 @@ def test_rgb_array_frames_show_the_twin_and_follow_the_arm():
         env.step(np.ones(env.action_space.shape, np.float32))
     assert np.abs(env.render().astype(int) - first).sum() > 0, "the frame follows the arm"
     env.close()
+    from gymnasium.utils.env_checker import check_env
+
+    # gymnasium's checker makes the env in every advertised render mode ("human" only with a display)
+    check_env(gym.make("tether/Reach-v0", render_mode="rgb_array", **SMALL).unwrapped)
 
 
 def test_bad_render_modes_are_refused_in_one_line(monkeypatch):
@@ -68,17 +76,18 @@ def test_record_video_writes_an_episode(tmp_path):
     env = gym.make("tether/Reach-v0", render_mode="rgb_array", **SMALL)
     env = gym.wrappers.RecordVideo(env, str(tmp_path), episode_trigger=lambda ep: True, disable_logger=True)
     env.reset(seed=0)
-    done = False
-    while not done:
+    env.action_space.seed(0)
+    done, steps = False, 0
+    while not done:  # random torques may end the episode early (a limit broken, unshielded)
         _, _, terminated, truncated, _ = env.step(env.action_space.sample())
-        done = terminated or truncated
+        done, steps = terminated or truncated, steps + 1
     env.close()
     videos = list(tmp_path.glob("*.mp4"))
     assert len(videos) == 1 and videos[0].stat().st_size > 1000
     import imageio.v3 as iio
 
     frames = iio.imread(videos[0], plugin="pyav") if _has_pyav() else iio.imread(videos[0])
-    assert frames.shape[0] >= 15 and frames.shape[1:3] == (360, 480)
+    assert abs(frames.shape[0] - (steps + 1)) <= 1 and frames.shape[1:3] == (360, 480)  # reset + each step
 
 
 def _has_pyav() -> bool:
