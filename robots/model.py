@@ -277,13 +277,13 @@ class Robot:
                               self.config.source)
         if outside:  # a description's default posture outside its own limits: start where the limits allow
             inside = next((n for n, q in refs.items() if not self._outside_limits(q)), None)
-            if inside is None:
+            if inside is None:  # the posture with each offending joint moved 5 % of its range inside
                 lo, hi = self.limits.q_min, self.limits.q_max
                 bounded = np.isfinite(lo) & np.isfinite(hi)
-                mid = np.zeros(self.nv)
-                mid[bounded] = 0.5 * (lo[bounded] + hi[bounded])
-                refs["limits_center"] = self.configuration(mid)
-                inside = "limits_center"
+                inset = np.where(bounded, 0.05 * np.where(bounded, hi - lo, 0.0), 0.0)
+                pos = np.clip(self.joint_positions(refs[home_name]), lo + inset, hi - inset)
+                inside = f"{home_name}_within_limits"
+                refs[inside] = self.configuration(pos)
             warnings.warn(f"robot '{self.name}': its posture '{home_name}' puts {outside}; home is '{inside}' "
                           "instead", RobotWarning, stacklevel=3)
             home_name = inside

@@ -102,7 +102,8 @@ def test_kinova_twin_is_built_from_converted_dae_meshes_and_checks(tmp_path, mon
     with pytest.warns(RobotWarning, match="posture 'arm_up' puts joint 'j2s6s200_joint_3' at -1.571 outside"):
         robot = load("kinova")  # its SRDF's posture is outside its URDF's limits: home moves inside them
     pos = robot.joint_positions(robot.home)
-    assert robot.home_name == "limits_center" and np.all((pos >= robot.limits.q_min) & (pos <= robot.limits.q_max))
+    assert robot.home_name == "arm_up_within_limits"
+    assert np.all((pos >= robot.limits.q_min) & (pos <= robot.limits.q_max))
     dae = [g for g in robot.geometry_model.geometryObjects if g.meshPath.lower().endswith(".dae")]
     assert dae, "kinova's collision meshes are COLLADA"
     for g in dae[:3]:  # the converted mesh is Pinocchio's mesh: same bounding box, same units
