@@ -2,7 +2,8 @@
 converted once into a cache so that the twin is built from the same geometry Pinocchio loads.
 
 MuJoCo decodes STL, OBJ and MSH only. A URDF's other meshes are loaded with trimesh (pycollada for
-``.dae``), flattened into one triangle mesh in the file's own frame and units, and written as binary
+``.dae``; Pinocchio's own reader, coal, where trimesh finds no triangles), flattened into one triangle
+mesh in the file's own frame and units, and written as binary
 STL under ``$TETHER_CACHE_DIR/meshes`` (default ``~/.cache/tether/meshes``), named by the SHA-256 of the
 source file: a changed mesh gets a new entry, an unchanged one is never converted twice.
 """
@@ -55,15 +56,37 @@ def _converted(path: str, mtime_ns: int, size: int) -> Path:
                                               "it) is not installed: pip install trimesh pycollada") from None
     try:
         mesh = trimesh.load(str(src), force="mesh", process=False)
-    except Exception as exc:  # trimesh raises whatever its format reader raises
-        raise RobotDescriptionError(str(src), f"cannot convert mesh for the MuJoCo twin: {exc}") from None
+    except Exception:  # trimesh raises whatever its format reader raises; Pinocchio's reader may still read it
+        mesh = None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        raise RobotDescriptionError(str(src), "mesh has no triangles to convert for the MuJoCo twin")
+        mesh = _read_with_coal(src, trimesh)
+    if mesh is None:
+        raise RobotDescriptionError(str(src), "cannot convert this mesh for the MuJoCo twin: neither trimesh nor "
+                                              "Pinocchio's mesh reader finds triangles in it")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(f".{os.getpid()}.tmp")
     tmp.write_bytes(mesh.export(file_type="stl"))
     tmp.replace(out)  # atomic: a concurrent build never reads half a file
     return out
+
+
+def _read_with_coal(src: Path, trimesh: object) -> object | None:
+    """The mesh as Pinocchio reads it (coal's assimp loader), for files trimesh reads no triangles from
+    (a COLLADA scene whose nodes pycollada does not instantiate)."""
+    import numpy as np
+
+    try:
+        import coal
+    except ImportError:
+        return None
+    try:
+        bvh = coal.MeshLoader().load(str(src), np.ones(3))
+    except Exception:  # coal raises RuntimeError/ValueError from assimp
+        return None
+    if bvh.num_tris == 0:
+        return None
+    faces = np.array([[t[0], t[1], t[2]] for t in (bvh.tri_indices(i) for i in range(bvh.num_tris))])
+    return trimesh.Trimesh(np.asarray(bvh.vertices()), faces, process=False)  # type: ignore[attr-defined]
 
 
 def with_mujoco_meshes(urdf_xml: str) -> str:

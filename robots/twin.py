@@ -104,7 +104,8 @@ class Twin:
         try:
             self.model: mujoco.MjModel = spec.compile()
         except ValueError as exc:
-            raise RobotDescriptionError(str(robot.urdf_path), f"MuJoCo cannot compile the twin: {exc}") from None
+            raise RobotDescriptionError(str(robot.urdf_path), "MuJoCo cannot compile the twin: "
+                                        + " ".join(str(exc).split())) from None
         self.spec = spec
         self.data: mujoco.MjData = mujoco.MjData(self.model)
         m = self.model
@@ -124,7 +125,8 @@ class Twin:
         try:
             spec = mujoco.MjSpec.from_string(with_mujoco_meshes(robot.urdf_xml))
         except ValueError as exc:
-            raise RobotDescriptionError(str(robot.urdf_path), f"MuJoCo cannot parse the URDF: {exc}") from None
+            raise RobotDescriptionError(str(robot.urdf_path), "MuJoCo cannot parse the URDF: "
+                                        + " ".join(str(exc).split())) from None
         spec.compiler.fusestatic = False
         spec.compiler.discardvisual = True
         # Locked joints: weld the body at the locked value, then drop the joint (and any mimic equality).

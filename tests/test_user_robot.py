@@ -145,3 +145,22 @@ def test_robots_all_check_prints_the_table_on_a_subset(capsys):
     main(["robots", "--check", "--only", "cassie", "--markdown"])
     table = capsys.readouterr().out
     assert table.startswith("| robot | DOF | loads | twin check |") and "| cassie |  | no |" in table
+
+
+def test_a_dae_trimesh_reads_no_triangles_from_is_read_as_pinocchio_reads_it(tmp_path, monkeypatch):
+    import coal
+    import trimesh
+
+    from tether.robots.meshes import mujoco_readable
+
+    monkeypatch.setenv("TETHER_CACHE_DIR", str(tmp_path / "cache"))
+    foot = erd_paths("anymal")[0].parent.parent / "meshes" / "foot" / "anymal_foot.dae"
+    assert len(trimesh.load(str(foot), process=False).geometry) == 0  # pycollada instantiates none of its nodes
+    converted = trimesh.load(str(mujoco_readable(foot)))
+    bvh = coal.MeshLoader().load(str(foot), np.ones(3))
+    assert len(converted.faces) == bvh.num_tris
+    vertices = np.asarray(bvh.vertices())
+    assert converted.bounds == pytest.approx(np.array([vertices.min(0), vertices.max(0)]), abs=1e-6)
+    # anymal's twin is still refused, for its base inertia, in one line
+    code = main(["robots", "check", "anymal", "--states", "2", "--postures", "2"])
+    assert code == 2
