@@ -10,6 +10,7 @@ from typing import Any
 from .config import RobotConfig, builtin_config_names, builtin_config_path
 from .errors import RobotDescriptionError, UnknownRobotError
 from .model import Robot
+from .urdf import guess_package_dirs
 
 #: Robots tether supports and tests by name (each has a config in robots/configs/).
 SUPPORTED = ("panda", "ur5", "ur10", "z1", "so101", "double_pendulum")
@@ -61,12 +62,14 @@ def load(name: str | None = None, *, urdf: str | Path | None = None, srdf: str |
     ``load("panda")``; ``load(urdf="arm.urdf", srdf="arm.srdf", config="arm.toml")``. ``config`` (a
     TOML path, a dict of the same shape, or a RobotConfig) replaces the built-in config.
     """
+    if name is not None and urdf is None and config is None and is_robot_file(name):
+        return load_file(name, srdf=srdf, package_dirs=package_dirs)
     cfg = _as_config(config, name)
     if urdf is not None:
         urdf_path = Path(urdf)
         srdf_path = Path(srdf) if srdf is not None else None
         pkg = [Path(p) for p in (package_dirs or [])] + list(cfg.package_dirs if cfg else ())
-        pkg += [urdf_path.resolve().parent.parent, urdf_path.resolve().parent.parent.parent]
+        pkg += guess_package_dirs(urdf_path)
         if cfg is None:
             cfg = RobotConfig(name=name or urdf_path.stem)
         return Robot(cfg, urdf_path, srdf_path, pkg)
@@ -82,12 +85,42 @@ def load(name: str | None = None, *, urdf: str | Path | None = None, srdf: str |
             raise UnknownRobotError(name, available())
     if cfg.urdf is not None:
         pkg = [Path(p) for p in (package_dirs or [])] + list(cfg.package_dirs)
-        pkg += [cfg.urdf.resolve().parent.parent, cfg.urdf.resolve().parent.parent.parent]
+        pkg += guess_package_dirs(cfg.urdf)
         return Robot(cfg, cfg.urdf, cfg.srdf, pkg)
     urdf_path, srdf_path, pkg, ref = erd_paths(cfg.loader or cfg.name)
     if srdf is not None:
         srdf_path = Path(srdf)
     return Robot(cfg, urdf_path, srdf_path, pkg + [Path(p) for p in (package_dirs or [])], ref_posture=ref)
+
+
+#: file suffixes ``--robot`` (and :func:`load`) read as a robot description or a robot TOML
+ROBOT_FILE_SUFFIXES = (".urdf", ".toml")
+
+
+def is_robot_file(spec: str | Path) -> bool:
+    """Whether ``spec`` names a file (a URDF or a robot TOML) rather than a robot by name."""
+    s = str(spec)
+    return s.lower().endswith(ROBOT_FILE_SUFFIXES) or os.sep in s or Path(s).is_file()
+
+
+def load_file(path: str | Path, *, srdf: str | Path | None = None,
+              package_dirs: list[str | Path] | None = None) -> Robot:
+    """A robot from a URDF (``arm.urdf``, named after the file) or a robot TOML (``arm.toml``)."""
+    path = Path(path).expanduser()
+    if not path.is_file():
+        raise RobotDescriptionError(str(path), "no such file (--robot takes a robot name, a URDF path or a "
+                                               "robot TOML; see `tether robots`)")
+    if path.suffix.lower() == ".toml":
+        cfg = RobotConfig.from_toml(path)
+        if cfg.urdf is None and cfg.loader is None:
+            from .errors import ConfigError
+
+            raise ConfigError("robot.urdf", "a robot TOML needs robot.urdf (or robot.loader, an "
+                                            "example-robot-data name)", str(path))
+        return load(cfg.name, config=cfg, srdf=srdf, package_dirs=package_dirs)
+    if path.suffix.lower() != ".urdf":
+        raise RobotDescriptionError(str(path), f"unknown robot file type '{path.suffix}' (expected .urdf or .toml)")
+    return load(urdf=path, srdf=srdf, package_dirs=package_dirs)
 
 
 def _as_config(config: str | Path | Mapping[str, Any] | RobotConfig | None, name: str | None) -> RobotConfig | None:

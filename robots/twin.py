@@ -25,6 +25,7 @@ import mujoco
 import numpy as np
 
 from .errors import RobotDescriptionError
+from .meshes import with_mujoco_meshes
 
 if TYPE_CHECKING:
     from .model import Robot
@@ -103,7 +104,8 @@ class Twin:
         try:
             self.model: mujoco.MjModel = spec.compile()
         except ValueError as exc:
-            raise RobotDescriptionError(str(robot.urdf_path), f"MuJoCo cannot compile the twin: {exc}") from None
+            raise RobotDescriptionError(str(robot.urdf_path), "MuJoCo cannot compile the twin: "
+                                        + " ".join(str(exc).split())) from None
         self.spec = spec
         self.data: mujoco.MjData = mujoco.MjData(self.model)
         m = self.model
@@ -121,9 +123,10 @@ class Twin:
     # ------------------------------------------------------------------ build
     def _build_spec(self, robot: Robot, hard_stops: bool, timestep: float) -> mujoco.MjSpec:
         try:
-            spec = mujoco.MjSpec.from_string(robot.urdf_xml)
+            spec = mujoco.MjSpec.from_string(with_mujoco_meshes(robot.urdf_xml))
         except ValueError as exc:
-            raise RobotDescriptionError(str(robot.urdf_path), f"MuJoCo cannot parse the URDF: {exc}") from None
+            raise RobotDescriptionError(str(robot.urdf_path), "MuJoCo cannot parse the URDF: "
+                                        + " ".join(str(exc).split())) from None
         spec.compiler.fusestatic = False
         spec.compiler.discardvisual = True
         # Locked joints: weld the body at the locked value, then drop the joint (and any mimic equality).

@@ -15,6 +15,7 @@ import argparse
 import importlib
 import json
 import sys
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -27,6 +28,9 @@ COMMAND_MODULES = (
     "tether.tools.train_cmd",
     "tether.tools.sweep_cmd",
     "tether.tools.hil_cmd",
+    "tether.tools.safety_cmd",
+    "tether.tools.export_cmd",
+    "tether.tools.warmup_cmd",
     "tether.tools.bench_cmd",
 )
 
@@ -62,6 +66,18 @@ def info(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
+def _safety_commands() -> frozenset[str]:
+    from tether.tools.warmup_cmd import SAFETY_COMMANDS
+
+    return SAFETY_COMMANDS
+
+
+def _warning_line(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                  file: Any = None, line: str | None = None) -> None:
+    """A warning as one line on stderr (not Python's file:line form with the source line)."""
+    print(f"tether: warning: {message}", file=sys.stderr, flush=True)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tether",
@@ -90,7 +106,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_OK if args.command is None else EXIT_BAD_INPUT
     from tether.robots.errors import TetherError
 
+    warnings.showwarning = _warning_line
     try:
+        if args.command in _safety_commands():
+            from tether.tools.warmup_cmd import ensure_kernels
+
+            ensure_kernels()  # a fresh install compiles the safety kernels once: say so, not look hung
         code = args.func(args)
     except (TetherError, CommandError) as exc:
         print(f"tether {args.command}: error: {exc}", file=sys.stderr)

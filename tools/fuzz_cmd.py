@@ -19,8 +19,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "through the safety layer in the MuJoCo twin and count guarantee violations "
                                    "(joint limits, self-collision, and the safety planes and TCP speed limit of "
                                    "--safety-config, checked in MuJoCo's own state).")
-    p.add_argument("--robot", required=True, help="robot name (see `tether robots`); a comma-separated list "
-                                                  "runs a campaign on each")
+    p.add_argument("--robot", required=True, help="robot name (see `tether robots`), URDF path or robot TOML; a "
+                                                  "comma-separated list runs a campaign on each")
     p.add_argument("--attack", default="all",
                    help="random | bang-bang | limits | collision | nan | plane | tcp-whip | all (default all)")
     p.add_argument("--ticks", type=int, default=5000, help="control ticks (default 5000)")
