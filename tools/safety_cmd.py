@@ -86,6 +86,10 @@ def defaults_toml() -> str:
     for name, table, comment in tables:
         out += ["", *[f"# {line}" for line in _wrap(comment)], f"[safety.{name}]"]
         out += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
+    out += ["", "# A safety plane (as many tables as planes): the points stay `margin` m on the side of `normal`",
+            "# (base frame); `frames` defaults to the end-effector frame and the elbow and wrist links.",
+            "# [[safety.planes]]", '# name = "table"', "# point = [0.0, 0.0, 0.0]     # m",
+            "# normal = [0.0, 0.0, 1.0]", "# margin = 0.02               # m", '# frames = ["panda_hand_tcp"]']
     return "\n".join(out) + "\n"
 
 
