@@ -13,8 +13,8 @@ match the manifest's layer sizes / observation / action dimension, other robot, 
 order, other control rate, unknown algorithm or action mode, unsupported manifest version), so a
 deployment stops before anything moves.
 
-The loaded policy runs in numpy (an MLP of a few 256-wide layers costs ~9 us per call against ~30 us
-for torch at batch 1, FACTS.md): ``artifact.act(obs)`` gives the deterministic action in
+The loaded policy runs in numpy (at batch 1 a small MLP costs a fraction of torch's per-call
+overhead): ``artifact.act(obs)`` gives the deterministic action in
 ``[-1, 1]^n``; turning it into torques (action mode and scaling) is the action adapter's job.
 """
 
@@ -61,7 +61,7 @@ MANIFEST_FILE = "manifest.json"
 WEIGHTS_FILE = "policy.safetensors"
 FORMAT = "tether.policy"
 ALGORITHMS = ("ddpg", "td3", "sac")
-#: issue 5's action modes; every one yields a torque vector for the safety layer
+#: the action modes; every one yields a torque vector for the safety layer
 ACTION_MODES = ("torque", "gravity_residual", "joint_delta")
 
 

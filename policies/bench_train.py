@@ -1,4 +1,4 @@
-"""Training benchmarks against Stable-Baselines3 (issue 5, "Performance"; a benchmark, not a test).
+"""Training benchmarks against Stable-Baselines3 (a benchmark, not a test).
 
 * :func:`throughput_vs_sb3`: env steps per second with one gradient update per env step (256x256
   networks, batch 256), tether's TD3 / SAC against SB3's TD3 / SAC with the same hyperparameters on the

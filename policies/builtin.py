@@ -136,7 +136,7 @@ class SinePolicy(Policy):
     def act(self, obs: Observation) -> np.ndarray:
         r = self.robot
         # qdd_des = kp (q_ref - q) + kd (dq_ref - dq), in one compiled call (a dozen NumPy
-        # operations on 7-vectors cost ~5 us a tick)
+        # operations on 7-vectors cost a call each)
         qdd = np.empty(r.nv)
         _sine_pd(float(obs.time), self.center, self.amplitude, self.omega, r.joint_positions(obs.q), obs.dq,
                  self.kp, self.kd, self._continuous, *self._ref, qdd)

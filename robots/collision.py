@@ -159,8 +159,8 @@ class SelfCollisionModel:
         for req in self.geometry_data.distanceRequests:
             req.enable_signed_distance = True
         self._data = model.createData()
-        # References into GeometryData's result vector: reading min_distance through them costs
-        # ~0.1 us per pair; iterating distanceResults afresh builds proxies at ~0.4 us each.
+        # References into GeometryData's result vector: reading min_distance through them is cheaper
+        # than iterating distanceResults afresh, which builds a proxy per pair.
         self._results = [self.geometry_data.distanceResults[i] for i in range(len(pairs))]
         self.distances = np.full(len(pairs), math.inf)
         self._clearance: tuple[tuple[int, int], np.ndarray] | None = None

@@ -10,10 +10,8 @@ states that exit within the bound (0: poll, never halt). Closing the file, or th
 any way, drops the request. ``cyclictest`` (rt-tests) holds ``0`` for the same reason, and real-time
 guides for ros2_control and libfranka hosts disable deep C-states outright.
 
-Measured on the 2-core dev VM (cpuidle driver ``haltpoll``, which halts at once without the
-request), Panda's 7 simulated motors at 500 Hz on the virtual bus, alternating runs without / with
-the request. 6 s runs, 4 pairs: the CAN cycle p50 fell from 599 to 511 us on average. 10 s runs,
-3 pairs while the machine was slow: missed replies 6.9 / 9.3 / 0.7 % without, 0.2 / 0.5 / 2.2 % with.
+On a VM whose cpuidle driver (``haltpoll``) halts at once without the request, holding it
+shortens the CAN cycle and cuts missed replies (`tether bench can` measures both).
 
 The device is root-only on most systems. Without access the request is simply not held, and
 :attr:`CpuLatencyRequest.status` says why; nothing else changes.

@@ -110,7 +110,7 @@ def check_run_length(ticks: int, stop_ticks: int, rate_hz: float) -> None:
 @contextlib.contextmanager
 def _gc_paused() -> Any:
     """Python's cyclic GC off for the run: a full collection of tether's heap (numba, MuJoCo,
-    Pinocchio, Rerun objects) takes ~100 ms on the dev machine, 100 overruns at 1 kHz. What exists
+    Pinocchio, Rerun objects) lasts many control periods: that many overruns. What exists
     is frozen (never scanned again), the loop collects the young generation itself in its slack time
     once a second; afterwards everything is as before."""
     enabled = gc.isenabled()

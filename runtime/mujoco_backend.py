@@ -66,7 +66,7 @@ def check_physics_dt(physics_dt: float, control_dt: float) -> int:
     if k < 1 or abs(ratio - k) > 1e-9 * max(1.0, ratio):
         raise BackendConfigError(f"physics dt {physics_dt:g} s does not divide the control period {control_dt:g} s "
                                  f"({ratio:.4g} steps); use the period / N")
-    if k > MAX_SUBSTEPS:  # each is a MuJoCo step (~10-50 us): a tick would take seconds, or forever
+    if k > MAX_SUBSTEPS:  # each is a MuJoCo step: a tick would take seconds, or forever
         raise BackendConfigError(f"physics dt {physics_dt:g} s is {ratio:.4g} steps per control period "
                                  f"{control_dt:g} s; at most {MAX_SUBSTEPS}")
     return int(k)
@@ -166,7 +166,7 @@ class MujocoTwin(Backend):
         self._qpos = self.twin.qpos_adr
         # read() and write() every tick: views of MjData's arrays (fixed for its lifetime; each
         # attribute access builds a new view) and basic slices where the robot's joints are
-        # contiguous (a slice and a copy cost ~0.3 us, an index array ~0.9 us)
+        # contiguous (a slice and a copy cost less than an index array)
         d = self.data
         self._qpos_view, self._qvel_view, self._qfrc_view = d.qpos, d.qvel, d.qfrc_actuator
         self._ctrl_view = d.ctrl
@@ -238,7 +238,7 @@ class MujocoTwin(Backend):
         if self._state != "started":
             raise BackendStateError(f"MujocoTwin.write: backend is {self._state}, call start() first")
         tau = np.asarray(tau, dtype=float)
-        # (all(map(isfinite, ...)) on 7 values: ~0.5 us, np.isfinite(...).all(): ~1.4 us)
+        # (all(map(isfinite, ...)) on a short vector costs less than np.isfinite(...).all())
         if tau.shape != (self._robot.nv,) or not all(map(math.isfinite, tau.tolist())):
             # the safety layer never sends this; a real actuator would refuse the frame too
             raise BackendFault(f"refused torque command of shape {tau.shape} (finite: {np.isfinite(tau).all()})")

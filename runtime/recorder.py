@@ -1,20 +1,19 @@
 """One Rerun recording per run: the robot in 3D, per-tick series in column batches, events, a blueprint.
 
-Why the design is what it is (rerun-sdk 0.41, measured on the 2-core dev machine):
+Why the design is what it is (rerun-sdk 0.41):
 
-- ``rr.log`` per tick costs 640-850 us, so ticks go into preallocated numpy buffers and are sent with
-  ``send_columns``, one call per entity and batch. A call costs ~30-50 us alone and 60-250 us inside a
-  real batch (the SDK's encoder thread competes for the 2 cores), whatever its length or width
-  (2000 rows of one joint's q or of all 7 cost the same), so the number of entities is what counts.
+- ``rr.log`` per tick costs more than a 1 kHz period allows, so ticks go into preallocated numpy
+  buffers and are sent with ``send_columns``, one call per entity and batch. A call costs about the
+  same whatever its length or width (2000 rows of one joint's q or of all 7), so the number of
+  entities is what counts.
   Hence one entity per quantity with a named series per joint (``/joints/q`` ...), one for the stage
   times (``/timing``), one per constraint kind for the activity (``/safety/active/position`` ...),
-  sent as its changes only: a steady-state Panda batch is ~20 calls, ~2-4 ms (one entity per joint
-  and quantity and per constraint was ~90: 1.3 against 4.9 us of sends per tick at 500 Hz). Spread
+  sent as its changes only: a steady-state Panda batch is about twenty calls (one entity per joint
+  and quantity and per constraint would be several times as many). Spread
   it over the loop's slack time with ``deferred_send=True`` + :meth:`Recorder.service`. A batch is
   8 s of ticks for a file, at most 4000 (``FILE_BATCH_S``, ``FILE_BATCH_TICKS``), 1000 ticks for a
-  live viewer (it shows a batch once sent). Longer batches cost less per tick (1000-tick batches
-  1.6x more in the loop than 2000-tick ones; at 500 Hz, 8 s batches took the logging overhead from
-  11.6 to 9.9 % of the tick against 4 s ones), but a native crash or SIGKILL loses what is not sent
+  live viewer (it shows a batch once sent). Longer batches cost less per tick (`tether bench loop`
+  measures the logging overhead), but a native crash or SIGKILL loses what is not sent
   yet (a signal or an exception flushes it), and a slack-time send of a longer batch takes longer:
   4000 rows is what the real-time loop at 1 kHz sends within its overrun goal.
 - The robot comes from rerun's own URDF importer (``rr.urdf.UrdfTree``, the one behind
@@ -379,7 +378,7 @@ class _MovingJoint:
 
 class _ArrowBatch:
     """Minimal ``rr.ComponentBatchLike`` over a ready pyarrow array (skips the archetype converters,
-    which cost ~35 us per Scalars column)."""
+    which cost more than the send itself per Scalars column)."""
 
     __slots__ = ("_array", "_descriptor")
 
@@ -537,10 +536,9 @@ class Recorder:
         if rate_hz <= 0 or not math.isfinite(rate_hz):
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         if capacity is None:
-            # Each send costs ~60-150 us whatever its length (one Rerun chunk per entity and batch,
-            # ~20 a batch for a Panda), so a tick's share falls with the batch's length (1.3 us at
-            # 500 Hz in 2000-tick batches, about half that in 4000). A viewer shows a batch once it is
-            # sent, so a live one gets ~1 s batches.
+            # Each send costs about the same whatever its length (one Rerun chunk per entity and
+            # batch), so a tick's share falls with the batch's length. A viewer shows a batch once it
+            # is sent, so a live one gets ~1 s batches.
             live = spawn or connect_url is not None
             capacity = LIVE_BATCH_TICKS if live else max(LIVE_BATCH_TICKS,
                                                           min(FILE_BATCH_TICKS, round(FILE_BATCH_S * rate_hz)))
@@ -637,8 +635,8 @@ class Recorder:
             self._rec.flush(timeout_sec=10.0)
             with contextlib.suppress(OSError):
                 self._static_bytes = self.path.stat().st_size
-        # the first time columns and scalar column of a process cost ~6 ms (rerun / pyarrow set-up):
-        # here, not in the first batch's sends in the loop's slack (a 2 ms stall at 1 kHz)
+        # the first time columns and scalar column of a process cost rerun / pyarrow's set-up: here,
+        # not in the first batch's sends in the loop's slack (a stall of several periods)
         _scalar_column(pa.array(np.zeros(1)), self._unit_offsets[:2])
         _time_columns(np.zeros(1, dtype=np.int64), np.zeros(1))
 
@@ -960,7 +958,7 @@ class Recorder:
             self._run_jobs(self._batch_jobs(full))
             self._reset(full)
             return
-        # Even building the sends waits for service(), in two jobs (~0.2-0.8 ms each on a busy machine:
+        # Even building the sends waits for service(), in two jobs (each longer than a period's slack:
         # the series, then the constraints' activity and the transforms); they read `full`, left
         # untouched until its last send, which returns it to the pool.
         self._jobs.append(lambda: self._jobs.extend(self._series_jobs(full)))
@@ -985,7 +983,7 @@ class Recorder:
         """Send pending column batches for up to ``budget_s`` (call it in the loop's slack time).
 
         Returns how many sends are still pending (a batch first counts as one, its preparation).
-        A send costs ~30-200 us on a busy 2-core machine; one is started only while >= 50 us remain,
+        A send is started only while >= 50 us remain (less than a send takes),
         and it may overrun the budget by its own length.
         """
         deadline = time.perf_counter() + budget_s
@@ -1026,8 +1024,8 @@ class Recorder:
                 rec.send_columns(ent, indexes=indexes, columns=[_scalar_rows(values, unit)])
             return send
 
-        # one send per entity: its cost is per entity, hardly per value (~0.4 ms for a batch of the
-        # 7 joints' q in one entity against ~1.5 ms for 7 entities of one joint each)
+        # one send per entity: its cost is per entity, hardly per value (the 7 joints' q in one entity
+        # cost a fraction of 7 entities of one joint each)
         joint_arrays = (b.q, b.dq, b.tau_cmd, b.tau_safe)  # JOINT_QUANTITIES
         jobs = [scalars(ent, lambda arr=arr: arr[:n])
                 for arr, ent in zip(joint_arrays, self._joint_entities, strict=True)]
@@ -1066,7 +1064,7 @@ class Recorder:
     def _activity_jobs(self, b: _Buffers) -> list[Callable[[], None]]:
         """Constraint activity is sent as its changes only (plus the first tick), one entity per kind
         (position, velocity, torque, torque_rate, collision): a Panda has ~80 constraints, most never
-        active, and a send_columns call costs ~50-200 us whatever its width. A row goes out where any
+        active, and a send_columns call costs about the same whatever its width. A row goes out where any
         constraint of the kind changed; with step interpolation the plot is identical, and
         recording.py expands it back to one value per tick.
 
@@ -1087,7 +1085,7 @@ class Recorder:
                                    columns=[_scalar_rows(values, self._unit_offsets)])
         any_changed = changed.any(axis=0)
         # the bookkeeping for the closing summary in pieces of NOTE_ROWS rows (a full batch in one
-        # piece is a stall of ~0.4 ms in the loop's slack on the dev machine)
+        # piece is a stall longer than a period's slack)
         notes = [functools.partial(self._note_rows, b, lo, min(n, lo + NOTE_ROWS)) for lo in range(0, n, NOTE_ROWS)]
         return [*notes, functools.partial(self._note_batch, b, n),
                 *(functools.partial(send, ent, cols) for ent, cols in self._activity_groups if any_changed[cols].any())]

@@ -12,7 +12,7 @@ at each rate. Reported per rate:
 - ``baseline``: the same loop on the MuJoCo twin directly, in the same run (tick time and overruns
   without CAN), so that machine load shows on both sides alike.
 
-Goals (reported, not asserted; the issue's, for the 2-core dev machine): at 500 Hz missed replies
+Goals (reported, not asserted; for a 2-core machine): at 500 Hz missed replies
 <= 0.1 % and overruns <= 0.5 %; 1 kHz is reported as measured. The controller and the simulated
 motors share one Python process (the virtual bus works within a process only), so every frame
 costs GIL time on both sides; with vcan, ``tether can-sim`` in another process takes half of that.

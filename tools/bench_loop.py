@@ -20,7 +20,7 @@ with logging, so that machine load affects both sides alike.
   from this machine (a shared VM deschedules a vCPU for up to ~10 ms). Tether's overrun fraction
   is judged against the goal; the baseline says how much of it the machine alone accounts for.
 
-Goals (reported, not asserted; the issue's, for Panda on the 2-core dev machine): tick p99 <= 300 us
+Goals (reported, not asserted; for Panda on a 2-core machine): tick p99 <= 300 us
 and overruns <= 0.1 % in real time at 1 kHz, simulated >= 20x real time at 500 Hz, logging <= 10 %.
 """
 

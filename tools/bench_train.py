@@ -1,4 +1,4 @@
-"""Training benchmarks (issue 5): (a) update throughput of tether's TD3 / SAC against Stable-Baselines3's,
+"""Training benchmarks: (a) update throughput of tether's TD3 / SAC against Stable-Baselines3's,
 (b) HalfCheetah-v5 learning against SB3 at equal steps, (c) Panda reach: env steps and wall-clock
 minutes until a 95 % evaluation success rate. All in one run on this machine; medians over ``--seeds``.
 

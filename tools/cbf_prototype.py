@@ -1,7 +1,7 @@
 """The baseline of `tether bench safety`: a direct Python CBF-QP, as one would first write it.
 
-Issue 3 states its goal against "a direct Python CBF-QP prototype looping over Panda's 44 pairs"
-(~660 us median on the 2-core dev machine, the goal ten times faster). This is that prototype, so
+The safety layer's speed goal is stated against "a direct Python CBF-QP prototype looping over
+Panda's 44 pairs". This is that prototype, so
 that the benchmark can time it on the same states in the same run and report the ratio, which the
 machine's speed swings (1.5-2x within minutes) do not move the way they move absolute figures.
 

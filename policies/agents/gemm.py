@@ -1,10 +1,10 @@
 """The GEMM behind every batched linear layer of the agents: torch's default or oneDNN's.
 
 On CPU, torch multiplies float32 matrices with MKL's ``sgemm``. MKL picks its kernels by CPU vendor,
-and on AMD processors it does not run its AVX-512 kernels: on the 2-vCPU AMD EPYC (Zen 5) dev VM a
-256x256x256 product takes ~240 us in MKL and ~115 us in oneDNN (2 threads), which torch also ships and
-which picks its kernels by instruction set. Both are IEEE float32 GEMMs: the results differ only in
-rounding (summation order), as between any two BLAS libraries.
+and on AMD processors it does not run its AVX-512 kernels; oneDNN, which torch also ships, picks its
+kernels by instruction set and is faster there (`tether bench train` reports which ran). Both are
+IEEE float32 GEMMs: the results differ only in rounding (summation order), as between any two BLAS
+libraries.
 
 ``backend()`` says which one the agents use:
 
@@ -82,9 +82,8 @@ def set_backend(choice: str) -> str:
 
 
 #: the narrowest layer and the smallest batch that go to oneDNN. Narrower, the copies and the Python
-#: autograd node around each oneDNN call outweigh its faster kernel: forward + backward of a 2-layer
-#: MLP and twin critics at batch 256 took 0.6-0.9x torch's time at widths 64-128 and 1.2-1.4x less at
-#: 256 (this Zen 5 VM, 1 and 2 threads). So the first layer (a few observation inputs), the Q head and
+#: autograd node around each oneDNN call outweigh its faster kernel (measured with `tether bench
+#: train`). So the first layer (a few observation inputs), the Q head and
 #: the 64-wide networks of the shipped Panda policy stay on torch.
 MIN_WIDTH = 256
 MIN_BATCH = 64

@@ -43,7 +43,7 @@ class MLP(nn.Sequential):
     """``nn.Sequential`` of ``Linear`` / ``ReLU`` (other modules are called as they are) with fast paths.
 
     A 1-D input ``(in,)`` goes through ``addmv`` (matrix-vector) instead of ``addmm`` on a ``(1, in)``
-    matrix: at batch 1 that halves the per-layer cost on CPU (~6 vs ~11 us for 256x256). A batch
+    matrix: at batch 1 that costs less per layer on CPU. A batch
     ``(B, in)`` goes through ``mm`` and an in-place bias add (see ``forward``).
     """
 
@@ -243,18 +243,14 @@ class EnsembleLinear(nn.Module):
         if detach_params:  # gradient flows to the input only (actor loss through a fixed critic)
             w, b = w.detach(), b.detach()
         if self.out_features == 1:
-            # A Q head. ATen's batched matmul is ~5x slower with a one-column right-hand side
-            # (74 vs 15 us forward for (2, 256, 256) @ (2, 256, 1) on the 2-core dev machine) than
-            # the same dot products as multiply + sum. Forward and backward, this takes ~6 % off a
-            # TD3 or SAC update at 256x256 (alternating in-process A/B, 30 pairs of 50 updates).
+            # A Q head. ATen's batched matmul is several times slower with a one-column right-hand
+            # side than the same dot products as multiply + sum.
             return (x * w.transpose(1, 2)).sum(dim=-1, keepdim=True) + b
         if gemm.uses_onednn(x, self.in_features, self.out_features):  # oneDNN, member by member (see gemm)
             return gemm.ensemble_linear(x, w, b)
         # x @ w, then + b in place on the product (still in cache). baddbmm(b, x, w) gives the same
         # bits but first writes the broadcast bias into the fresh (n, B, out) output, which GEMM then
-        # reads back: a 512 KB pass over memory that is cold inside an update at 256x256. With the
-        # same change in MLP.forward, a TD3 or SAC update takes 2-4.5 % less time (alternating
-        # in-process A/B, 20-40 rounds of 40 updates, 2-core Intel dev machine; bit-identical weights).
+        # reads back: a pass over memory that is cold inside an update at 256x256.
         return torch.bmm(x, w).add_(b)
 
 

@@ -3,9 +3,8 @@
 ``torch.optim.Adam(fused=True).step`` spends much of its time in Python around the one kernel it
 runs: torch wraps every optimiser's ``step`` in a ``record_function`` (a profiler label) and the
 hook loops, and the step rebuilds the lists of parameters, gradients and moments and groups them by
-device and dtype. For the small networks of off-policy RL that costs as much as the kernel: ~80 vs
-~57 us a step for a 256x256 twin critic on the 2-core dev machine, and more inside an update:
-with FusedAdam a TD3 or SAC update at 256x256 is ~4.5 % faster (alternating in-process A/B).
+device and dtype. For the small networks of off-policy RL that costs as much as the kernel
+(`tether bench train` measures the updates).
 :class:`FusedAdam` is a ``torch.optim.Adam(fused=True)`` whose ``step`` keeps those lists between
 steps and calls the same kernel (``torch._fused_adam_``) on them, so the arithmetic, the state
 (``step``, ``exp_avg``, ``exp_avg_sq`` per parameter) and ``state_dict`` are Adam's own, bit for

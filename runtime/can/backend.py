@@ -651,7 +651,7 @@ class CanBackend(Backend):
         while waiting:
             got = False
             # only the buses that still owe replies: an empty poll costs python-can a queue.Empty
-            # exception (~5 us under the GIL the simulated motors also need); frames on the others
+            # exception (time under the GIL that the simulated motors also need); frames on the others
             # are taken at the next read()
             owing = {self._motors[i].bus for i in waiting}
             for b in self._buses:

@@ -17,9 +17,9 @@ class Payload(bytearray):
     """A frame's data bytes (``can.Message`` keeps a bytearray subclass as it is) with a cheap deep copy.
 
     python-can's ``virtual`` bus deep-copies every frame for each receiver; for a plain bytearray
-    ``copy.deepcopy`` takes the generic reduce path (~2.5 of the ~4.7 us a frame's copy costs on the
-    dev machine), here it is one ``bytearray`` copy. With 7 motors that is ~35 us less per control
-    tick in HIL, where the controller and the simulated motors share one interpreter. Real buses
+    ``copy.deepcopy`` takes the generic reduce path (most of what a frame's copy costs), here it is
+    one ``bytearray`` copy: a saving on every frame of every control tick in HIL, where the
+    controller and the simulated motors share one interpreter. Real buses
     never copy: the type is just a bytearray to them.
     """
 
