@@ -368,6 +368,37 @@ def _cross(a0, a1, a2, b0, b1, b2):  # noqa: ANN001,ANN202
 
 
 @njit(cache=True)
+def _point_motion(J, dJ, dq, sup, r, p0, p1, p2):  # noqa: ANN001,ANN202
+    """Motion of a body-fixed point p (world, m) moved by the DOFs with ``sup[r, i] == 1``: its
+    velocity v_p = v_o + w x p, the body's angular velocity w, and its velocity-product acceleration
+    (at qdd = 0) c_p = dv_o + dw x p + w x v_p, from the joint Jacobians ``J`` and ``dJ`` (WORLD
+    frame, at the origin). Returns (v_p, w, c_p) as nine scalars."""
+    v0 = v1 = v2 = w0 = w1 = w2 = 0.0
+    av0 = av1 = av2 = aw0 = aw1 = aw2 = 0.0
+    for i in range(dq.shape[0]):
+        if sup[r, i] == 0:
+            continue
+        qi = dq[i]
+        v0 += J[0, i] * qi
+        v1 += J[1, i] * qi
+        v2 += J[2, i] * qi
+        w0 += J[3, i] * qi
+        w1 += J[4, i] * qi
+        w2 += J[5, i] * qi
+        av0 += dJ[0, i] * qi
+        av1 += dJ[1, i] * qi
+        av2 += dJ[2, i] * qi
+        aw0 += dJ[3, i] * qi
+        aw1 += dJ[4, i] * qi
+        aw2 += dJ[5, i] * qi
+    c0, c1, c2 = _cross(w0, w1, w2, p0, p1, p2)
+    vp0, vp1, vp2 = v0 + c0, v1 + c1, v2 + c2
+    e0, e1, e2 = _cross(aw0, aw1, aw2, p0, p1, p2)
+    f0, f1, f2 = _cross(w0, w1, w2, vp0, vp1, vp2)
+    return vp0, vp1, vp2, w0, w1, w2, av0 + e0 + f0, av1 + e1 + f1, av2 + e2 + f2
+
+
+@njit(cache=True)
 def distance_terms(J, dJ, dq, support_a, support_b, Pa, Pb, N):  # noqa: ANN001,ANN201
     """Distance rate Jacobian Jd (m x n) and velocity-product term c (m) of pairs with closest
     points Pa, Pb (world, m) and unit normals N from a to b: d' = Jd dq, d'' = Jd qdd + c.
@@ -395,31 +426,13 @@ def distance_terms(J, dJ, dq, support_a, support_b, Pa, Pb, N):  # noqa: ANN001,
             p0, p1, p2 = P[r, 0], P[r, 1], P[r, 2]
             # (p x n): the angular columns' contribution to n . (w x p) = w . (p x n)
             x0, x1, x2 = _cross(p0, p1, p2, n0, n1, n2)
-            v0 = v1 = v2 = w0 = w1 = w2 = 0.0
-            av0 = av1 = av2 = aw0 = aw1 = aw2 = 0.0
             for i in range(n):
                 if sup[r, i] == 0:
                     continue
                 Jd[r, i] += sgn * (n0 * J[0, i] + n1 * J[1, i] + n2 * J[2, i] + x0 * J[3, i] + x1 * J[4, i]
                                    + x2 * J[5, i])
-                qi = dq[i]
-                v0 += J[0, i] * qi
-                v1 += J[1, i] * qi
-                v2 += J[2, i] * qi
-                w0 += J[3, i] * qi
-                w1 += J[4, i] * qi
-                w2 += J[5, i] * qi
-                av0 += dJ[0, i] * qi
-                av1 += dJ[1, i] * qi
-                av2 += dJ[2, i] * qi
-                aw0 += dJ[3, i] * qi
-                aw1 += dJ[4, i] * qi
-                aw2 += dJ[5, i] * qi
-            c0, c1, c2 = _cross(w0, w1, w2, p0, p1, p2)
-            vp0, vp1, vp2 = v0 + c0, v1 + c1, v2 + c2
-            e0, e1, e2 = _cross(aw0, aw1, aw2, p0, p1, p2)
-            f0, f1, f2 = _cross(w0, w1, w2, vp0, vp1, vp2)
-            c[r] += sgn * (n0 * (av0 + e0 + f0) + n1 * (av1 + e1 + f1) + n2 * (av2 + e2 + f2))
+            vp0, vp1, vp2, w0, w1, w2, a0, a1, a2 = _point_motion(J, dJ, dq, sup, r, p0, p1, p2)
+            c[r] += sgn * (n0 * a0 + n1 * a1 + n2 * a2)
             wsum0 += 0.5 * w0
             wsum1 += 0.5 * w1
             wsum2 += 0.5 * w2
@@ -1227,8 +1240,6 @@ def point_terms(J, dJ, dq, support, P):  # noqa: ANN001,ANN201
     C = np.zeros((k, 3))
     for r in range(k):
         p0, p1, p2 = P[r, 0], P[r, 1], P[r, 2]
-        v0 = v1 = v2 = w0 = w1 = w2 = 0.0
-        av0 = av1 = av2 = aw0 = aw1 = aw2 = 0.0
         for i in range(n):
             if support[r, i] == 0:
                 continue
@@ -1236,25 +1247,8 @@ def point_terms(J, dJ, dq, support, P):  # noqa: ANN001,ANN201
             Jp[r, 0, i] = J[0, i] + c0
             Jp[r, 1, i] = J[1, i] + c1
             Jp[r, 2, i] = J[2, i] + c2
-            qi = dq[i]
-            v0 += J[0, i] * qi
-            v1 += J[1, i] * qi
-            v2 += J[2, i] * qi
-            w0 += J[3, i] * qi
-            w1 += J[4, i] * qi
-            w2 += J[5, i] * qi
-            av0 += dJ[0, i] * qi
-            av1 += dJ[1, i] * qi
-            av2 += dJ[2, i] * qi
-            aw0 += dJ[3, i] * qi
-            aw1 += dJ[4, i] * qi
-            aw2 += dJ[5, i] * qi
-        c0, c1, c2 = _cross(w0, w1, w2, p0, p1, p2)
-        vp0, vp1, vp2 = v0 + c0, v1 + c1, v2 + c2
-        e0, e1, e2 = _cross(aw0, aw1, aw2, p0, p1, p2)
-        f0, f1, f2 = _cross(w0, w1, w2, vp0, vp1, vp2)
-        V[r, 0], V[r, 1], V[r, 2] = vp0, vp1, vp2
-        C[r, 0], C[r, 1], C[r, 2] = av0 + e0 + f0, av1 + e1 + f1, av2 + e2 + f2
+        V[r, 0], V[r, 1], V[r, 2], _w0, _w1, _w2, C[r, 0], C[r, 1], C[r, 2] = _point_motion(J, dJ, dq, support, r,
+                                                                                          p0, p1, p2)
     return Jp, V, C
 
 
@@ -1312,47 +1306,49 @@ def tcp_speed_rows(p, Jp, V, C, work, directions, tau_max, rate_max, T, frac, co
     m = directions.shape[0]
     tau_prev, Minv, qdd_free, qdd_prev = work[W_TAU_PREV], work[W_MINV:], work[W_FREE], work[W_PREV]
     JM = np.zeros((3, n))  # J_p M^-1: the point's acceleration per unit torque
+    free = np.zeros(3)  # J_p qdd_free and J_p qdd_prev: the point's acceleration at zero and previous torque
+    prev = np.zeros(3)
     for a in range(3):
+        for i in range(n):
+            free[a] += Jp[p, a, i] * qdd_free[i]
+            prev[a] += Jp[p, a, i] * qdd_prev[i]
         for k in range(n):
             for i in range(n):
                 JM[a, k] += Jp[p, a, i] * Minv[i, k]
     G = np.empty((m, n))
     h = np.empty(m)
     scale = np.empty(m)
-    h_full = np.empty(m)
-    t_full = np.empty(m)
+    v_e = np.empty(m)
+    j_e = np.empty(m)
+    c_e = np.empty(m)
     for r in range(m):
         e0, e1, e2 = directions[r, 0], directions[r, 1], directions[r, 2]
-        v_e = e0 * V[p, 0] + e1 * V[p, 1] + e2 * V[p, 2]
-        c_e = e0 * C[p, 0] + e1 * C[p, 1] + e2 * C[p, 2]
-        hold = 0.0
-        u_now = c_e
-        for i in range(n):
-            jt = e0 * Jp[p, 0, i] + e1 * Jp[p, 1, i] + e2 * Jp[p, 2, i]
-            hold += jt * qdd_free[i]
-            u_now += jt * qdd_prev[i]
+        v_e[r] = e0 * V[p, 0] + e1 * V[p, 1] + e2 * V[p, 2]
+        c_e[r] = e0 * (C[p, 0] + free[0]) + e1 * (C[p, 1] + free[1]) + e2 * (C[p, 2] + free[2])  # c_e + hold
         a_e = 0.0
-        j_e = 0.0
+        j = 0.0
         for k in range(n):
             w = e0 * JM[0, k] + e1 * JM[1, k] + e2 * JM[2, k]
             G[r, k] = w
             a_e += abs(w) * tau_max[k]
-            j_e += abs(w) * rate_max[k]
-        j_all = max(j_e, 1e-6)
-        h[r] = velocity_bound(component_plan - v_e, max(frac * j_e, 1e-6), T) - c_e - hold
+            j += abs(w) * rate_max[k]
+        j_e[r] = j
+        h[r] = velocity_bound(component_plan - v_e[r], max(frac * j, 1e-6), T) - c_e[r]
+        hold = e0 * free[0] + e1 * free[1] + e2 * free[2]
         scale[r] = max(frac * (a_e - abs(hold)), 1e-6)
-        h_full[r] = velocity_bound(component_max - v_e, j_all, T) - c_e - hold
-        t_full[r] = max(u_now, 0.0) / j_all
     keep = np.empty(m, dtype=np.int64)
     kept = binding_rows(G, h, scale, tau_prev, rate_max * T, 0.0, m, keep)
-    for a in range(kept):
+    for a in range(kept):  # the full form of the rows kept only
         r = keep[a]
+        e0, e1, e2 = directions[r, 0], directions[r, 1], directions[r, 2]
+        u_now = e0 * (C[p, 0] + prev[0]) + e1 * (C[p, 1] + prev[1]) + e2 * (C[p, 2] + prev[2])
+        j_all = max(j_e[r], 1e-6)
         G_out[a, :] = G[r, :]
         idx_out[a] = r
         vec_out[0, a] = h[r]
         vec_out[1, a] = scale[r]
-        vec_out[2, a] = h_full[r]
-        vec_out[3, a] = t_full[r]
+        vec_out[2, a] = velocity_bound(component_max - v_e[r], j_all, T) - c_e[r]
+        vec_out[3, a] = max(u_now, 0.0) / j_all
         vec_out[4, a] = 0.0
     return kept
 
@@ -1438,3 +1434,17 @@ def tighten_joint_bounds(program, params, positions, dq, tau_prev, work, T, frac
         if out >= 0 and first < 0:
             first, where = k, out
     return first, where
+
+
+@njit(cache=True)
+def tick_terms(Mu, h, g, tau_prev, positions, dq, damping, friction, tau_max, rate_max, frac, T, a_cap, M, Minv, work,
+               h_rigid, values, ids, program, params):  # noqa: ANN001,ANN201
+    """:func:`dynamics_terms`, then :func:`tighten_joint_bounds` (the built-in joint constraints'
+    own kernels, in the layer's order), in one call: every compiled call costs its dispatch and the
+    unboxing of each argument. Returns (M positive definite, and tighten_joint_bounds' (program row,
+    joint) of the first state outside the safe set)."""
+    if not dynamics_terms(Mu, h, g, tau_prev, dq, damping, friction, tau_max, rate_max, frac, T, a_cap, M, Minv,
+                          work, h_rigid, values, ids):
+        return False, -1, -1
+    k, joint = tighten_joint_bounds(program, params, positions, dq, tau_prev, work, T, frac, False, values, ids)
+    return True, k, joint

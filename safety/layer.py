@@ -220,6 +220,7 @@ class SafetyLayer:
         # the command check's active codes: at most one per joint bound side and one per row
         self._codes_buf = np.empty(2 * nv + max(len(robot.collision.pairs), n_rows), dtype=np.int64)
         self._names_cache: dict[bytes | tuple[bytes, ...], tuple[str, ...]] = {}  # see _names_of
+        self._compiled_outside = self._compiled_joint = -1  # the last tick_terms' verdict (see _constrain)
         self._q_shape = (robot.nq,)
         self._v_shape = (nv,)
         self.tick = 0
@@ -453,18 +454,20 @@ class SafetyLayer:
         return None
 
     def _tick_state(self, q: np.ndarray, dq: np.ndarray) -> TickState | None:
-        """The dynamics every constraint needs at (q, dq), and the joint bounds emptied for them;
-        None when M(q) is not positive definite."""
+        """The dynamics every constraint needs at (q, dq), and the built-in joint constraints'
+        bounds; None when M(q) is not positive definite."""
         m, d = self.robot.model, self._data
         # M, h = C dq + g, g, the joint placements, Jacobians and their time variation in one pass
         pin.computeAllTerms(m, d, q, dq)
         positions = self.robot.joint_positions(q)
         s = self._tick_state_buf  # its arrays are the buffers dynamics_terms rewrites
         b = self._joint_bounds
-        if not kernels.dynamics_terms(self._M_upper, self._h, self._g, self.tau_prev, dq, self.robot.damping,
-                                      self.robot.friction, self.tau_max, self.rate_max, self.config.braking_fraction,
-                                      self.dt, self._a_cap, self._M, self._Minv, self._work, s.h_rigid, b.values,
-                                      b.ids):
+        # the dynamics, then the built-in joint constraints' kernels (see _constrain), in one call
+        ok, self._compiled_outside, self._compiled_joint = kernels.tick_terms(
+            self._M_upper, self._h, self._g, self.tau_prev, positions, dq, self.robot.damping, self.robot.friction,
+            self.tau_max, self.rate_max, self.config.braking_fraction, self.dt, self._a_cap, self._M, self._Minv,
+            self._work, s.h_rigid, b.values, b.ids, self._program, self._program_params)
+        if not ok:
             return None
         s.q, s.positions, s.dq, s.tau_prev = q, positions, dq, self.tau_prev  # type: ignore[assignment]
         s.tick = self.tick
@@ -477,8 +480,8 @@ class SafetyLayer:
         constraints' rows are stacked (``self._rows``). Returns why the state is already outside
         the safe set (None: inside)."""
         b = self._joint_bounds
-        k, joint = kernels.tighten_joint_bounds(self._program, self._program_params, s.positions, s.dq, s.tau_prev,
-                                                self._work, s.dt, s.frac, False, b.values, b.ids)
+        # the built-in ones ran in _tick_state's compiled call (kernels.tick_terms); the others here
+        k, joint = self._compiled_outside, self._compiled_joint
         outside = None if k < 0 else self._compiled[k].outside_reason(s, joint, self.robot.joint_names)
         for c in self._joint_constraints:
             joint = c.tighten(s, b)
