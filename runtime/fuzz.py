@@ -39,7 +39,7 @@ import numpy as np
 
 from tether.robots import Robot
 from tether.safety import SafetyConfig, SafetyLayer
-from tether.safety.cartesian import default_plane_frames
+from tether.safety.cartesian import default_plane_frames, plane_points
 
 from .monitor import ViolationMonitor
 from .mujoco_backend import MujocoTwin
@@ -289,16 +289,6 @@ def _bad_command(rng: np.random.Generator, nv: int) -> object:
     return None
 
 
-def _plane_points(robot: Robot, layer: SafetyLayer) -> list[tuple[str, np.ndarray, float]]:
-    """(frame, unit normal, n . point + margin) of every point a configured plane holds."""
-    out = []
-    for plane in layer.config.planes:
-        n = np.array(plane.unit_normal)
-        for f in plane.frames or default_plane_frames(robot):
-            out.append((f, n, float(n @ np.array(plane.point)) + plane.margin))
-    return out
-
-
 def safe_start_state(robot: Robot, layer: SafetyLayer, rng: np.random.Generator,
                      margin: float = 0.05, speed_fraction: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
     """A random state inside the safe set: positions within limits minus ``margin`` (rad), |dq|
@@ -307,7 +297,7 @@ def safe_start_state(robot: Robot, layer: SafetyLayer, rng: np.random.Generator,
     checked pair clear of its minimum distance and every point a plane holds 3 cm past its margin."""
     barrier = layer.collision
     d_need = barrier.d_min * 1.2 + 1e-3 if barrier is not None else None
-    planes = _plane_points(robot, layer)
+    planes = [(frame, n, c + plane.margin) for plane, frame, n, c in plane_points(robot, layer.config.planes)]
     for _ in range(10_000):
         lo = np.where(np.isfinite(layer.q_min), layer.q_min + margin, -math.pi)
         hi = np.where(np.isfinite(layer.q_max), layer.q_max - margin, math.pi)

@@ -65,17 +65,14 @@ class CartesianLimits:
     def of_layer(cls, layer: object) -> CartesianLimits:
         """The planes and TCP speed limit of a safety layer's config (as the monitor's reference:
         the configured geometry, not the layer's computations)."""
-        from tether.safety.cartesian import default_plane_frames
+        from tether.safety.cartesian import plane_points
 
         cfg, robot = layer.config, layer.robot  # type: ignore[attr-defined]
-        frames, normals, offsets, names = [], [], [], []
-        for plane in cfg.planes:
-            n = np.array(plane.unit_normal)
-            for f in plane.frames or default_plane_frames(robot):
-                frames.append(f)
-                normals.append(n)
-                offsets.append(float(n @ np.array(plane.point)))
-                names.append(f"{plane.name}:{f}")
+        rows = plane_points(robot, cfg.planes)
+        frames = [frame for _plane, frame, _n, _c in rows]
+        normals = [n for _plane, _frame, n, _c in rows]
+        offsets = [c for _plane, _frame, _n, c in rows]
+        names = [f"{plane.name}:{frame}" for plane, frame, _n, _c in rows]
         tcp = (cfg.tcp_frame or robot.ee_frame) if cfg.tcp_speed_max is not None else None
         return cls(tuple(frames), np.array(normals).reshape(-1, 3), np.array(offsets), tuple(names), tcp,
                    cfg.tcp_speed_max)

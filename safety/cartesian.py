@@ -45,6 +45,18 @@ def default_plane_frames(robot: Robot) -> tuple[str, ...]:
     return tuple(dict.fromkeys([robot.ee_frame, *links]))
 
 
+def plane_points(robot: Robot, planes: Sequence[SafetyPlane]) -> list[tuple[SafetyPlane, str, np.ndarray, float]]:
+    """(plane, frame, unit normal, n . point) of every point a plane holds (a row of SafetyPlanes),
+    in plane order: the geometry of the configuration, for the layer, the monitor and the attacks."""
+    out = []
+    defaults = default_plane_frames(robot)
+    for plane in planes:
+        n = np.array(plane.unit_normal)
+        for frame in plane.frames or defaults:
+            out.append((plane, frame, n, float(n @ np.array(plane.point))))
+    return out
+
+
 class FramePoints:
     """Frames' origins as points of the arm: each frame's parent joint and its offset there (m).
     Their world positions are computed in the rows' kernels from the joint placements."""
@@ -147,22 +159,14 @@ class SafetyPlanes(RowConstraint):
 
     def __init__(self, robot: Robot, planes: Sequence[SafetyPlane], position_tolerance: float) -> None:
         self.planes = tuple(planes)
-        frames: list[str] = []
-        rows: list[tuple[int, int]] = []  # (plane, point) of each row
-        defaults = default_plane_frames(robot)
-        for i, plane in enumerate(self.planes):
-            for name in plane.frames or defaults:
-                if name not in frames:
-                    frames.append(name)
-                rows.append((i, frames.index(name)))
-        self.frames = tuple(frames)
-        row_plane = np.array([r[0] for r in rows], dtype=np.int64)
-        self.row_point = np.array([r[1] for r in rows], dtype=np.int64)
-        self.normals = np.array([p.unit_normal for p in self.planes], dtype=float).reshape(-1, 3)[row_plane]
-        self.offsets = np.array([float(np.dot(p.unit_normal, p.point)) for p in self.planes])[row_plane]
-        self.margins = np.array([p.margin for p in self.planes], dtype=float)[row_plane]
+        rows = plane_points(robot, self.planes)
+        self.frames = tuple(dict.fromkeys(frame for _plane, frame, _n, _c in rows))
+        self.row_point = np.array([self.frames.index(frame) for _plane, frame, _n, _c in rows], dtype=np.int64)
+        self.normals = np.array([n for _plane, _frame, n, _c in rows], dtype=float).reshape(-1, 3)
+        self.offsets = np.array([c for _plane, _frame, _n, c in rows], dtype=float)
+        self.margins = np.array([plane.margin for plane, _frame, _n, _c in rows], dtype=float)
         self.d_full = FULL_CLEARANCE_FRACTION * self.margins
-        self.names = tuple(f"plane:{self.planes[i].name}:{frames[k]}" for i, k in rows)
+        self.names = tuple(f"plane:{plane.name}:{frame}" for plane, frame, _n, _c in rows)
         self.row_name_ids = np.arange(len(rows), dtype=np.int64)
         self.position_tolerance = float(position_tolerance)
         self.min_row_deceleration = 0.1  # m/s^2: below it a row's distance is insensitive to torque
