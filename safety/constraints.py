@@ -28,6 +28,7 @@ import ctypes
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pinocchio as pin
@@ -324,6 +325,19 @@ def _equals_getters(model: pin.Model, gm: pin.GeometryModel, gd: pin.GeometryDat
 PLACEMENT_FIELDS = 12
 
 
+def _se3_vector_view(placements: Any, n: int) -> np.ndarray | None:
+    """A read-only (n, PLACEMENT_FIELDS) view of a std::vector of ``pin.SE3`` (an Eigen 3x3 rotation,
+    column-major, then the translation), where its elements lie one stride apart with that layout;
+    else None. Its values are not checked here (the callers compare them with the getters)."""
+    rot = [int(placements[i].rotation.__array_interface__["data"][0]) for i in range(n)]
+    trans = [int(placements[i].translation.__array_interface__["data"][0]) for i in range(n)]
+    stride = rot[1] - rot[0] if n > 1 else 8 * PLACEMENT_FIELDS
+    if (stride < 8 * PLACEMENT_FIELDS or stride % 8 or np.any(np.diff(rot) != stride)
+            or any(t - r != 72 for r, t in zip(rot, trans, strict=True))):
+        return None
+    return _strided_view(rot[0], n, stride, PLACEMENT_FIELDS)
+
+
 def placement_block(model: pin.Model, gm: pin.GeometryModel, gd: pin.GeometryData,
                     configurations: Iterable[np.ndarray]) -> np.ndarray | None:
     """A read-only ``(geometries, PLACEMENT_FIELDS)`` numpy view of ``gd.oMg``, the geometries'
@@ -344,13 +358,9 @@ def placement_block(model: pin.Model, gm: pin.GeometryModel, gd: pin.GeometryDat
     n = len(gm.geometryObjects)
     if n < 1 or len(gd.oMg) != n:
         return None
-    rot = [int(gd.oMg[i].rotation.__array_interface__["data"][0]) for i in range(n)]
-    trans = [int(gd.oMg[i].translation.__array_interface__["data"][0]) for i in range(n)]
-    stride = rot[1] - rot[0] if n > 1 else 8 * PLACEMENT_FIELDS
-    if (stride < 8 * PLACEMENT_FIELDS or stride % 8 or np.any(np.diff(rot) != stride)
-            or any(t - r != 72 for r, t in zip(rot, trans, strict=True))):
+    block = _se3_vector_view(gd.oMg, n)
+    if block is None:
         return None
-    block = _strided_view(rot[0], n, stride, PLACEMENT_FIELDS)
 
     def getters() -> np.ndarray:
         return np.array([[*gd.oMg[i].rotation.ravel(order="F"), *gd.oMg[i].translation] for i in range(n)])
@@ -368,13 +378,9 @@ def joint_placement_block(model: pin.Model, data: pin.Data,
     n = model.njoints
     if n < 1 or len(data.oMi) != n:
         return None
-    rot = [int(data.oMi[i].rotation.__array_interface__["data"][0]) for i in range(n)]
-    trans = [int(data.oMi[i].translation.__array_interface__["data"][0]) for i in range(n)]
-    stride = rot[1] - rot[0] if n > 1 else 8 * PLACEMENT_FIELDS
-    if (stride < 8 * PLACEMENT_FIELDS or stride % 8 or np.any(np.diff(rot) != stride)
-            or any(t - r != 72 for r, t in zip(rot, trans, strict=True))):
+    block = _se3_vector_view(data.oMi, n)
+    if block is None:
         return None
-    block = _strided_view(rot[0], n, stride, PLACEMENT_FIELDS)
     checked = 0
     for q in configurations:
         pin.forwardKinematics(model, data, q)
