@@ -161,6 +161,8 @@ class DomainRandomization:
     dq_noise_std: tuple[float, float] = (0.0, 0.0)
     tau_noise_std: tuple[float, float] = (0.0, 0.0)
     latency_ticks: tuple[int, int] = (0, 0)
+    q_quantum: tuple[float, float] = (0.0, 0.0)
+    dq_quantum: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -171,6 +173,10 @@ class DomainRandomization:
         if lat[0] != int(lat[0]) or lat[1] != int(lat[1]):
             raise TaskError(f"randomization latency_ticks must be integers, got {lat!r}")
         self.latency_ticks = (int(lat[0]), int(lat[1]))
+        from tether.runtime.mujoco_backend import MAX_LATENCY_TICKS
+
+        if lat[1] > MAX_LATENCY_TICKS:
+            raise TaskError(f"randomization latency_ticks must be <= {MAX_LATENCY_TICKS}, got {lat[1]:g}")
 
     @classmethod
     def preset(cls, name: str) -> DomainRandomization | None:
@@ -186,17 +192,55 @@ class DomainRandomization:
                        dq_noise_std=(0.0, 0.02), tau_noise_std=(0.0, 0.1), latency_ticks=(0, 1))
         raise TaskError(f"unknown randomization preset {name!r}; choose off, light or full")
 
+    @classmethod
+    def parse(cls, spec: str, presets: dict[str, DomainRandomization] | None = None) -> DomainRandomization:
+        """``[PRESET,]KEY=LO:HI|KEY=VALUE,...``: a preset of ``presets`` (or the built-in ``light`` /
+        ``full``; ``off`` is nominal), then each key's range over it; keys are the fields."""
+        keys = {f.name for f in dataclasses.fields(cls)}
+        values: dict[str, tuple[float, float]] = {}
+        items = [x.strip() for x in str(spec).split(",") if x.strip()]
+        if not items:
+            raise TaskError("empty randomization spec")
+        if "=" not in items[0]:
+            name = items.pop(0)
+            base = presets[name] if presets and name in presets else cls.preset(name)
+            values = base.to_dict() if base is not None else {}  # type: ignore[assignment]
+        for item in items:
+            key, sep, rng = item.partition("=")
+            key = key.strip()
+            if not sep or "=" in rng:
+                raise TaskError(f"randomization item {item!r}: expected KEY=LO:HI or KEY=VALUE")
+            if key not in keys:
+                raise TaskError(f"unknown randomization key {key!r}; keys: {', '.join(sorted(keys))}")
+            parts = rng.split(":")
+            try:
+                nums = [float(x) for x in parts]
+            except ValueError:
+                raise TaskError(f"randomization {key}={rng!r}: expected numbers LO:HI or VALUE") from None
+            if len(nums) not in (1, 2):
+                raise TaskError(f"randomization {key}={rng!r}: expected LO:HI or VALUE")
+            lo, hi = nums[0], nums[-1]
+            if lo > hi:
+                raise TaskError(f"randomization {key}={rng}: min {lo:g} > max {hi:g}")
+            values[key] = (lo, hi)
+        return cls(**{k: tuple(v) for k, v in values.items()})  # type: ignore[arg-type]
+
     @property
     def nominal(self) -> bool:
         """True when every draw is the nominal twin."""
         fixed = all(a == b for a, b in (getattr(self, f.name) for f in dataclasses.fields(self)))
         return fixed and not self.sample(np.random.default_rng(0)).any
 
-    def sample(self, rng: np.random.Generator) -> Perturbations:
+    def sample(self, rng: np.random.Generator, ends: float = 0.0) -> Perturbations:
+        """One draw: uniform per field, or, with probability ``ends`` per field, one end of its range
+        (an attacker's draw: the corners of the envelope are where a guarantee breaks)."""
         values: dict[str, float | int] = {}
         for f in dataclasses.fields(self):
             lo, hi = getattr(self, f.name)
-            if f.name == "latency_ticks":
+            at_end = lo != hi and ends > 0 and rng.random() < ends
+            if at_end:
+                values[f.name] = type(lo)(lo if rng.random() < 0.5 else hi)
+            elif f.name == "latency_ticks":
                 values[f.name] = int(rng.integers(lo, hi + 1))
             else:
                 values[f.name] = float(lo if lo == hi else rng.uniform(lo, hi))

@@ -42,7 +42,7 @@ from tether.safety import SafetyConfig, SafetyLayer
 from tether.safety.cartesian import default_plane_frames, plane_points
 
 from .monitor import ViolationMonitor
-from .mujoco_backend import MujocoTwin
+from .mujoco_backend import MujocoTwin, Perturbations
 from .policy import Observation, Policy
 from .tick import Bookkeeping, ControlTick
 
@@ -77,6 +77,8 @@ class FuzzResult:
     smallest_margins: dict[str, float] = field(default_factory=dict)
     ticks_per_s: float = 0.0
     filter_us: dict[str, float] = field(default_factory=dict)
+    mismatch: dict[str, list[float]] | None = None  # the twin's per-episode perturbation ranges
+    violations_by_attack: dict[str, dict[str, int]] = field(default_factory=dict)
     filter_us_samples: np.ndarray | None = field(default=None, repr=False)  # per tick
     acted: np.ndarray | None = field(default=None, repr=False)  # per tick: the layer changed the command
     baseline_us_samples: np.ndarray | None = field(default=None, repr=False)  # per tick, with ``baseline``
@@ -91,7 +93,8 @@ class FuzzResult:
             "seed": self.seed, "ticks": self.ticks, "episodes": self.episodes, "violations": self.violations,
             "interventions": self.interventions, "stops": self.stops, "stops_by_cause": self.stops_by_cause,
             "smallest_margins": self.smallest_margins, "first_violations": self.first_violations,
-            "ticks_per_s": self.ticks_per_s, "filter_us": self.filter_us,
+            "ticks_per_s": self.ticks_per_s, "filter_us": self.filter_us, "mismatch": self.mismatch,
+            "violations_by_attack": self.violations_by_attack,
         }
 
 
@@ -289,6 +292,25 @@ def _bad_command(rng: np.random.Generator, nv: int) -> object:
     return None
 
 
+class Mismatch:
+    """The twin's perturbations per episode: ``sample(rng)`` draws one, ``ranges`` says from what
+    (``{field: [lo, hi]}``, for the report). Built by ``tether fuzz --mismatch`` from a spec."""
+
+    def __init__(self, sample: Callable[[np.random.Generator], Perturbations],
+                 ranges: dict[str, list[float]]) -> None:
+        self.sample, self.ranges = sample, ranges
+
+
+def _count_episode(by_attack: dict[str, dict[str, int]], kind: str, monitor: ViolationMonitor,
+                   seen: dict[str, int]) -> dict[str, int]:
+    """Add the violations since ``seen`` to ``kind``'s counts; the monitor's counts now."""
+    now = monitor.as_dict()
+    counts = by_attack.setdefault(kind, dict.fromkeys(now, 0))
+    for k, v in now.items():
+        counts[k] = counts.get(k, 0) + v - seen.get(k, 0)
+    return now
+
+
 def safe_start_state(robot: Robot, layer: SafetyLayer, rng: np.random.Generator,
                      margin: float = 0.05, speed_fraction: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
     """A random state inside the safe set: positions within limits minus ``margin`` (rad), |dq|
@@ -331,7 +353,7 @@ def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: 
                  seed: int = 0, physics_dt: float = 0.001, config: SafetyConfig | None = None,
                  episode_ticks: int | None = None, stops_at: Mapping[int, int] | None = None,
                  baseline: Callable[[], _Filter] | None = None,
-                 on_tick: Callable[..., None] | None = None) -> FuzzResult:
+                 on_tick: Callable[..., None] | None = None, mismatch: Mismatch | None = None) -> FuzzResult:
     """Run ``ticks`` control ticks of ``attack`` against a SafetyLayer on ``robot``'s twin.
 
     ``stops_at``: {tick: category}: an operator stop of that category just before that tick's
@@ -345,6 +367,10 @@ def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: 
 
     ``on_tick(tick, now, q, dq, cmd, out, attack, episode, filter_ns)``: called after each tick's ``filter``
     (``tether fuzz --log`` records the campaign with it: :mod:`tether.runtime.fuzz_recording`).
+
+    ``mismatch``: each episode runs on a new twin whose :class:`Perturbations` it draws (from its own
+    stream, so the start states and attacks are those of the nominal campaign); the layer keeps
+    the nominal model. The monitor checks the twin's own state, as always.
     """
     if attack not in (*ATTACKS, "all"):
         raise ValueError(f"unknown attack '{attack}' (choose from {', '.join((*ATTACKS, 'all'))})")
@@ -357,6 +383,7 @@ def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: 
     if abs(substeps * physics_dt - dt) > 1e-9:
         raise ValueError(f"physics_dt {physics_dt} s does not divide the control period {dt} s")
     rng = np.random.default_rng(seed)
+    mismatch_rng = np.random.default_rng([seed, 1])
     backend = MujocoTwin(robot, physics_dt=physics_dt, control_dt=dt)
     backend.start()
     layer = SafetyLayer(robot, config, dt=dt)
@@ -366,7 +393,8 @@ def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: 
     book = Bookkeeping([], monitor=monitor, twin=backend.twin)
     book.watch(tick_)
     timed: _TimedLayer | None = None
-    res = FuzzResult(robot.name, attack, rate_hz, physics_dt, seed)
+    res = FuzzResult(robot.name, attack, rate_hz, physics_dt, seed,
+                     mismatch=mismatch.ranges if mismatch is not None else None)
     kinds = ATTACKS if attack == "all" else (attack,)
     # episodes of 2 s; with "all", short enough that every attack gets at least one
     episode_ticks = episode_ticks or max(50, min(int(2.0 * rate_hz), ticks // len(kinds)))
@@ -375,9 +403,18 @@ def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: 
     baseline_ns = np.empty(ticks if baseline is not None else 0, dtype=np.int64)
     t_start = time.perf_counter()
     counted_stop = None
+    seen = monitor.as_dict()
     for tick in range(ticks):
         if tick % episode_ticks == 0:  # a new episode: a safe start, a fresh layer, the next attack
+            if res.episodes:
+                seen = _count_episode(res.violations_by_attack, attacker.attack.kind, monitor, seen)  # type: ignore[union-attr]
             q0, dq0 = safe_start_state(robot, layer, rng)
+            if mismatch is not None:  # a new twin, differing from the layer's model
+                backend = MujocoTwin(robot, physics_dt=physics_dt, control_dt=dt,
+                                     perturbations=mismatch.sample(mismatch_rng), seed=seed + res.episodes)
+                backend.start()
+                tick_.backend, book.twin = backend, backend.twin
+                book.watch(tick_)
             backend.reset_state(q0, dq0)
             layer = SafetyLayer(robot, config, dt=dt)
             tick_.layer = timed = _TimedLayer(layer, baseline() if baseline is not None else None)  # type: ignore[assignment]
@@ -412,6 +449,8 @@ def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: 
             layer.reset()
             monitor.reset_rate_reference(layer.tau_prev)
     elapsed = time.perf_counter() - t_start
+    if res.episodes:
+        _count_episode(res.violations_by_attack, attacker.attack.kind, monitor, seen)  # type: ignore[union-attr]
     res.ticks = ticks
     res.violations = monitor.as_dict()
     res.first_violations = dict(monitor.first)

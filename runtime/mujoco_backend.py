@@ -85,6 +85,8 @@ class Perturbations:
     Sensors and actuators (per tick, from the seeded RNG):
         q_noise_std: Gaussian noise on the read joint positions (rad, or m for prismatic joints).
         dq_noise_std: Gaussian noise on the read joint velocities (rad/s).
+        q_quantum, dq_quantum: the read positions (rad, or m) and velocities (rad/s) rounded to a
+            multiple of this step, after the noise, as an encoder or a 16/12-bit MIT reply does (0: exact).
         tau_noise_std: Gaussian torque error of the actuators (Nm), added *after* the safety layer
             (it is the actuator's error, not the controller's), then clipped to the actuator's
             ctrlrange (its physical torque limit).
@@ -101,6 +103,8 @@ class Perturbations:
     dq_noise_std: float = 0.0
     tau_noise_std: float = 0.0
     latency_ticks: int = 0
+    q_quantum: float = 0.0
+    dq_quantum: float = 0.0
 
     def __post_init__(self) -> None:
         for name, value in asdict(self).items():
@@ -231,6 +235,10 @@ class MujocoTwin(Backend):
             pos = pos + self._rng.normal(0.0, p.q_noise_std, pos.shape)
         if p.dq_noise_std:
             dq += self._rng.normal(0.0, p.dq_noise_std, dq.shape)
+        if p.q_quantum:
+            pos = np.round(pos / p.q_quantum) * p.q_quantum
+        if p.dq_quantum:
+            dq = np.round(dq / p.dq_quantum) * p.dq_quantum
         q = pos if self._robot.positions_are_configuration else self._robot.configuration(pos)  # pos: a copy
         return JointState(q, dq, self._qfrc_view[self._dof_at].copy(), float(self.data.time))
 

@@ -39,6 +39,8 @@ PERTURBATION_FLAGS = {
     "dq_noise": ("rad/s", "std of velocity sensor noise"),
     "tau_noise": ("Nm", "std of actuator torque error (after safety)"),
     "latency": ("ticks", "command latency"),
+    "q_quantum": ("rad", "position reading rounded to this step (an encoder's or an MIT reply's)"),
+    "dq_quantum": ("rad/s", "velocity reading rounded to this step"),
 }
 _FIELD = {"payload": "payload_kg", "extra_friction": "extra_friction_nm", "q_noise": "q_noise_std",
           "dq_noise": "dq_noise_std", "tau_noise": "tau_noise_std", "latency": "latency_ticks"}

@@ -9,8 +9,14 @@ from __future__ import annotations
 
 import argparse
 import math
+from typing import TYPE_CHECKING
 
 from tether.tools.cli import EXIT_FAILED, EXIT_OK, CommandError, emit_json, info
+
+if TYPE_CHECKING:
+    from tether.policies.tasks import DomainRandomization
+    from tether.robots import Robot
+    from tether.runtime.fuzz import Mismatch
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -32,6 +38,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--stop-every", type=int, default=0, metavar="TICKS",
                    help="also an operator stop every TICKS ticks while the attack drives the arm, categories "
                         "1 and 2 in turn (reset once it has ended, and the attack goes on); default: none")
+    p.add_argument("--mismatch", metavar="SPEC", default="off",
+                   help="run each episode on a twin that differs from the layer's model, drawn per episode: "
+                        "off (default) | default (the declared robustness envelope: mass and inertia x0.75-1.25, "
+                        "a payload up to the robot's rated one, 0-1 tick of command latency, friction and damping "
+                        "x0.5-2, position/velocity noise and quantisation steps of an MIT reply) | "
+                        "[default,]KEY=LO:HI|KEY=VALUE,... with KEY one of " + ", ".join(MISMATCH_KEYS)
+                        + ". Each key is at one end of its range in half the episodes. The layer keeps the "
+                          "nominal model; the monitor checks the twin's own state. Outside the envelope the "
+                          "guarantee is not claimed")
     p.add_argument("--log", metavar="PATH.rrd", help="record the campaign to a Rerun recording (fuzz layout: "
                                                      "each episode's attack and every stop as events; one campaign)")
     p.add_argument("--ray", action="store_true", help="run the campaigns as Ray tasks (one CPU each)")
@@ -42,6 +57,43 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object (several campaigns: "
                                                        "{\"campaigns\": [...], \"total_violations\": N})")
     p.set_defaults(func=run)
+
+
+#: the twin's perturbations --mismatch can draw (tether.runtime.mujoco_backend.Perturbations' fields)
+MISMATCH_KEYS = ("mass_scale", "payload_kg", "friction_scale", "extra_friction_nm", "damping_scale", "q_noise_std",
+                 "dq_noise_std", "tau_noise_std", "latency_ticks", "q_quantum", "dq_quantum")
+
+
+def mismatch_ranges(spec: str, robot: Robot) -> DomainRandomization | None:
+    """``--mismatch SPEC`` on ``robot`` as per-episode ranges (None: off), or CommandError."""
+    from tether.policies.tasks import DomainRandomization, TaskError
+
+    spec = str(spec).strip()
+    if spec == "off":
+        return None
+    rated = robot.config.payload_kg or 0.0
+    default = DomainRandomization(mass_scale=(0.75, 1.25), payload_kg=(0.0, rated), friction_scale=(0.5, 2.0),
+                                  extra_friction_nm=(0.0, 0.05), damping_scale=(0.5, 2.0), latency_ticks=(0, 1),
+                                  q_noise_std=(0.0, 1e-4), dq_noise_std=(0.0, 5e-3), q_quantum=(0.0, 4e-4),
+                                  dq_quantum=(0.0, 5e-3))
+    first = spec.split(",")[0].strip()
+    if "=" not in first and first not in ("default", "off"):
+        raise CommandError(f"--mismatch: unknown preset {first!r}; choose off, default or KEY=LO:HI,...")
+    try:
+        return DomainRandomization.parse(spec, presets={"default": default, "off": DomainRandomization()})
+    except TaskError as exc:
+        raise CommandError(f"--mismatch: {str(exc).replace('randomization ', '')}") from None
+
+
+def _mismatch(spec: str, robot: Robot) -> Mismatch | None:
+    from tether.runtime.fuzz import Mismatch
+
+    ranges = mismatch_ranges(spec, robot)
+    if ranges is None:
+        return None
+    nominal = type(ranges)().to_dict()
+    used = {k: v for k, v in ranges.to_dict().items() if v != nominal[k]}
+    return Mismatch(lambda rng: ranges.sample(rng, ends=0.5), used)
 
 
 def _list(value: str, flag: str, parse: type) -> list:
@@ -77,7 +129,8 @@ def campaign(cell: dict) -> dict:
             raise CommandError(str(exc)) from None
     try:
         res = run_campaign(robot, cell["attack"], ticks=cell["ticks"], rate_hz=cell["rate"], seed=cell["seed"],
-                           physics_dt=cell["physics_dt"], config=config, stops_at=cell["stops"], on_tick=on_tick)
+                           physics_dt=cell["physics_dt"], config=config, stops_at=cell["stops"], on_tick=on_tick,
+                           mismatch=_mismatch(cell.get("mismatch", "off"), robot))
     finally:
         if rec is not None:
             rec.close()
@@ -125,7 +178,7 @@ def run(args: argparse.Namespace) -> int:
 
     address = check_address(args.address)
     for name in robots:
-        load(name)  # an unknown robot: exit 2 before any campaign runs
+        mismatch_ranges(args.mismatch, load(name))  # an unknown robot or a bad spec: exit 2 before any campaign
     if args.safety_config:
         SafetyConfig.from_toml(args.safety_config)
     stops = None
@@ -133,7 +186,8 @@ def run(args: argparse.Namespace) -> int:
         ticks = range(args.stop_every, args.ticks, args.stop_every)
         stops = {t: 1 + (n % 2) for n, t in enumerate(ticks)}
     cells = [{"robot": robot, "attack": args.attack, "ticks": args.ticks, "rate": rate, "seed": seed,
-              "physics_dt": args.physics_dt, "safety_config": args.safety_config, "stops": stops, "log": log_path}
+              "physics_dt": args.physics_dt, "safety_config": args.safety_config, "stops": stops, "log": log_path,
+              "mismatch": args.mismatch}
              for robot in robots for rate in rates for seed in seeds]
     if not args.json:
         info(f"fuzzing {', '.join(robots)} with '{args.attack}' for {args.ticks} ticks at "
@@ -165,6 +219,12 @@ def _print_campaign(d: dict) -> None:
     print("violations: " + ", ".join(f"{k} {v}" for k, v in d["violations"].items()))
     for k, v in d["first_violations"].items():
         print(f"  first {k}: {v}")
+    if d.get("mismatch"):
+        print("twin mismatch per episode: " + ", ".join(f"{k} {lo:g}..{hi:g}" for k, (lo, hi) in d["mismatch"].items()))
+    bad = {a: {k: v for k, v in c.items() if v} for a, c in d.get("violations_by_attack", {}).items()}
+    for a, c in bad.items():
+        if c:
+            print(f"  under {a}: " + ", ".join(f"{k} {v}" for k, v in c.items()))
     print(f"interventions {d['interventions']} ticks; stops {d['stops']} "
           + (f"({', '.join(f'{k} {v}' for k, v in d['stops_by_cause'].items())})" if d["stops"] else ""))
     m = d["smallest_margins"]
