@@ -30,6 +30,10 @@ if TYPE_CHECKING:
     from .twin import Twin
 
 
+#: m: radius of a payload's solid sphere (its inertia); a point mass would have none
+PAYLOAD_RADIUS_M = 0.03
+
+
 @dataclass(frozen=True)
 class JointLimits:
     """Per-DOF limits in ``joint_names`` order: rad or m, rad/s or m/s, Nm or N."""
@@ -95,6 +99,9 @@ class Robot:
         from .collision import SelfCollisionModel
 
         self.collision: SelfCollisionModel = SelfCollisionModel(self)
+        #: the payload the Pinocchio model carries (kg, and its centre in the end-effector frame, m): see with_payload
+        self.declared_payload_kg = 0.0
+        self.declared_payload_com_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     # ------------------------------------------------------------------ construction
     def _check_config_names(self) -> None:
@@ -464,6 +471,32 @@ class Robot:
         from .collision import SelfCollisionModel
 
         other.collision = SelfCollisionModel(other, pairs=self.collision.pairs)
+        return other
+
+    def with_payload(self, mass_kg: float, com_m: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> Robot:
+        """A Robot whose Pinocchio model carries a payload of ``mass_kg`` with its centre of mass at
+        ``com_m`` (m, in the end-effector frame), a solid sphere of radius ``PAYLOAD_RADIUS_M``
+        (as the twin's), merged into the inertia of the end-effector frame's parent joint. The
+        description, twin, limits and kinematics are this robot's; only the model's inertia differs."""
+        import copy as _copy
+
+        from .collision import SelfCollisionModel
+
+        mass = float(mass_kg)
+        com = np.asarray(com_m, dtype=float).reshape(3)
+        if not (math.isfinite(mass) and mass >= 0) or not np.isfinite(com).all():
+            raise ValueError(f"payload {mass_kg!r} kg at {tuple(com_m)!r} m: need a finite mass >= 0 and a finite "
+                             "centre of mass")
+        other = _copy.copy(self)
+        other.model = model = pin.Model(self.model)
+        frame = model.frames[self.ee_frame_id]
+        # the payload's centre in the parent joint's frame; sphere inertia about it
+        at_joint = frame.placement.act(com)
+        sphere = pin.Inertia(mass, at_joint, 0.4 * mass * PAYLOAD_RADIUS_M**2 * np.eye(3))
+        model.inertias[frame.parentJoint] = model.inertias[frame.parentJoint] + sphere
+        other.data = model.createData()
+        other.collision = SelfCollisionModel(other, pairs=self.collision.pairs)
+        other.declared_payload_kg, other.declared_payload_com_m = mass, tuple(float(x) for x in com)
         return other
 
     # ------------------------------------------------------------------ description

@@ -31,6 +31,7 @@ import mujoco
 import numpy as np
 
 from tether.robots.errors import TetherError
+from tether.robots.model import PAYLOAD_RADIUS_M
 
 from .backend import Backend, BackendFault, BackendStateError, JointState
 
@@ -42,8 +43,6 @@ if TYPE_CHECKING:
 BRAKE_FRICTION_FACTOR = 2.0
 #: friction-loss impedance while braked (MuJoCo solimp d0, d_width): near-rigid
 BRAKE_SOLIMP = (0.9999, 0.99999)
-#: payload radius (m) used for its inertia (a solid sphere): a point mass would have none
-PAYLOAD_RADIUS_M = 0.03
 
 
 class BackendConfigError(TetherError, ValueError):

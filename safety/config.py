@@ -20,7 +20,8 @@ from typing import Any
 from tether.robots.errors import ConfigError
 
 #: Causes of a stop, each with a configurable IEC 60204-1 category.
-STOP_CAUSES = ("invalid_command", "invalid_state", "watchdog", "infeasible", "outside_safe_set", "fault", "user")
+STOP_CAUSES = ("invalid_command", "invalid_state", "watchdog", "infeasible", "outside_safe_set", "model_mismatch",
+               "fault", "user")
 
 
 @dataclass(frozen=True)
@@ -116,10 +117,29 @@ class SafetyConfig:
     tcp_speed_max: float | None = None
     #: the frame whose speed ``tcp_speed_max`` limits (None = the robot's end-effector frame).
     tcp_frame: str | None = None
+    #: kg: the payload the arm carries, declared (as arm makers let users set the load): the layer's
+    #: Pinocchio model carries it at ``payload_com`` (a 3 cm solid sphere). At most the robot's
+    #: rated payload (robot.payload_kg). The twin's actual payload is the twin's own (deploy
+    #: --twin-payload, fuzz --mismatch payload_kg): a wrong declaration is a model mismatch.
+    payload_kg: float = 0.0
+    #: m: the declared payload's centre of mass in the end-effector frame.
+    payload_com: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: Hz: bandwidth of the momentum observer (safety/observer.py) that estimates the generalized
+    #: torque the model does not explain; the barriers plan with the estimate (None: no observer).
+    observer_bandwidth_hz: float | None = 30.0
+    #: The model error the observer's estimate may show before it is a ``model_mismatch``: a fraction
+    #: of the model's torques (mass and inertia error), of the joints' damping and friction
+    #: (friction error), and a payload (kg) anywhere between none and the robot's rated one.
+    mass_error: float = 0.25
+    friction_error: float = 1.0
+    #: An estimate more than (1 + mismatch_margin) x that envelope on one joint for mismatch_ticks
+    #: ticks in a row stops the robot (cause ``model_mismatch``): the model no longer predicts the arm.
+    mismatch_margin: float = 0.2
+    mismatch_ticks: int = 20
     #: IEC 60204-1 stop category per cause (0 torque off + brakes, 1 brake then off, 2 brake then hold).
     stop_category: dict[str, int] = field(default_factory=lambda: {
         "invalid_command": 2, "invalid_state": 1, "watchdog": 1, "infeasible": 2,
-        "outside_safe_set": 1, "fault": 1, "user": 2,
+        "outside_safe_set": 1, "model_mismatch": 1, "fault": 1, "user": 2,
     })
 
     def __post_init__(self) -> None:
@@ -163,6 +183,17 @@ class SafetyConfig:
         plane_names = [p.name for p in self.planes]
         if len(set(plane_names)) != len(plane_names):
             raise ConfigError("safety.planes.name", f"plane names must differ, got {plane_names}")
+        nonneg("payload_kg", self.payload_kg)
+        com = self.payload_com
+        if (not isinstance(com, tuple | list) or len(com) != 3
+                or not all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in com)):
+            raise ConfigError("safety.payload_com", f"{com!r} must be 3 finite numbers (m, end-effector frame)")
+        object.__setattr__(self, "payload_com", tuple(float(x) for x in com))
+        nonneg("observer_bandwidth_hz", self.observer_bandwidth_hz, allow_none=True, positive=True)
+        for k in ("mass_error", "friction_error", "mismatch_margin"):
+            nonneg(k, getattr(self, k))
+        if not isinstance(self.mismatch_ticks, int) or isinstance(self.mismatch_ticks, bool) or self.mismatch_ticks < 1:
+            raise ConfigError("safety.mismatch_ticks", f"{self.mismatch_ticks!r} must be an integer >= 1")
         rate = self.torque_rate_max
         if rate is not None:
             vals = rate if isinstance(rate, tuple | list) else (rate,)
@@ -185,6 +216,8 @@ class SafetyConfig:
         for k in data:
             if k not in names:
                 raise ConfigError(f"safety.{k}", f"unknown key (allowed: {', '.join(sorted(names))})", source)
+        if isinstance(data.get("payload_com"), list):
+            data["payload_com"] = tuple(data["payload_com"])
         if isinstance(data.get("torque_rate_max"), list):
             data["torque_rate_max"] = tuple(data["torque_rate_max"])
         if "planes" in data:

@@ -37,6 +37,7 @@ import numpy as np
 import pinocchio as pin
 
 from tether.robots import Robot
+from tether.robots.errors import ConfigError
 
 from . import kernels, qp
 from .cartesian import cartesian_constraints
@@ -54,6 +55,7 @@ from .constraints import (
     TorqueRateLimit,
     VelocityBarrier,
 )
+from .observer import MomentumObserver
 
 #: weight of a barrier's miss (in its row's scale) against the normalised distance to the target
 _SLACK_WEIGHT = 1e4
@@ -123,8 +125,15 @@ class SafetyLayer:
                  extra_constraints: Sequence[JointConstraint | RowConstraint] = ()) -> None:
         if not (isinstance(dt, int | float) and math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt (the control period) must be > 0 s, got {dt!r}")
+        cfg = config or SafetyConfig()
+        rated_kg = robot.config.payload_kg
+        if rated_kg is not None and cfg.payload_kg > rated_kg:
+            raise ConfigError("safety.payload_kg", f"declared payload {cfg.payload_kg:g} kg exceeds {robot.name}'s "
+                              f"rated payload {rated_kg:g} kg (robot.payload_kg)")
+        if cfg.payload_kg > 0:  # the declared payload is part of the layer's model (its own copy of the robot)
+            robot = robot.with_payload(cfg.payload_kg, cfg.payload_com)
         self.robot = robot
-        self.config = cfg = config or SafetyConfig()
+        self.config = cfg
         self.dt = float(dt)
         nv = robot.nv
         self.nv = nv
@@ -223,6 +232,19 @@ class SafetyLayer:
         self._compiled_outside = self._compiled_joint = -1  # the last tick_terms' verdict (see _constrain)
         self._q_shape = (robot.nq,)
         self._v_shape = (nv,)
+        # The model-error estimate (see safety/observer.py): the barriers plan with h - d_hat, and
+        # an estimate outside the declared envelope for mismatch_ticks ticks is a model_mismatch stop.
+        self.observer: MomentumObserver | None = None
+        if cfg.observer_bandwidth_hz is not None:
+            self.observer = MomentumObserver(nv, self.dt, cfg.observer_bandwidth_hz, robot.damping, robot.friction,
+                                             kernels.FRICTION_SPEED)
+        #: Nm per joint: the disturbance the barriers plan with, d in [d_hat - d_bound, d_hat + d_bound]
+        self.d_hat = self.observer.d_hat if self.observer is not None else np.zeros(nv)
+        self.d_bound = self.observer.bound if self.observer is not None else np.zeros(nv)
+        # kg: how far the actual payload may be from the declared one (none up to the rated one)
+        self._payload_error_kg = max(cfg.payload_kg, (rated_kg or cfg.payload_kg) - cfg.payload_kg)
+        self._mismatch_run = 0  # ticks in a row with the estimate outside the envelope
+        self._gravity_vector = np.asarray(robot.model.gravity.linear, dtype=float).copy()
         self.tick = 0
         self.stop_state: StopState | None = None
         self.tau_prev: np.ndarray | None = None
@@ -320,6 +342,9 @@ class SafetyLayer:
         self.stop_state = None
         self.last_call = None
         self.power = True  # brakes stay on until the torque is tracked again (see _release_brake)
+        self._mismatch_run = 0
+        if self.observer is not None:
+            self.observer.reset()
 
     @property
     def stopped(self) -> bool:
@@ -379,7 +404,7 @@ class SafetyLayer:
                 tau = None
             else:
                 tau = checked
-        s = self._tick_state(q, dq)
+        s = self._tick_state(q, dq, observe=True)
         if s is None:  # no dynamics at this q: nothing can be planned
             problem = "invalid state: the mass matrix is not positive definite at q (a broken model?)"
             self.stop(self.config.stop_category["invalid_state"], problem, "invalid_state", now)
@@ -390,6 +415,11 @@ class SafetyLayer:
         if self.stop_state is None and outside is not None:
             reason = f"outside the safe set: {outside}"
             self.stop(self.config.stop_category["outside_safe_set"], reason, "outside_safe_set", now)
+        if self.stop_state is None and self.observer is not None and self.observer.started:
+            mismatch = self._model_mismatch(s)
+            if mismatch is not None:
+                reason = f"model_mismatch: {mismatch}"
+                self.stop(self.config.stop_category["model_mismatch"], reason, "model_mismatch", now)
         if self.stop_state is not None:
             return self._stop_tick(s, tau, now, reason, lo, hi, qlo, qhi)
         rows = self._rows
@@ -453,12 +483,20 @@ class SafetyLayer:
             return "q or dq contains NaN or Inf"
         return None
 
-    def _tick_state(self, q: np.ndarray, dq: np.ndarray) -> TickState | None:
+    def _tick_state(self, q: np.ndarray, dq: np.ndarray, observe: bool = False) -> TickState | None:
         """The dynamics every constraint needs at (q, dq), and the built-in joint constraints'
-        bounds; None when M(q) is not positive definite."""
+        bounds; None when M(q) is not positive definite. ``observe``: (q, dq) is the measured state
+        of this tick (filter's): the observer takes it, and h includes its estimate."""
         m, d = self.robot.model, self._data
         # M, h = C dq + g, g, the joint placements, Jacobians and their time variation in one pass
         pin.computeAllTerms(m, d, q, dq)
+        obs = self.observer
+        if observe and obs is not None:
+            if self.brake_engaged or not self.power:  # brakes or no torque: the plant is not the model
+                obs.reset()
+            else:
+                obs.update(self._M_upper, self._h, dq, self.tau_prev)
+                self._h -= obs.d_hat  # in place, Pinocchio's nle: every term of the tick plans with it
         positions = self.robot.joint_positions(q)
         s = self._tick_state_buf  # its arrays are the buffers dynamics_terms rewrites
         b = self._joint_bounds
@@ -499,6 +537,37 @@ class SafetyLayer:
                 if outside is not None:
                     break
         return outside
+
+    def _model_mismatch(self, s: TickState) -> str | None:
+        """Why the observer's estimate says the model no longer holds, or None: the estimate on some
+        joint beyond (1 + mismatch_margin) x the envelope for mismatch_ticks ticks in a row. The
+        envelope at this state: mass_error of the model's torques (h and M qdd_prev), friction_error
+        of the joints' damping and friction, the payload error (kg) at the end effector, and 2 % of
+        the torque limit (what sensor noise alone may show)."""
+        cfg, d_hat = self.config, self.d_hat
+        rigid = np.abs(s.h_rigid + d_hat) + np.abs(s.M) @ np.abs(s.qdd_prev)
+        passive = self.robot.damping * np.abs(s.dq) + self.robot.friction
+        envelope = cfg.mass_error * rigid + cfg.friction_error * passive + 0.02 * self.tau_max
+        limit = 1.0 + cfg.mismatch_margin
+        if np.all(np.abs(d_hat) <= limit * envelope):  # inside without the payload's part
+            self._mismatch_run = 0
+            return None
+        if self._payload_error_kg > 0:  # a point mass at the end effector: J^T m (a - g), a its classical acceleration
+            model, data, frame = self.robot.model, self._data, self.robot.ee_frame_id
+            J = pin.getFrameJacobian(model, data, frame, pin.LOCAL_WORLD_ALIGNED)
+            dJ = pin.getFrameJacobianTimeVariation(model, data, frame, pin.LOCAL_WORLD_ALIGNED)
+            a = J[:3] @ s.qdd_prev + dJ[:3] @ s.dq  # LOCAL_WORLD_ALIGNED: d/dt (J dq), no cross term
+            envelope = envelope + self._payload_error_kg * np.abs(J[:3].T @ (a - self._gravity_vector))
+        share = np.abs(d_hat) / envelope
+        if np.all(share <= limit):
+            self._mismatch_run = 0
+            return None
+        self._mismatch_run += 1
+        if self._mismatch_run < cfg.mismatch_ticks:
+            return None
+        j = int(np.argmax(share))
+        return (f"{self.robot.joint_names[j]}: the model misses {d_hat[j]:+.2f} Nm, {share[j]:.0%} of the declared "
+                f"envelope ({envelope[j]:.2f} Nm) for {self._mismatch_run} ticks")
 
     def _full_joint_bounds(self, s: TickState) -> Bounds:
         """The acceleration constraints' bounds with all the braking the limits give (the

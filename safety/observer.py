@@ -1,0 +1,134 @@
+"""MomentumObserver: the generalized torque the model does not explain, from q, dq and the torque sent.
+
+The layer's model says ``M(q) qdd + h(q, dq) = tau`` with ``h = C(q, dq) dq + g(q) + b dq +
+f tanh(dq / v_f)`` (Pinocchio's bias terms, the joints' damping and friction). A real arm adds a
+generalized disturbance ``d`` (Nm per joint: a payload, mass error, friction error, a contact)::
+
+    M(q) qdd + h(q, dq) = tau + d
+
+The generalized-momentum observer (De Luca and Mattone; Haddadin et al., "Robot collisions: a
+survey on detection, isolation, and identification") estimates ``d`` without joint accelerations.
+With p = M(q) dq and dM/dt = C + C^T::
+
+    dp/dt = tau + d + C^T(q, dq) dq - g(q) - b dq - f tanh(dq / v_f)
+    r(t)  = K_O (p(t) - p(0) - integral_0^t (tau + C^T dq - g - b dq - f tanh + r) ds)
+
+so that dr/dt = K_O (d - r): r is d through a first-order low-pass of bandwidth K_O (rad/s).
+
+Discrete form, for a torque held over each control period (zero-order hold), as the layer sends it:
+over one period, exactly, p_k - p_{k-1} = M_avg (dq_k - dq_{k-1}) + (M_k - M_{k-1}) dq_avg, and
+the integral of C^T dq is that of (dM/dt - C) dq, whose dM/dt dq part is (M_k - M_{k-1}) dq_avg
+to second order. The momentum balance over the period is then::
+
+    d_k = M_avg (dq_k - dq_{k-1}) / dt + (h_k + h_{k-1}) / 2 - tau_applied      (the period's mean d)
+    r_k = r_{k-1} + alpha (d_k - r_{k-1}),   alpha = 1 - exp(-K_O dt)
+
+(the exact discretisation of dr/dt = K_O (d - r)). It needs only M and h, which the layer computes
+every tick anyway: no Coriolis matrix, no extra Pinocchio call. ``tau_applied`` is the torque that
+acted over the period: the one sent ``latency_ticks`` ticks before the previous tick.
+
+``bound`` is how far d may be from ``d_hat`` over the next periods, measured, not assumed: a
+peak-hold of the innovation |d_k - r_k| (the estimate's lag behind the disturbance plus the
+measurement noise), decaying with the observer's time constant, plus the change the estimate made
+this period carried over the periods until the next estimate takes effect.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def observer_step(Mu, h, dq, tau_applied, damping, friction, friction_speed, alpha, decay, horizon, dt, M_prev,
+                  h_prev, dq_prev, r, bound, started):  # noqa: ANN001,ANN201
+    """One discrete momentum-observer update in place (see the module doc). ``Mu``: M(q) with its
+    upper triangle filled (Pinocchio's); ``h``: Pinocchio's C dq + g. ``M_prev``, ``h_prev`` (with
+    damping and friction), ``dq_prev``: the previous tick's, rewritten; ``r``: the estimate;
+    ``bound``: its error bound. ``started`` False: only the previous-tick terms are stored."""
+    n = h.shape[0]
+    h_full = np.empty(n)
+    for i in range(n):
+        h_full[i] = h[i] + damping[i] * dq[i] + friction[i] * math.tanh(dq[i] / friction_speed)
+    if started:
+        for i in range(n):
+            s = 0.0
+            for k in range(n):
+                m_now = Mu[i, k] if k >= i else Mu[k, i]
+                s += 0.5 * (m_now + M_prev[i, k]) * (dq[k] - dq_prev[k])
+            d_k = s / dt + 0.5 * (h_full[i] + h_prev[i]) - tau_applied[i]
+            step = alpha * (d_k - r[i])
+            r[i] += step
+            bound[i] = max(abs(d_k - r[i]) + horizon * abs(step), decay * bound[i])
+    for i in range(n):
+        for k in range(n):
+            M_prev[i, k] = Mu[i, k] if k >= i else Mu[k, i]
+        h_prev[i] = h_full[i]
+        dq_prev[i] = dq[i]
+
+
+class MomentumObserver:
+    """Estimates the generalized disturbance ``d_hat`` (Nm per joint) the model does not explain.
+
+    Args:
+        nv: joints.
+        dt: control period (s).
+        bandwidth_hz: the estimate's bandwidth, K_O / (2 pi): higher follows faster and passes
+            more sensor noise.
+        damping, friction: the joints' viscous damping (Nm s/rad) and dry friction (Nm) of the model.
+        friction_speed: rad/s over which dry friction builds up (tanh), as the layer's model.
+        latency_ticks: ticks between a torque being sent and it acting (the torque of a period is
+            the one sent that many ticks before its start).
+
+    Feed it once per tick with :meth:`update`: the measured state's M (upper triangle filled) and
+    h = C dq + g from Pinocchio, dq, and the torque sent at the previous tick; ``d_hat`` and
+    ``bound`` are then valid for that state. :meth:`reset` when the plant does not follow the model
+    plus a smooth disturbance (brakes engaged, power off, a tick without a state).
+    """
+
+    def __init__(self, nv: int, dt: float, bandwidth_hz: float, damping: np.ndarray, friction: np.ndarray,
+                 friction_speed: float, latency_ticks: int = 0) -> None:
+        if not (math.isfinite(bandwidth_hz) and bandwidth_hz > 0):
+            raise ValueError(f"observer bandwidth must be > 0 Hz, got {bandwidth_hz!r}")
+        if not (isinstance(latency_ticks, int) and latency_ticks >= 0):
+            raise ValueError(f"latency_ticks must be an integer >= 0, got {latency_ticks!r}")
+        self.nv, self.dt, self.bandwidth_hz = nv, float(dt), float(bandwidth_hz)
+        gain = 2.0 * math.pi * self.bandwidth_hz  # K_O, 1/s
+        self.alpha = 1.0 - math.exp(-gain * self.dt)
+        self.decay = math.exp(-gain * self.dt)
+        self.latency_ticks = latency_ticks
+        # the estimate takes effect one period after the one it measured, and acts through the latency
+        self.horizon = float(1 + latency_ticks)
+        self.damping = np.ascontiguousarray(damping, dtype=float)
+        self.friction = np.ascontiguousarray(friction, dtype=float)
+        self.friction_speed = float(friction_speed)
+        self.d_hat = np.zeros(nv)  # Nm, the estimate
+        self.bound = np.zeros(nv)  # Nm, |d - d_hat| over the next periods
+        self._M_prev = np.zeros((nv, nv))
+        self._h_prev = np.zeros(nv)
+        self._dq_prev = np.zeros(nv)
+        self._sent: deque[np.ndarray] = deque(maxlen=latency_ticks + 1)
+        self.started = False
+
+    def reset(self) -> None:
+        """Forget the estimate and the history: the next update starts it again from zero."""
+        self.d_hat[:] = 0.0
+        self.bound[:] = 0.0
+        self._sent.clear()
+        self.started = False
+
+    def update(self, M_upper: np.ndarray, h: np.ndarray, dq: np.ndarray, tau_sent: np.ndarray | None) -> np.ndarray:
+        """The estimate at the state whose M (upper triangle filled), h = C dq + g and dq are given;
+        ``tau_sent``: the torque sent at the previous tick (None at the first)."""
+        sent = self._sent
+        if self.started and tau_sent is not None:
+            sent.append(tau_sent)
+        full = len(sent) == sent.maxlen  # the torque of the period just ended is known
+        observer_step(M_upper, h, dq, sent[0] if full else self.d_hat, self.damping, self.friction,
+                      self.friction_speed, self.alpha, self.decay, self.horizon, self.dt, self._M_prev, self._h_prev,
+                      self._dq_prev, self.d_hat, self.bound, full)
+        self.started = True
+        return self.d_hat
