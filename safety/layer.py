@@ -229,6 +229,36 @@ class SafetyLayer:
         self.last_call: float | None = None
         self.brake_engaged = False
         self.power = True
+        # the generalized disturbance (see set_disturbance): the observer's estimate and its bound
+        self.disturbance_hat = np.zeros(nv)  # Nm
+        self.disturbance_bound = np.zeros(nv)  # Nm, >= 0
+        #: Nm per joint: the bound on d that the declared envelope gave at the last tick
+        self.envelope_bound = np.zeros(nv)
+
+    # ------------------------------------------------------------------ disturbance
+    def set_disturbance(self, d_hat: np.ndarray, d_bound: np.ndarray) -> None:
+        """Feed the barriers a generalized disturbance estimate (e.g. a momentum observer's).
+
+        The layer models the arm as ``M(q) qdd + h(q, dq) = tau + d``: ``d`` (Nm, per joint) is the
+        torque the model does not explain (mass and inertia error, a payload, friction). Each tick
+        the barriers plan with ``d`` in ``[d_hat - d_bound - e, d_hat + d_bound + e]``, where
+        ``e`` is the declared envelope's own bound at that state (``envelope_bound``; see
+        SafetyConfig's ``model_mass_error``, ``payload_max_kg``, ``friction_error``): the
+        predicted motion uses ``d_hat``, and every acceleration bound on joint i is tightened by
+        ``sum_j |M^-1_ij| (d_bound_j + e_j)`` (a robust barrier). Defaults: ``d_hat = 0``,
+        ``d_bound = 0`` (the envelope alone). The values hold until the next call (the layer's
+        attributes ``disturbance_hat`` and ``disturbance_bound``). A non-finite value, a negative
+        bound or a wrong shape is a ValueError (and nothing changes).
+        """
+        hat = np.asarray(d_hat, dtype=float)
+        bound = np.asarray(d_bound, dtype=float)
+        if hat.shape != (self.nv,) or bound.shape != (self.nv,):
+            raise ValueError(f"disturbance: d_hat and d_bound must have shape ({self.nv},), got {hat.shape} "
+                             f"and {bound.shape}")
+        if not (np.isfinite(hat).all() and np.isfinite(bound).all()) or (bound < 0).any():
+            raise ValueError("disturbance: d_hat must be finite and d_bound finite and >= 0 (Nm)")
+        self.disturbance_hat[:] = hat
+        self.disturbance_bound[:] = bound
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, q: np.ndarray, tau: np.ndarray | None = None, now: float | None = None) -> None:
