@@ -130,7 +130,7 @@ class SafetyConfig:
     #: The model error the observer's estimate may show before it is a ``model_mismatch``: a fraction
     #: of the model's torques (mass and inertia error), of the joints' damping and friction
     #: (friction error), and a payload (kg) anywhere between none and the robot's rated one.
-    mass_error: float = 0.25
+    model_mass_error: float = 0.25
     friction_error: float = 1.0
     #: An estimate more than (1 + mismatch_margin) x that envelope on one joint for mismatch_ticks
     #: ticks in a row stops the robot (cause ``model_mismatch``): the model no longer predicts the arm.
@@ -190,7 +190,7 @@ class SafetyConfig:
             raise ConfigError("safety.payload_com", f"{com!r} must be 3 finite numbers (m, end-effector frame)")
         object.__setattr__(self, "payload_com", tuple(float(x) for x in com))
         nonneg("observer_bandwidth_hz", self.observer_bandwidth_hz, allow_none=True, positive=True)
-        for k in ("mass_error", "friction_error", "mismatch_margin"):
+        for k in ("model_mass_error", "friction_error", "mismatch_margin"):
             nonneg(k, getattr(self, k))
         if not isinstance(self.mismatch_ticks, int) or isinstance(self.mismatch_ticks, bool) or self.mismatch_ticks < 1:
             raise ConfigError("safety.mismatch_ticks", f"{self.mismatch_ticks!r} must be an integer >= 1")

@@ -232,17 +232,9 @@ class SafetyLayer:
         self._compiled_outside = self._compiled_joint = -1  # the last tick_terms' verdict (see _constrain)
         self._q_shape = (robot.nq,)
         self._v_shape = (nv,)
-        # The model-error estimate (see safety/observer.py): the barriers plan with h - d_hat, and
-        # an estimate outside the declared envelope for mismatch_ticks ticks is a model_mismatch stop.
-        self.observer: MomentumObserver | None = None
-        if cfg.observer_bandwidth_hz is not None:
-            self.observer = MomentumObserver(nv, self.dt, cfg.observer_bandwidth_hz, robot.damping, robot.friction,
-                                             kernels.FRICTION_SPEED)
-        #: Nm per joint: the disturbance the barriers plan with, d in [d_hat - d_bound, d_hat + d_bound]
-        self.d_hat = self.observer.d_hat if self.observer is not None else np.zeros(nv)
-        self.d_bound = self.observer.bound if self.observer is not None else np.zeros(nv)
-        # kg: how far the actual payload may be from the declared one (none up to the rated one)
-        self._payload_error_kg = max(cfg.payload_kg, (rated_kg or cfg.payload_kg) - cfg.payload_kg)
+        # kg: how far the actual payload may be from the declared one: more, up to the rated one; less,
+        # by the model's mass error (a declaration is a measurement, not a guess)
+        self._payload_error_kg = max((rated_kg or 0.0) - cfg.payload_kg, cfg.model_mass_error * cfg.payload_kg)
         self._mismatch_run = 0  # ticks in a row with the estimate outside the envelope
         self._gravity_vector = np.asarray(robot.model.gravity.linear, dtype=float).copy()
         self.tick = 0
@@ -256,6 +248,14 @@ class SafetyLayer:
         self.disturbance_bound = np.zeros(nv)  # Nm, >= 0
         #: Nm per joint: the bound on d that the declared envelope gave at the last tick
         self.envelope_bound = np.zeros(nv)
+        # The model-error estimate (see safety/observer.py): it is the disturbance the barriers plan
+        # with (rewritten every tick; set_disturbance's values last one tick), and an estimate outside
+        # the declared envelope for mismatch_ticks ticks is a model_mismatch stop.
+        self.observer: MomentumObserver | None = None
+        if cfg.observer_bandwidth_hz is not None:
+            self.observer = MomentumObserver(nv, self.dt, cfg.observer_bandwidth_hz, robot.damping, robot.friction,
+                                             kernels.FRICTION_SPEED)
+            self.disturbance_hat, self.disturbance_bound = self.observer.d_hat, self.observer.bound
 
     # ------------------------------------------------------------------ disturbance
     def set_disturbance(self, d_hat: np.ndarray, d_bound: np.ndarray) -> None:
@@ -571,13 +571,13 @@ class SafetyLayer:
     def _model_mismatch(self, s: TickState) -> str | None:
         """Why the observer's estimate says the model no longer holds, or None: the estimate on some
         joint beyond (1 + mismatch_margin) x the envelope for mismatch_ticks ticks in a row. The
-        envelope at this state: mass_error of the model's torques (h and M qdd_prev), friction_error
+        envelope at this state: model_mass_error of the model's torques (h and M qdd_prev), friction_error
         of the joints' damping and friction, the payload error (kg) at the end effector, and 2 % of
         the torque limit (what sensor noise alone may show)."""
-        cfg, d_hat = self.config, self.d_hat
+        cfg, d_hat = self.config, self.disturbance_hat
         rigid = np.abs(s.h_rigid + d_hat) + np.abs(s.M) @ np.abs(s.qdd_prev)
         passive = self.robot.damping * np.abs(s.dq) + self.robot.friction
-        envelope = cfg.mass_error * rigid + cfg.friction_error * passive + 0.02 * self.tau_max
+        envelope = cfg.model_mass_error * rigid + cfg.friction_error * passive + 0.02 * self.tau_max
         limit = 1.0 + cfg.mismatch_margin
         if np.all(np.abs(d_hat) <= limit * envelope):  # inside without the payload's part
             self._mismatch_run = 0

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import datetime as _dt
 import math
 import os
@@ -31,7 +32,7 @@ EXIT_INTERRUPTED = 130
 #: perturbation flag -> (Perturbations field, unit for --help)
 PERTURBATION_FLAGS = {
     "mass_scale": ("x", "scale every link's mass and inertia"),
-    "payload": ("kg", "mass at the end-effector"),
+    "twin_payload": ("kg", "the twin's actual payload at the end-effector (default: the declared --payload)"),
     "friction_scale": ("x", "scale joint friction"),
     "extra_friction": ("Nm", "friction added on every joint"),
     "damping_scale": ("x", "scale joint damping"),
@@ -42,7 +43,7 @@ PERTURBATION_FLAGS = {
     "q_quantum": ("rad", "position reading rounded to this step (an encoder's or an MIT reply's)"),
     "dq_quantum": ("rad/s", "velocity reading rounded to this step"),
 }
-_FIELD = {"payload": "payload_kg", "extra_friction": "extra_friction_nm", "q_noise": "q_noise_std",
+_FIELD = {"twin_payload": "payload_kg", "extra_friction": "extra_friction_nm", "q_noise": "q_noise_std",
           "dq_noise": "dq_noise_std", "tau_noise": "tau_noise_std", "latency": "latency_ticks"}
 
 
@@ -67,6 +68,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--connect", metavar="URL", help="also stream to a viewer at rerun+http://127.0.0.1:PORT/proxy")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--safety-config", metavar="TOML", help="SafetyConfig file ([safety] table)")
+    add_payload_arguments(p)
     p.add_argument("--seed", default="0", help="seed of the random policy and the noise (default 0)")
     p.add_argument("--physics-dt", default="0.001", metavar="S", help="physics step; must divide the period "
                                                                       "(default 0.001)")
@@ -88,6 +90,39 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 # ------------------------------------------------------------------------ argument checks
+
+
+def add_payload_arguments(p: argparse.ArgumentParser) -> None:
+    """``--payload KG`` and ``--payload-com X,Y,Z``: the declared payload (the safety layer's model)."""
+    p.add_argument("--payload", metavar="KG", help="declared payload at the end-effector frame: the safety layer's "
+                   "model carries it (as an arm's set-load; [safety] payload_kg); at most the robot's rated payload. "
+                   "On the twin the twin carries it too, unless --twin-payload gives the twin another (a wrong "
+                   "declaration, which the layer's observer must catch)")
+    p.add_argument("--payload-com", metavar="X,Y,Z", help="the declared payload's centre of mass in the end-effector "
+                   "frame, m (default 0,0,0; [safety] payload_com)")
+
+
+def declared_payload(args: argparse.Namespace, config: Any, robot: Robot) -> Any:
+    """The SafetyConfig with ``--payload`` / ``--payload-com`` applied (they replace the TOML's), its
+    declared payload checked against the robot's rated one; CommandError naming the flag."""
+    from tether.safety import SafetyConfig
+
+    config = config if config is not None else SafetyConfig()
+    changes: dict[str, Any] = {}
+    if args.payload is not None:
+        changes["payload_kg"] = number(args.payload, "--payload", nonneg=True)
+    if args.payload_com is not None:
+        parts = str(args.payload_com).split(",")
+        if len(parts) != 3:
+            raise CommandError(f"--payload-com {args.payload_com!r}: expected X,Y,Z (m, end-effector frame)")
+        changes["payload_com"] = tuple(number(x, "--payload-com") for x in parts)
+    if changes:
+        config = config.with_(**changes)
+    rated_kg = robot.config.payload_kg
+    if rated_kg is not None and config.payload_kg > rated_kg:
+        raise CommandError(f"--payload {config.payload_kg:g} kg exceeds {robot.name}'s rated payload {rated_kg:g} kg "
+                           "(robot.payload_kg)")
+    return config
 
 
 CPU_LATENCY_HELP = ("real time: while the run lasts, hold a Linux PM QoS request that keeps every CPU's wake-up "
@@ -307,11 +342,10 @@ def run_deploy(args: argparse.Namespace) -> int:
     from tether.safety import SafetyConfig
 
     robot = load(args.robot)
-    rated_kg = robot.config.payload_kg
-    if rated_kg is not None and perturbations.payload_kg > rated_kg:
-        raise CommandError(f"--payload {perturbations.payload_kg:g} kg exceeds {robot.name}'s rated payload "
-                           f"{rated_kg:g} kg (robot.payload_kg)")
-    safety_config = SafetyConfig.from_toml(args.safety_config) if args.safety_config else None
+    safety_config = declared_payload(args, SafetyConfig.from_toml(args.safety_config) if args.safety_config else None,
+                                     robot)
+    if args.twin_payload is None and safety_config.payload_kg > 0:  # the twin stands for the arm: it carries it
+        perturbations = dataclasses.replace(perturbations, payload_kg=safety_config.payload_kg)
     make_policy(args.policy, robot, rate, seed)  # checks the spec before anything is built
     if log_path is None and not args.no_log:
         log_path = check_log_path(default_log_path(robot.name, args.policy))
@@ -398,7 +432,8 @@ def run_deploy_can(args: argparse.Namespace) -> int:
     mm = hil_cmd.load_motor_map(args.motors, robot.name)
     mm = hil_cmd.override_bus_arguments(mm, args.interface, args.channel, unique_virtual=False)
     hil_cmd.check_map(mm, robot, rate)
-    safety_config = SafetyConfig.from_toml(args.safety_config) if args.safety_config else None
+    safety_config = declared_payload(args, SafetyConfig.from_toml(args.safety_config) if args.safety_config else None,
+                                     robot)
     make_policy(args.policy, robot, rate, seed)
     if log_path is None and not args.no_log:
         log_path = check_log_path(default_log_path(robot.name, args.policy))
