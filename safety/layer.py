@@ -254,7 +254,7 @@ class SafetyLayer:
         self.observer: MomentumObserver | None = None
         if cfg.observer_bandwidth_hz is not None:
             self.observer = MomentumObserver(nv, self.dt, cfg.observer_bandwidth_hz, robot.damping, robot.friction,
-                                             kernels.FRICTION_SPEED)
+                                             kernels.FRICTION_SPEED, d_max=self.tau_max)
             self.disturbance_hat, self.disturbance_bound = self.observer.d_hat, self.observer.bound
 
     # ------------------------------------------------------------------ disturbance

@@ -43,12 +43,13 @@ from numba import njit
 
 
 @njit(cache=True)
-def observer_step(Mu, h, dq, tau_applied, damping, friction, friction_speed, alpha, decay, horizon, dt, M_prev,
-                  h_prev, dq_prev, r, bound, started):  # noqa: ANN001,ANN201
+def observer_step(Mu, h, dq, tau_applied, damping, friction, friction_speed, alpha, decay, horizon, dt, d_max,
+                  M_prev, h_prev, dq_prev, r, bound, started):  # noqa: ANN001,ANN201
     """One discrete momentum-observer update in place (see the module doc). ``Mu``: M(q) with its
     upper triangle filled (Pinocchio's); ``h``: Pinocchio's C dq + g. ``M_prev``, ``h_prev`` (with
     damping and friction), ``dq_prev``: the previous tick's, rewritten; ``r``: the estimate;
-    ``bound``: its error bound. ``started`` False: only the previous-tick terms are stored."""
+    ``bound``: its error bound; ``d_max``: |r| at most this (Nm per joint). ``started`` False: only
+    the previous-tick terms are stored."""
     n = h.shape[0]
     h_full = np.empty(n)
     for i in range(n):
@@ -60,9 +61,10 @@ def observer_step(Mu, h, dq, tau_applied, damping, friction, friction_speed, alp
                 m_now = Mu[i, k] if k >= i else Mu[k, i]
                 s += 0.5 * (m_now + M_prev[i, k]) * (dq[k] - dq_prev[k])
             d_k = s / dt + 0.5 * (h_full[i] + h_prev[i]) - tau_applied[i]
-            step = alpha * (d_k - r[i])
-            r[i] += step
-            bound[i] = max(abs(d_k - r[i]) + horizon * abs(step), decay * bound[i])
+            r_new = min(max(r[i] + alpha * (d_k - r[i]), -d_max[i]), d_max[i])
+            step = r_new - r[i]
+            r[i] = r_new
+            bound[i] = max(abs(d_k - r_new) + horizon * abs(step), decay * bound[i])
     for i in range(n):
         for k in range(n):
             M_prev[i, k] = Mu[i, k] if k >= i else Mu[k, i]
@@ -82,6 +84,8 @@ class MomentumObserver:
         friction_speed: rad/s over which dry friction builds up (tanh), as the layer's model.
         latency_ticks: ticks between a torque being sent and it acting (the torque of a period is
             the one sent that many ticks before its start).
+        d_max: Nm per joint, the largest estimate (a reading's glitch, differentiated, must not
+            become a disturbance larger than the actuators could ever counter); None: no limit.
 
     Feed it once per tick with :meth:`update`: the measured state's M (upper triangle filled) and
     h = C dq + g from Pinocchio, dq, and the torque sent at the previous tick; ``d_hat`` and
@@ -90,7 +94,7 @@ class MomentumObserver:
     """
 
     def __init__(self, nv: int, dt: float, bandwidth_hz: float, damping: np.ndarray, friction: np.ndarray,
-                 friction_speed: float, latency_ticks: int = 0) -> None:
+                 friction_speed: float, latency_ticks: int = 0, d_max: np.ndarray | None = None) -> None:
         if not (math.isfinite(bandwidth_hz) and bandwidth_hz > 0):
             raise ValueError(f"observer bandwidth must be > 0 Hz, got {bandwidth_hz!r}")
         if not (isinstance(latency_ticks, int) and latency_ticks >= 0):
@@ -105,6 +109,7 @@ class MomentumObserver:
         self.damping = np.ascontiguousarray(damping, dtype=float)
         self.friction = np.ascontiguousarray(friction, dtype=float)
         self.friction_speed = float(friction_speed)
+        self.d_max = np.full(nv, np.inf) if d_max is None else np.ascontiguousarray(d_max, dtype=float)
         self.d_hat = np.zeros(nv)  # Nm, the estimate
         self.bound = np.zeros(nv)  # Nm, |d - d_hat| over the next periods
         self._M_prev = np.zeros((nv, nv))
@@ -128,7 +133,7 @@ class MomentumObserver:
             sent.append(tau_sent)
         full = len(sent) == sent.maxlen  # the torque of the period just ended is known
         observer_step(M_upper, h, dq, sent[0] if full else self.d_hat, self.damping, self.friction,
-                      self.friction_speed, self.alpha, self.decay, self.horizon, self.dt, self._M_prev, self._h_prev,
-                      self._dq_prev, self.d_hat, self.bound, full)
+                      self.friction_speed, self.alpha, self.decay, self.horizon, self.dt, self.d_max, self._M_prev,
+                      self._h_prev, self._dq_prev, self.d_hat, self.bound, full)
         self.started = True
         return self.d_hat

@@ -39,7 +39,8 @@ def test_recorded_fuzz_replays_bit_for_bit_through_the_layer():
     """Every call a seeded fuzz campaign made to its layers (every attack, operator stops of
     category 1 and 2, resets; panda 500 Hz, ur5 1 kHz, so101 250 Hz: 2700 ticks), recorded with the
     layer before its constraints became objects (tick_terms, packed limits, integer codes), replays
-    through today's layer to the same torques bit for bit, the same active names, modes and stops."""
+    through today's layer to the same torques bit for bit, the same active names, modes and stops.
+    (The recording predates the momentum observer: the layer replays without it.)"""
     data = json.loads(gzip.decompress((DATA / "layer_replay.json.gz").read_bytes()))
     kinds: set[str] = set()
     for name, rec in data.items():
@@ -48,7 +49,7 @@ def test_recorded_fuzz_replays_bit_for_bit_through_the_layer():
         ticks = 0
         for e in rec["log"]:
             if e["ev"] == "new":
-                layer = SafetyLayer(robot, None, dt=e["dt"])
+                layer = SafetyLayer(robot, SafetyConfig(observer_bandwidth_hz=None), dt=e["dt"])
             elif e["ev"] == "reset":
                 layer.reset()
             elif e["ev"] == "stop":
