@@ -125,16 +125,17 @@ class SafetyConfig:
     #: m: the declared payload's centre of mass in the end-effector frame.
     payload_com: tuple[float, float, float] = (0.0, 0.0, 0.0)
     #: Hz: bandwidth of the momentum observer (safety/observer.py) that estimates the generalized
-    #: torque the model does not explain; the barriers plan with the estimate (None: no observer).
-    observer_bandwidth_hz: float | None = 30.0
-    #: The model error the observer's estimate may show before it is a ``model_mismatch``: a fraction
-    #: of the model's torques (mass and inertia error), of the joints' damping and friction
-    #: (friction error), and a payload (kg) anywhere between none and the robot's rated one.
+    #: torque the model does not explain; the barriers plan with the estimate (0: no observer).
+    observer_bandwidth_hz: float = 30.0
+    #: Fraction: the model's torques (link masses and inertias) may be off by this before the
+    #: observer's estimate counts as a model mismatch.
     model_mass_error: float = 0.25
+    #: Fraction: the joints' damping and friction may be off by this (likewise).
     friction_error: float = 1.0
-    #: An estimate more than (1 + mismatch_margin) x that envelope on one joint for mismatch_ticks
-    #: ticks in a row stops the robot (cause ``model_mismatch``): the model no longer predicts the arm.
+    #: Fraction: an estimate more than (1 + this) x the declared envelope (the two errors above, a
+    #: payload between none and the rated one, 2 % of the torque limit) on a joint ...
     mismatch_margin: float = 0.2
+    #: ... for this many ticks in a row stops the robot (cause ``model_mismatch``).
     mismatch_ticks: int = 20
     #: IEC 60204-1 stop category per cause (0 torque off + brakes, 1 brake then off, 2 brake then hold).
     stop_category: dict[str, int] = field(default_factory=lambda: {
@@ -189,7 +190,7 @@ class SafetyConfig:
                 or not all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in com)):
             raise ConfigError("safety.payload_com", f"{com!r} must be 3 finite numbers (m, end-effector frame)")
         object.__setattr__(self, "payload_com", tuple(float(x) for x in com))
-        nonneg("observer_bandwidth_hz", self.observer_bandwidth_hz, allow_none=True, positive=True)
+        nonneg("observer_bandwidth_hz", self.observer_bandwidth_hz)
         for k in ("model_mass_error", "friction_error", "mismatch_margin"):
             nonneg(k, getattr(self, k))
         if not isinstance(self.mismatch_ticks, int) or isinstance(self.mismatch_ticks, bool) or self.mismatch_ticks < 1:

@@ -236,6 +236,7 @@ class SafetyLayer:
         # by the model's mass error (a declaration is a measurement, not a guess)
         self._payload_error_kg = max((rated_kg or 0.0) - cfg.payload_kg, cfg.model_mass_error * cfg.payload_kg)
         self._mismatch_run = 0  # ticks in a row with the estimate outside the envelope
+        self._mismatch_share = 0.0  # the estimate's largest share of the model's envelope, this tick
         self._gravity_vector = np.asarray(robot.model.gravity.linear, dtype=float).copy()
         self.tick = 0
         self.stop_state: StopState | None = None
@@ -252,9 +253,12 @@ class SafetyLayer:
         # with (rewritten every tick; set_disturbance's values last one tick), and an estimate outside
         # the declared envelope for mismatch_ticks ticks is a model_mismatch stop.
         self.observer: MomentumObserver | None = None
-        if cfg.observer_bandwidth_hz is not None:
+        if cfg.observer_bandwidth_hz > 0:
+            # its envelope's floor: 2 % of the torque limit, what sensor noise alone may show
             self.observer = MomentumObserver(nv, self.dt, cfg.observer_bandwidth_hz, robot.damping, robot.friction,
-                                             kernels.FRICTION_SPEED, d_max=self.tau_max)
+                                             kernels.FRICTION_SPEED, d_max=self.tau_max,
+                                             mass_error=cfg.model_mass_error, friction_error=cfg.friction_error,
+                                             floor=0.02 * self.tau_max)
             self.disturbance_hat, self.disturbance_bound = self.observer.d_hat, self.observer.bound
 
     # ------------------------------------------------------------------ disturbance
@@ -372,7 +376,7 @@ class SafetyLayer:
         self.stop_state = None
         self.last_call = None
         self.power = True  # brakes stay on until the torque is tracked again (see _release_brake)
-        self._mismatch_run = 0
+        self._mismatch_run, self._mismatch_share = 0, 0.0
         if self.observer is not None:
             self.observer.reset()
 
@@ -445,7 +449,7 @@ class SafetyLayer:
         if self.stop_state is None and outside is not None:
             reason = f"outside the safe set: {outside}"
             self.stop(self.config.stop_category["outside_safe_set"], reason, "outside_safe_set", now)
-        if self.stop_state is None and self.observer is not None and self.observer.started:
+        if self.stop_state is None and self.observer is not None and self.observer.started:  # after its update
             mismatch = self._model_mismatch(s)
             if mismatch is not None:
                 reason = f"model_mismatch: {mismatch}"
@@ -524,9 +528,8 @@ class SafetyLayer:
         if observe and obs is not None:
             if self.brake_engaged or not self.power:  # brakes or no torque: the plant is not the model
                 obs.reset()
-            else:
-                obs.update(self._M_upper, self._h, dq, self.tau_prev)
-                self._h -= obs.d_hat  # in place, Pinocchio's nle: every term of the tick plans with it
+            else:  # h - d_hat in place of Pinocchio's nle: every term of the tick plans with it
+                self._mismatch_share = obs.update(self._M_upper, self._h, dq, self.tau_prev, h_out=self._h)
         positions = self.robot.joint_positions(q)
         s = self._tick_state_buf  # its arrays are the buffers dynamics_terms rewrites
         b = self._joint_bounds
@@ -570,24 +573,24 @@ class SafetyLayer:
 
     def _model_mismatch(self, s: TickState) -> str | None:
         """Why the observer's estimate says the model no longer holds, or None: the estimate on some
-        joint beyond (1 + mismatch_margin) x the envelope for mismatch_ticks ticks in a row. The
-        envelope at this state: model_mass_error of the model's torques (h and M qdd_prev), friction_error
-        of the joints' damping and friction, the payload error (kg) at the end effector, and 2 % of
-        the torque limit (what sensor noise alone may show)."""
-        cfg, d_hat = self.config, self.disturbance_hat
-        rigid = np.abs(s.h_rigid + d_hat) + np.abs(s.M) @ np.abs(s.qdd_prev)
-        passive = self.robot.damping * np.abs(s.dq) + self.robot.friction
-        envelope = cfg.model_mass_error * rigid + cfg.friction_error * passive + 0.02 * self.tau_max
+        joint beyond (1 + mismatch_margin) x the declared envelope for mismatch_ticks ticks in a
+        row. The envelope at this state: the observer's (model_mass_error of the model's torques,
+        friction_error of the joints' damping and friction, 2 % of the torque limit), plus the
+        payload error (kg) as a point mass at the end effector."""
+        cfg, obs = self.config, self.observer
+        assert obs is not None
         limit = 1.0 + cfg.mismatch_margin
-        if np.all(np.abs(d_hat) <= limit * envelope):  # inside without the payload's part
+        if self._mismatch_share <= limit:  # inside without the payload's part
             self._mismatch_run = 0
             return None
-        if self._payload_error_kg > 0:  # a point mass at the end effector: J^T m (a - g), a its classical acceleration
+        envelope = obs.envelope
+        if self._payload_error_kg > 0:  # a point mass at the end effector: J^T m (a - g), a its acceleration
             model, data, frame = self.robot.model, self._data, self.robot.ee_frame_id
-            J = pin.getFrameJacobian(model, data, frame, pin.LOCAL_WORLD_ALIGNED)
-            dJ = pin.getFrameJacobianTimeVariation(model, data, frame, pin.LOCAL_WORLD_ALIGNED)
-            a = J[:3] @ s.qdd_prev + dJ[:3] @ s.dq  # LOCAL_WORLD_ALIGNED: d/dt (J dq), no cross term
-            envelope = envelope + self._payload_error_kg * np.abs(J[:3].T @ (a - self._gravity_vector))
+            J = pin.getFrameJacobian(model, data, frame, pin.LOCAL_WORLD_ALIGNED)[:3]
+            dJ = pin.getFrameJacobianTimeVariation(model, data, frame, pin.LOCAL_WORLD_ALIGNED)[:3]
+            a = J @ obs.qdd + dJ @ s.dq  # LOCAL_WORLD_ALIGNED: d/dt (J dq), no cross term
+            envelope = envelope + self._payload_error_kg * np.abs(J.T @ (a - self._gravity_vector))
+        d_hat = obs.d_hat
         share = np.abs(d_hat) / envelope
         if np.all(share <= limit):
             self._mismatch_run = 0

@@ -44,32 +44,46 @@ from numba import njit
 
 @njit(cache=True)
 def observer_step(Mu, h, dq, tau_applied, damping, friction, friction_speed, alpha, decay, horizon, dt, d_max,
-                  M_prev, h_prev, dq_prev, r, bound, started):  # noqa: ANN001,ANN201
+                  mass_error, friction_error, floor, M_prev, h_prev, dq_prev, r, bound, envelope, qdd, h_out,
+                  started):  # noqa: ANN001,ANN201
     """One discrete momentum-observer update in place (see the module doc). ``Mu``: M(q) with its
     upper triangle filled (Pinocchio's); ``h``: Pinocchio's C dq + g. ``M_prev``, ``h_prev`` (with
     damping and friction), ``dq_prev``: the previous tick's, rewritten; ``r``: the estimate;
     ``bound``: its error bound; ``d_max``: |r| at most this (Nm per joint). ``started`` False: only
-    the previous-tick terms are stored."""
+    the previous-tick terms are stored.
+
+    Also the model's own envelope at this state (``envelope``, Nm): ``mass_error`` x (|h| + |M|
+    |qdd|, qdd the period's measured acceleration, in ``qdd``) + ``friction_error`` x (b |dq| + f)
+    + ``floor``; and ``h_out`` = h - r (the model with the estimate). Returns max_i |r_i| / envelope_i."""
     n = h.shape[0]
     h_full = np.empty(n)
     for i in range(n):
         h_full[i] = h[i] + damping[i] * dq[i] + friction[i] * math.tanh(dq[i] / friction_speed)
-    if started:
-        for i in range(n):
-            s = 0.0
-            for k in range(n):
-                m_now = Mu[i, k] if k >= i else Mu[k, i]
-                s += 0.5 * (m_now + M_prev[i, k]) * (dq[k] - dq_prev[k])
-            d_k = s / dt + 0.5 * (h_full[i] + h_prev[i]) - tau_applied[i]
+        qdd[i] = (dq[i] - dq_prev[i]) / dt if started else 0.0
+    share = 0.0
+    for i in range(n):
+        s = 0.0
+        a = 0.0
+        for k in range(n):
+            m_now = Mu[i, k] if k >= i else Mu[k, i]
+            s += 0.5 * (m_now + M_prev[i, k]) * qdd[k]
+            a += abs(m_now) * abs(qdd[k])
+        if started:
+            d_k = s + 0.5 * (h_full[i] + h_prev[i]) - tau_applied[i]
             r_new = min(max(r[i] + alpha * (d_k - r[i]), -d_max[i]), d_max[i])
             step = r_new - r[i]
             r[i] = r_new
             bound[i] = max(abs(d_k - r_new) + horizon * abs(step), decay * bound[i])
+        envelope[i] = (mass_error * (abs(h[i]) + a) + friction_error * (damping[i] * abs(dq[i]) + friction[i])
+                       + floor[i])
+        share = max(share, abs(r[i]) / max(envelope[i], 1e-12))
     for i in range(n):
         for k in range(n):
             M_prev[i, k] = Mu[i, k] if k >= i else Mu[k, i]
         h_prev[i] = h_full[i]
         dq_prev[i] = dq[i]
+        h_out[i] = h[i] - r[i]
+    return share
 
 
 class MomentumObserver:
@@ -86,6 +100,8 @@ class MomentumObserver:
             the one sent that many ticks before its start).
         d_max: Nm per joint, the largest estimate (a reading's glitch, differentiated, must not
             become a disturbance larger than the actuators could ever counter); None: no limit.
+        mass_error, friction_error, floor: the model's envelope (see :func:`observer_step`) that
+            :meth:`update` measures the estimate against (fractions, and Nm per joint).
 
     Feed it once per tick with :meth:`update`: the measured state's M (upper triangle filled) and
     h = C dq + g from Pinocchio, dq, and the torque sent at the previous tick; ``d_hat`` and
@@ -94,7 +110,8 @@ class MomentumObserver:
     """
 
     def __init__(self, nv: int, dt: float, bandwidth_hz: float, damping: np.ndarray, friction: np.ndarray,
-                 friction_speed: float, latency_ticks: int = 0, d_max: np.ndarray | None = None) -> None:
+                 friction_speed: float, latency_ticks: int = 0, d_max: np.ndarray | None = None,
+                 mass_error: float = 0.25, friction_error: float = 1.0, floor: np.ndarray | None = None) -> None:
         if not (math.isfinite(bandwidth_hz) and bandwidth_hz > 0):
             raise ValueError(f"observer bandwidth must be > 0 Hz, got {bandwidth_hz!r}")
         if not (isinstance(latency_ticks, int) and latency_ticks >= 0):
@@ -110,6 +127,11 @@ class MomentumObserver:
         self.friction = np.ascontiguousarray(friction, dtype=float)
         self.friction_speed = float(friction_speed)
         self.d_max = np.full(nv, np.inf) if d_max is None else np.ascontiguousarray(d_max, dtype=float)
+        self.mass_error, self.friction_error = float(mass_error), float(friction_error)
+        self.floor = np.zeros(nv) if floor is None else np.ascontiguousarray(floor, dtype=float)
+        self.envelope = np.ones(nv)  # Nm, the model's envelope at the last update
+        self.qdd = np.zeros(nv)  # rad/s^2, the last period's measured acceleration
+        self._h_scratch = np.zeros(nv)
         self.d_hat = np.zeros(nv)  # Nm, the estimate
         self.bound = np.zeros(nv)  # Nm, |d - d_hat| over the next periods
         self._M_prev = np.zeros((nv, nv))
@@ -125,15 +147,19 @@ class MomentumObserver:
         self._sent.clear()
         self.started = False
 
-    def update(self, M_upper: np.ndarray, h: np.ndarray, dq: np.ndarray, tau_sent: np.ndarray | None) -> np.ndarray:
-        """The estimate at the state whose M (upper triangle filled), h = C dq + g and dq are given;
-        ``tau_sent``: the torque sent at the previous tick (None at the first)."""
+    def update(self, M_upper: np.ndarray, h: np.ndarray, dq: np.ndarray, tau_sent: np.ndarray | None,
+               h_out: np.ndarray | None = None) -> float:
+        """Update the estimate at the state whose M (upper triangle filled), h = C dq + g and dq are
+        given; ``tau_sent``: the torque sent at the previous tick (None at the first). ``h_out``
+        (may be ``h``) receives h - d_hat. Returns the estimate's largest share of ``envelope``."""
         sent = self._sent
         if self.started and tau_sent is not None:
             sent.append(tau_sent)
         full = len(sent) == sent.maxlen  # the torque of the period just ended is known
-        observer_step(M_upper, h, dq, sent[0] if full else self.d_hat, self.damping, self.friction,
-                      self.friction_speed, self.alpha, self.decay, self.horizon, self.dt, self.d_max, self._M_prev,
-                      self._h_prev, self._dq_prev, self.d_hat, self.bound, full)
+        share = observer_step(M_upper, h, dq, sent[0] if full else self.d_hat, self.damping, self.friction,
+                              self.friction_speed, self.alpha, self.decay, self.horizon, self.dt, self.d_max,
+                              self.mass_error, self.friction_error, self.floor, self._M_prev, self._h_prev,
+                              self._dq_prev, self.d_hat, self.bound, self.envelope, self.qdd,
+                              self._h_scratch if h_out is None else h_out, full)
         self.started = True
-        return self.d_hat
+        return share

@@ -26,6 +26,9 @@ def test_bench_safety_json() -> None:
     b = r["baseline"]  # the direct CBF-QP prototype on the same states, same run
     assert b["prototype_us"]["calls"] == b["filter_us"]["calls"] > 0
     assert b["speedup_p50"] == b["prototype_us"]["p50"] / b["filter_us"]["p50"]
+    o = r["observer"]  # the layer with and without its observer on the same states
+    assert o["filter_us"]["calls"] == o["filter_us_without_observer"]["calls"] > 0
+    assert o["cost_p50"] == o["filter_us"]["p50"] / o["filter_us_without_observer"]["p50"] - 1.0
     m = d["machine"]  # every benchmark says where it ran
     assert m["cpus"] >= 1 and isinstance(m["cpu_model"], str) and m["cpu_model"] and m["python"]
     if sys.platform.startswith("linux"):

@@ -49,7 +49,7 @@ def test_recorded_fuzz_replays_bit_for_bit_through_the_layer():
         ticks = 0
         for e in rec["log"]:
             if e["ev"] == "new":
-                layer = SafetyLayer(robot, SafetyConfig(observer_bandwidth_hz=None), dt=e["dt"])
+                layer = SafetyLayer(robot, SafetyConfig(observer_bandwidth_hz=0), dt=e["dt"])
             elif e["ev"] == "reset":
                 layer.reset()
             elif e["ev"] == "stop":

@@ -60,7 +60,8 @@ def test_the_estimate_follows_mujocos_own_disturbance(name, rate_hz, payload_kg,
     for k in range(int(2.0 * rate_hz)):
         s = twin.read()
         pin.computeAllTerms(robot.model, data, s.q, s.dq)
-        d_hat = observer.update(data.M, data.nle, s.dq, sent)
+        observer.update(data.M, data.nle, s.dq, sent)
+        d_hat = observer.d_hat
         # gravity held by the nominal model, a PD toward home and sines: the arm swings, the payload too
         pos = robot.joint_positions(s.q)
         sent = (robot.gravity(s.q) - 0.2 * robot.limits.tau_max * (pos - robot.joint_positions(robot.home))
@@ -121,7 +122,7 @@ def test_a_hidden_payload_is_held_under_zero_torque_by_the_observer(name, rate_h
 def test_without_the_observer_the_same_hidden_payload_breaks_the_limits(panda) -> None:
     """The comparison: the same episodes as the panda 500 Hz case above, the observer off."""
     on, _, _ = _zero_torque_episodes(panda, 500.0, 2.0, SafetyConfig(), episodes=4, seconds=0.6)
-    off, _, _ = _zero_torque_episodes(panda, 500.0, 2.0, SafetyConfig(observer_bandwidth_hz=None), episodes=4,
+    off, _, _ = _zero_torque_episodes(panda, 500.0, 2.0, SafetyConfig(observer_bandwidth_hz=0), episodes=4,
                                       seconds=0.6)
     assert sum(on.values()) == 0
     assert off["position"] > 0 and off["velocity"] > 0, off
@@ -168,7 +169,7 @@ def test_three_times_the_rated_payload_stops_as_model_mismatch_naming_the_joint(
 def test_the_same_overload_without_its_check_is_not_stopped(panda) -> None:
     """What makes the stop: the observer's estimate against the envelope (a layer without the
     observer carries on with a model it should no longer trust)."""
-    _, stops, _ = _zero_torque_episodes(panda, 500.0, 9.0, SafetyConfig(observer_bandwidth_hz=None), episodes=2,
+    _, stops, _ = _zero_torque_episodes(panda, 500.0, 9.0, SafetyConfig(observer_bandwidth_hz=0), episodes=2,
                                         seconds=0.2)
     assert not [s for s in stops if s is not None and s.cause == "model_mismatch"]
     _, stops, _ = _zero_torque_episodes(panda, 500.0, 9.0, SafetyConfig(), episodes=2, seconds=0.2)
@@ -213,7 +214,7 @@ def test_a_declared_centre_of_mass_moves_the_payloads_gravity(panda) -> None:
     ("payload_kgs = 1.0", "'safety.payload_kgs' in s.toml: unknown key"),
     ("payload_kg = 4.0", "--payload 4 kg exceeds panda's rated payload 3 kg"),
     ("mismatch_ticks = 0", "'safety.mismatch_ticks' in s.toml"),
-    ("observer_bandwidth_hz = -5.0", "'safety.observer_bandwidth_hz' in s.toml"),
+    ("observer_bandwidth_hz = -5.0", "'safety.observer_bandwidth_hz' in s.toml: -5.0 must be a non-negative"),
 ])
 def test_a_bad_payload_or_observer_setting_is_one_line_and_exit_2(toml, message, tmp_path, monkeypatch,
                                                                   capsys) -> None:

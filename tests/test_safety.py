@@ -218,7 +218,7 @@ def test_commands_within_limits_pass_bit_for_bit(panda):
 def test_torque_bound_is_exact_and_rate_bounded(panda):
     # the state stays frozen while the torque changes: the observer would rightly call that a model
     # mismatch and stop; this checks the box alone
-    layer = SafetyLayer(panda, SafetyConfig(observer_bandwidth_hz=None), dt=0.001)
+    layer = SafetyLayer(panda, SafetyConfig(observer_bandwidth_hz=0), dt=0.001)
     rng = np.random.default_rng(0)
     q, dq = panda.home, np.zeros(panda.nv)
     layer.start(q)
@@ -852,7 +852,7 @@ def test_the_layers_views_of_pinocchio_data_follow_each_tick() -> None:
     from tether.robots import load
 
     robot = load("panda")
-    layer = SafetyLayer(robot, SafetyConfig(observer_bandwidth_hz=None), dt=0.001)  # h as Pinocchio gives it
+    layer = SafetyLayer(robot, SafetyConfig(observer_bandwidth_hz=0), dt=0.001)  # h as Pinocchio gives it
     rng = np.random.default_rng(3)
     for k in range(3):
         q = robot.random_configuration(rng, margin=0.3)

@@ -5,7 +5,8 @@ twin; every ``filter`` call is timed in place, on consecutive states as in a rea
 and the statistics are taken over the ticks where the layer changed the command (its constraints
 active: barrier rows, the QP). The same campaigns run again with self-collision off, in the same
 process, and once more with a second layer that has safety planes and a TCP speed limit
-configured, timed on the same states (``cartesian``: what configuring them costs a tick). Also
+configured, timed on the same states (``cartesian``: what configuring them costs a tick), and once
+more with a second layer without the momentum observer (``observer``: what it costs a tick). Also
 reported: the campaigns' throughput in ticks per second (physics and the independent monitor
 included).
 
@@ -79,33 +80,50 @@ def cartesian_config(robot: Any) -> Any:
     return SafetyConfig(planes=planes, tcp_speed_max=1.0)
 
 
-def _cartesian_cost(robot: Any, args: argparse.Namespace) -> dict[str, Any]:
-    """The layer with and without the Cartesian constraints, timed on the same states of the same
-    campaigns (the one with them drives the twin, so that every state is inside both layers' safe
-    sets; the other filters each state too, alternating which goes first): what configuring them
-    costs a tick."""
+def _same_states(robot: Any, args: argparse.Namespace, config: Any, other: Any) -> tuple[dict, dict]:
+    """A layer of ``config`` drives the twin through the campaigns; one of ``other`` filters each
+    of its states too (alternating which goes first): both timed on the ticks where the first acted."""
     from tether.runtime.fuzz import run_campaign
-    from tether.safety import SafetyConfig, SafetyLayer
+    from tether.safety import SafetyLayer
 
-    config, dt = cartesian_config(robot), 1.0 / args.rate
+    dt = 1.0 / args.rate
 
-    def without_cartesian() -> Any:
-        layer, tick = SafetyLayer(robot, SafetyConfig(), dt=dt), [0]
+    def second() -> Any:
+        layer, tick = SafetyLayer(robot, other, dt=dt), [0]
 
         def f(q: np.ndarray, dq: np.ndarray, cmd: object) -> object:
             tick[0] += 1
             return layer.filter(q, dq, cmd, now=tick[0] * dt)
         return f
 
-    plain_us, cart_us = [], []
+    first_us, other_us = [], []
     for attack in ATTACKS:
         res = run_campaign(robot, attack, ticks=args.ticks, rate_hz=args.rate, seed=args.seed, config=config,
-                           baseline=without_cartesian)
-        cart_us.append(res.filter_us_samples[res.acted])  # the ticks where it acted, as filter_us
-        plain_us.append(res.baseline_us_samples[res.acted])
-    a, b = _stats(np.concatenate(plain_us)), _stats(np.concatenate(cart_us))
+                           baseline=second)
+        first_us.append(res.filter_us_samples[res.acted])
+        other_us.append(res.baseline_us_samples[res.acted])
+    return _stats(np.concatenate(first_us)), _stats(np.concatenate(other_us))
+
+
+def _cartesian_cost(robot: Any, args: argparse.Namespace) -> dict[str, Any]:
+    """The layer with and without the Cartesian constraints, timed on the same states of the same
+    campaigns (the one with them drives the twin, so that every state is inside both layers' safe
+    sets): what configuring them costs a tick."""
+    from tether.safety import SafetyConfig
+
+    config = cartesian_config(robot)
+    b, a = _same_states(robot, args, config, SafetyConfig())
     return {"filter_us": a, "filter_us_with_cartesian": b, "cost_p50": b["p50"] / a["p50"] - 1.0,
             "constraints": [p.name for p in config.planes] + ["tcp_speed"]}
+
+
+def _observer_cost(robot: Any, args: argparse.Namespace) -> dict[str, Any]:
+    """The layer with its momentum observer (the default) and without it (``observer_bandwidth_hz
+    = 0``), timed on the same states of the same campaigns: what the observer costs a tick."""
+    from tether.safety import SafetyConfig
+
+    b, a = _same_states(robot, args, SafetyConfig(), SafetyConfig(observer_bandwidth_hz=0.0))
+    return {"filter_us_without_observer": a, "filter_us": b, "cost_p50": b["p50"] / a["p50"] - 1.0}
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -125,6 +143,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         if not args.no_baseline:
             out["robots"][name]["baseline"] = _baseline(robot, SafetyConfig(), args)
         out["robots"][name]["cartesian"] = _cartesian_cost(robot, args)
+        out["robots"][name]["observer"] = _observer_cost(robot, args)
     out["fuzz_ticks_per_s"] = float(np.median(all_tps)) if all_tps else 0.0
     out["goal"] = {"panda": {"filter_us": {"p50": 60.0, "p99": 200.0}}}
     return out
@@ -145,4 +164,8 @@ def print_human(result: dict[str, Any]) -> None:
         c = r["cartesian"]
         print(f"{name}: with safety planes and a TCP speed limit p50 {c['filter_us_with_cartesian']['p50']:.1f} us, "
               f"without {c['filter_us']['p50']:.1f} us on the same states: {100 * c['cost_p50']:+.1f} %")
+    for name, r in result["robots"].items():
+        o = r["observer"]
+        print(f"{name}: with the momentum observer p50 {o['filter_us']['p50']:.1f} us, without "
+              f"{o['filter_us_without_observer']['p50']:.1f} us on the same states: {100 * o['cost_p50']:+.1f} %")
     print(f"fuzz campaign throughput: {result['fuzz_ticks_per_s']:.0f} ticks/s (median over campaigns)")
