@@ -45,8 +45,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "x0.5-2, position/velocity noise and quantisation steps of an MIT reply) | "
                         "[default,]KEY=LO:HI|KEY=VALUE,... with KEY one of " + ", ".join(MISMATCH_KEYS)
                         + ". Each key is at one end of its range in half the episodes. The layer keeps the "
-                          "nominal model; the monitor checks the twin's own state. Outside the envelope the "
-                          "guarantee is not claimed")
+                          "nominal model (plus a payload it declares: [safety] payload_kg); the monitor checks the "
+                          "twin's own state. Outside the envelope the guarantee is not claimed; where the "
+                          "model error its momentum observer estimates leaves the envelope, the layer stops (cause "
+                          "model_mismatch, naming the joint and the size)")
     p.add_argument("--log", metavar="PATH.rrd", help="record the campaign to a Rerun recording (fuzz layout: "
                                                      "each episode's attack and every stop as events; one campaign)")
     p.add_argument("--ray", action="store_true", help="run the campaigns as Ray tasks (one CPU each)")
