@@ -254,11 +254,12 @@ class SafetyLayer:
         # the declared envelope for mismatch_ticks ticks is a model_mismatch stop.
         self.observer: MomentumObserver | None = None
         if cfg.observer_bandwidth_hz > 0:
-            # its envelope's floor: 2 % of the torque limit, what sensor noise alone may show
+            # its envelope's floor: 2 % of the torque limit, what sensor noise alone may show; its
+            # bound's: 0.5 %, the discrete model's own resolution
             self.observer = MomentumObserver(nv, self.dt, cfg.observer_bandwidth_hz, robot.damping, robot.friction,
                                              kernels.FRICTION_SPEED, d_max=self.tau_max,
                                              mass_error=cfg.model_mass_error, friction_error=cfg.friction_error,
-                                             floor=0.02 * self.tau_max)
+                                             floor=0.02 * self.tau_max, bound_floor=0.005 * self.tau_max)
             self.disturbance_hat, self.disturbance_bound = self.observer.d_hat, self.observer.bound
 
     # ------------------------------------------------------------------ disturbance

@@ -27,10 +27,15 @@ to second order. The momentum balance over the period is then::
 every tick anyway: no Coriolis matrix, no extra Pinocchio call. ``tau_applied`` is the torque that
 acted over the period: the one sent ``latency_ticks`` ticks before the previous tick.
 
-``bound`` is how far d may be from ``d_hat`` over the next periods, measured, not assumed: a
-peak-hold of the innovation |d_k - r_k| (the estimate's lag behind the disturbance plus the
-measurement noise), decaying with the observer's time constant, plus the change the estimate made
-this period carried over the periods until the next estimate takes effect.
+``bound`` is how far d may be from ``d_hat`` while the estimate is in use, measured, not assumed.
+On a disturbance changing at a steady rate, the estimate lags the period's mean by |d_k - r_k| and
+the disturbance moves on by |r_k - r_{k-1}| per period; the estimate is used until the end of the
+next period, 1.5 periods after the middle of the one it measured (plus the latency), so::
+
+    bound_k = max(2 (|d_k - r_k| + (1.5 + latency_ticks) |r_k - r_{k-1}|), decay bound_{k-1}, floor)
+
+twice the steady-rate figure (a disturbance that also curves), held and decaying over ten of the
+observer's time constants, and never below ``bound_floor`` (the model's own discretisation).
 """
 
 from __future__ import annotations
@@ -44,13 +49,13 @@ from numba import njit
 
 @njit(cache=True)
 def observer_step(Mu, h, dq, tau_applied, damping, friction, friction_speed, alpha, decay, horizon, dt, d_max,
-                  mass_error, friction_error, floor, M_prev, h_prev, dq_prev, r, bound, envelope, qdd, h_out,
-                  started):  # noqa: ANN001,ANN201
+                  bound_floor, mass_error, friction_error, floor, M_prev, h_prev, dq_prev, r, bound, envelope, qdd,
+                  h_out, started):  # noqa: ANN001,ANN201
     """One discrete momentum-observer update in place (see the module doc). ``Mu``: M(q) with its
     upper triangle filled (Pinocchio's); ``h``: Pinocchio's C dq + g. ``M_prev``, ``h_prev`` (with
     damping and friction), ``dq_prev``: the previous tick's, rewritten; ``r``: the estimate;
-    ``bound``: its error bound; ``d_max``: |r| at most this (Nm per joint). ``started`` False: only
-    the previous-tick terms are stored.
+    ``bound``: its error bound, at least ``bound_floor``; ``d_max``: |r| at most this (Nm per
+    joint). ``started`` False: only the previous-tick terms are stored.
 
     Also the model's own envelope at this state (``envelope``, Nm): ``mass_error`` x (|h| + |M|
     |qdd|, qdd the period's measured acceleration, in ``qdd``) + ``friction_error`` x (b |dq| + f)
@@ -73,7 +78,7 @@ def observer_step(Mu, h, dq, tau_applied, damping, friction, friction_speed, alp
             r_new = min(max(r[i] + alpha * (d_k - r[i]), -d_max[i]), d_max[i])
             step = r_new - r[i]
             r[i] = r_new
-            bound[i] = max(abs(d_k - r_new) + horizon * abs(step), decay * bound[i])
+            bound[i] = max(2.0 * (abs(d_k - r_new) + horizon * abs(step)), decay * bound[i], bound_floor[i])
         envelope[i] = (mass_error * (abs(h[i]) + a) + friction_error * (damping[i] * abs(dq[i]) + friction[i])
                        + floor[i])
         share = max(share, abs(r[i]) / max(envelope[i], 1e-12))
@@ -102,6 +107,7 @@ class MomentumObserver:
             become a disturbance larger than the actuators could ever counter); None: no limit.
         mass_error, friction_error, floor: the model's envelope (see :func:`observer_step`) that
             :meth:`update` measures the estimate against (fractions, and Nm per joint).
+        bound_floor: Nm per joint, the least ``bound``.
 
     Feed it once per tick with :meth:`update`: the measured state's M (upper triangle filled) and
     h = C dq + g from Pinocchio, dq, and the torque sent at the previous tick; ``d_hat`` and
@@ -111,7 +117,8 @@ class MomentumObserver:
 
     def __init__(self, nv: int, dt: float, bandwidth_hz: float, damping: np.ndarray, friction: np.ndarray,
                  friction_speed: float, latency_ticks: int = 0, d_max: np.ndarray | None = None,
-                 mass_error: float = 0.25, friction_error: float = 1.0, floor: np.ndarray | None = None) -> None:
+                 mass_error: float = 0.25, friction_error: float = 1.0, floor: np.ndarray | None = None,
+                 bound_floor: np.ndarray | None = None) -> None:
         if not (math.isfinite(bandwidth_hz) and bandwidth_hz > 0):
             raise ValueError(f"observer bandwidth must be > 0 Hz, got {bandwidth_hz!r}")
         if not (isinstance(latency_ticks, int) and latency_ticks >= 0):
@@ -119,16 +126,17 @@ class MomentumObserver:
         self.nv, self.dt, self.bandwidth_hz = nv, float(dt), float(bandwidth_hz)
         gain = 2.0 * math.pi * self.bandwidth_hz  # K_O, 1/s
         self.alpha = 1.0 - math.exp(-gain * self.dt)
-        self.decay = math.exp(-gain * self.dt)
+        self.decay = math.exp(-gain * self.dt / 10.0)  # the bound's peak, held over ten time constants
         self.latency_ticks = latency_ticks
-        # the estimate takes effect one period after the one it measured, and acts through the latency
-        self.horizon = float(1 + latency_ticks)
+        # periods from the middle of the one measured to the end of the one the estimate is used in
+        self.horizon = 1.5 + latency_ticks
         self.damping = np.ascontiguousarray(damping, dtype=float)
         self.friction = np.ascontiguousarray(friction, dtype=float)
         self.friction_speed = float(friction_speed)
         self.d_max = np.full(nv, np.inf) if d_max is None else np.ascontiguousarray(d_max, dtype=float)
         self.mass_error, self.friction_error = float(mass_error), float(friction_error)
         self.floor = np.zeros(nv) if floor is None else np.ascontiguousarray(floor, dtype=float)
+        self.bound_floor = np.zeros(nv) if bound_floor is None else np.ascontiguousarray(bound_floor, dtype=float)
         self.envelope = np.ones(nv)  # Nm, the model's envelope at the last update
         self.qdd = np.zeros(nv)  # rad/s^2, the last period's measured acceleration
         self._h_scratch = np.zeros(nv)
@@ -158,8 +166,8 @@ class MomentumObserver:
         full = len(sent) == sent.maxlen  # the torque of the period just ended is known
         share = observer_step(M_upper, h, dq, sent[0] if full else self.d_hat, self.damping, self.friction,
                               self.friction_speed, self.alpha, self.decay, self.horizon, self.dt, self.d_max,
-                              self.mass_error, self.friction_error, self.floor, self._M_prev, self._h_prev,
-                              self._dq_prev, self.d_hat, self.bound, self.envelope, self.qdd,
+                              self.bound_floor, self.mass_error, self.friction_error, self.floor, self._M_prev,
+                              self._h_prev, self._dq_prev, self.d_hat, self.bound, self.envelope, self.qdd,
                               self._h_scratch if h_out is None else h_out, full)
         self.started = True
         return share

@@ -44,15 +44,20 @@ def _mujoco_disturbance(twin: MujocoTwin, nominal) -> np.ndarray:  # noqa: ANN00
     return -((twin.twin.mass_matrix() - nominal.mass_matrix()) @ qacc + twin.twin.bias() - nominal.bias())
 
 
-@pytest.mark.parametrize(("name", "rate_hz", "payload_kg", "mass_scale"), [
-    ("panda", 250.0, 2.0, 1.2), ("panda", 1000.0, 2.0, 0.8), ("ur5", 500.0, 3.0, 1.25)])
-def test_the_estimate_follows_mujocos_own_disturbance(name, rate_hz, payload_kg, mass_scale, robot_factory) -> None:
+@pytest.mark.parametrize(("name", "rate_hz", "payload_kg", "mass_scale", "latency"), [
+    ("panda", 250.0, 2.0, 1.2, 0), ("panda", 1000.0, 2.0, 0.8, 0), ("ur5", 500.0, 3.0, 1.25, 0),
+    ("panda", 500.0, 2.0, 1.1, 1)])
+def test_the_estimate_follows_mujocos_own_disturbance(name, rate_hz, payload_kg, mass_scale, latency,
+                                                      robot_factory) -> None:
     robot = robot_factory(name)
     dt = 1.0 / rate_hz
-    twin = MujocoTwin(robot, control_dt=dt, perturbations=Perturbations(payload_kg=payload_kg, mass_scale=mass_scale))
+    twin = MujocoTwin(robot, control_dt=dt, perturbations=Perturbations(payload_kg=payload_kg, mass_scale=mass_scale,
+                                                                        latency_ticks=latency))
     twin.start()
     nominal = robot.twin(timestep=0.001)
-    observer = MomentumObserver(robot.nv, dt, 30.0, robot.damping, robot.friction, FRICTION_SPEED)
+    # the torque of a period is the one sent latency_ticks before it: the observer is told the delay
+    observer = MomentumObserver(robot.nv, dt, 30.0, robot.damping, robot.friction, FRICTION_SPEED,
+                                latency_ticks=latency)
     data = robot.model.createData()
     rng = np.random.default_rng(1)
     phase, amp = rng.uniform(0, 2 * np.pi, robot.nv), 0.05 * robot.limits.tau_max
@@ -78,6 +83,40 @@ def test_the_estimate_follows_mujocos_own_disturbance(name, rate_hz, payload_kg,
     assert np.all(error <= 0.05 * size + 0.05), (error.round(3), size.round(3))
     # and without it the layer's model would miss all of it: the estimate is not zero by accident
     assert np.all(np.abs(est.mean(axis=0) - true.mean(axis=0)) <= 0.05 * size + 0.05)
+
+
+@pytest.mark.parametrize(("name", "rate_hz"), [("panda", 250.0), ("panda", 1000.0), ("ur5", 500.0)])
+def test_the_bound_covers_the_estimates_error_while_it_is_in_use(name, rate_hz, robot_factory) -> None:
+    """d_hat is planned with until the next tick's estimate: its bound must cover |d - d_hat| at the
+    end of that period. The arm is driven by sines and torque steps of 10 % of the limit twice a
+    second; the ticks it may miss are those of a step (the mass error's share of an acceleration
+    that no measurement has seen yet: the envelope's robust part, not the observer's)."""
+    robot = robot_factory(name)
+    dt = 1.0 / rate_hz
+    tau_max = robot.limits.tau_max
+    twin = MujocoTwin(robot, control_dt=dt, perturbations=Perturbations(payload_kg=2.0, mass_scale=1.2))
+    twin.start()
+    nominal = robot.twin(timestep=0.001)
+    observer = MomentumObserver(robot.nv, dt, 30.0, robot.damping, robot.friction, FRICTION_SPEED,
+                                bound_floor=0.005 * tau_max)
+    data = robot.model.createData()
+    phase = np.random.default_rng(1).uniform(0, 2 * np.pi, robot.nv)
+    sent, covered = None, []
+    for k in range(int(2.0 * rate_hz)):
+        s = twin.read()
+        pin.computeAllTerms(robot.model, data, s.q, s.dq)
+        observer.update(data.M, data.nle, s.dq, sent)
+        d_hat, bound = observer.d_hat.copy(), observer.bound.copy()
+        pos = robot.joint_positions(s.q)
+        square = np.sign(np.sin(2 * np.pi * 2.0 * k * dt + phase))
+        sent = (robot.gravity(s.q) - 0.2 * tau_max * (pos - robot.joint_positions(robot.home)) - 0.05 * tau_max * s.dq
+                + 0.05 * tau_max * np.sin(2 * np.pi * 0.8 * k * dt + phase) + 0.1 * tau_max * square)
+        twin.write(sent)
+        if k * dt > 0.2:
+            covered.append(np.abs(_mujoco_disturbance(twin, nominal) - d_hat) <= bound)
+    share = np.mean(covered, axis=0)
+    assert np.all(share >= 0.95), share.round(3)
+    assert np.all(np.median(observer.bound) < 0.1 * tau_max)  # a bound, not the whole torque range
 
 
 def _zero_torque_episodes(robot, rate_hz: float, twin_payload_kg: float, config: SafetyConfig, episodes: int,
