@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from tether.robots import Robot
+from tether.robots.errors import TetherError
 from tether.safety import SafetyConfig, SafetyLayer
 from tether.safety.cartesian import default_plane_frames, plane_points
 
@@ -292,6 +293,10 @@ def _bad_command(rng: np.random.Generator, nv: int) -> object:
     return None
 
 
+class FuzzError(TetherError, RuntimeError):
+    """A campaign that cannot run on this robot (no safe start state)."""
+
+
 class Mismatch:
     """The twin's perturbations per episode: ``sample(rng)`` draws one, ``ranges`` says from what
     (``{field: [lo, hi]}``, for the report). Built by ``tether fuzz --mismatch`` from a spec."""
@@ -320,9 +325,11 @@ def safe_start_state(robot: Robot, layer: SafetyLayer, rng: np.random.Generator,
     barrier = layer.collision
     d_need = barrier.d_min * 1.2 + 1e-3 if barrier is not None else None
     planes = [(frame, n, c + plane.margin) for plane, frame, n, c in plane_points(robot, layer.config.planes)]
+    # a joint narrower than two margins (a gripper finger's few cm) keeps a quarter of its range
+    inset = np.minimum(margin, 0.25 * (layer.q_max - layer.q_min))
+    lo = np.where(np.isfinite(layer.q_min), layer.q_min + inset, -math.pi)
+    hi = np.where(np.isfinite(layer.q_max), layer.q_max - inset, math.pi)
     for _ in range(10_000):
-        lo = np.where(np.isfinite(layer.q_min), layer.q_min + margin, -math.pi)
-        hi = np.where(np.isfinite(layer.q_max), layer.q_max - margin, math.pi)
         pos = rng.uniform(lo, hi)
         q = robot.configuration(pos)
         slack = 1.0
@@ -346,7 +353,8 @@ def safe_start_state(robot: Robot, layer: SafetyLayer, rng: np.random.Generator,
         room = np.minimum(pos - layer.q_min, layer.q_max - pos)
         dq = np.where(room < 0.2, dq * np.clip(room / 0.2, 0.0, 1.0), dq)
         return q, dq
-    raise RuntimeError(f"no start state clear of every pair and plane found for {robot.name}")
+    raise FuzzError(f"no start state clear of every checked pair and plane found for {robot.name} in 10000 "
+                    "draws (a pair that is always closer than collision_min_distance?)")
 
 
 def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: float = 500.0,

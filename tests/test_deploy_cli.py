@@ -234,3 +234,15 @@ def test_integer_flags_are_read_exactly() -> None:
 
     assert number("9007199254740993", "--seed", integer=True, nonneg=True) == 9007199254740993  # 2**53 + 1
     assert number("1e3", "--seed", integer=True) == 1000 and number(" 7 ", "--seed", integer=True) == 7
+
+
+def test_fuzz_starts_an_arm_with_gripper_fingers_and_refuses_a_robot_without_a_safe_start(capsys) -> None:
+    """panda_collision's fingers move 4 cm: its start states keep a quarter of that range from
+    each end; bolt (legged) has a pair that is always too close: one line, exit 2."""
+    rc = tether("fuzz", "--robot", "panda_collision", "--ticks", "300", "--json")
+    d = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rc == 0 and d["episodes"] >= 1, d["first_violations"]
+    assert tether("fuzz", "--robot", "bolt", "--ticks", "10") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("tether fuzz: error: no start state clear of every checked pair") and \
+        "Traceback" not in "\n".join(err)
