@@ -46,22 +46,32 @@ from collections import deque
 import numpy as np
 from numba import njit
 
+#: rows of the observer's per-joint array (parameters, then state): one array, one argument
+(R_DAMPING, R_FRICTION, R_D_MAX, R_BOUND_FLOOR, R_FLOOR, R_HAT, R_BOUND, R_ENVELOPE, R_QDD, R_H_PREV, R_DQ_PREV,
+ R_SCRATCH) = range(12)
+#: entries of its scalar parameters
+S_FRICTION_SPEED, S_ALPHA, S_DECAY, S_HORIZON, S_DT, S_MASS_ERROR, S_FRICTION_ERROR = range(7)
+
 
 @njit(cache=True)
-def observer_step(Mu, h, dq, tau_applied, damping, friction, friction_speed, alpha, decay, horizon, dt, d_max,
-                  bound_floor, mass_error, friction_error, floor, M_prev, h_prev, dq_prev, r, bound, envelope, qdd,
-                  h_out, started):  # noqa: ANN001,ANN201
+def observer_step(Mu, h, dq, tau_applied, M_prev, rows, scalars, h_out, started):  # noqa: ANN001,ANN201
     """One discrete momentum-observer update in place (see the module doc). ``Mu``: M(q) with its
-    upper triangle filled (Pinocchio's); ``h``: Pinocchio's C dq + g. ``M_prev``, ``h_prev`` (with
-    damping and friction), ``dq_prev``: the previous tick's, rewritten; ``r``: the estimate;
-    ``bound``: its error bound, at least ``bound_floor``; ``d_max``: |r| at most this (Nm per
-    joint). ``started`` False: only the previous-tick terms are stored.
+    upper triangle filled (Pinocchio's); ``h``: Pinocchio's C dq + g; ``M_prev`` and the rows
+    R_H_PREV (h with damping and friction), R_DQ_PREV: the previous tick's, rewritten; R_HAT: the
+    estimate, |.| at most R_D_MAX; R_BOUND: its error bound, at least R_BOUND_FLOOR. ``started``
+    False: only the previous-tick terms are stored.
 
-    Also the model's own envelope at this state (``envelope``, Nm): ``mass_error`` x (|h| + |M|
-    |qdd|, qdd the period's measured acceleration, in ``qdd``) + ``friction_error`` x (b |dq| + f)
-    + ``floor``; and ``h_out`` = h - r (the model with the estimate). Returns max_i |r_i| / envelope_i."""
+    Also the model's own envelope at this state (R_ENVELOPE, Nm): mass_error x (|h| + |M| |qdd|,
+    qdd the period's measured acceleration, in R_QDD) + friction_error x (b |dq| + f) + R_FLOOR;
+    and ``h_out`` = h - estimate (the model with it). Returns max_i |estimate_i| / envelope_i."""
     n = h.shape[0]
-    h_full = np.empty(n)
+    damping, friction, d_max, bound_floor, floor = rows[R_DAMPING], rows[R_FRICTION], rows[R_D_MAX], \
+        rows[R_BOUND_FLOOR], rows[R_FLOOR]
+    r, bound, envelope, qdd, h_prev, dq_prev, h_full = rows[R_HAT], rows[R_BOUND], rows[R_ENVELOPE], rows[R_QDD], \
+        rows[R_H_PREV], rows[R_DQ_PREV], rows[R_SCRATCH]
+    friction_speed, alpha, decay, horizon, dt = scalars[S_FRICTION_SPEED], scalars[S_ALPHA], scalars[S_DECAY], \
+        scalars[S_HORIZON], scalars[S_DT]
+    mass_error, friction_error = scalars[S_MASS_ERROR], scalars[S_FRICTION_ERROR]
     for i in range(n):
         h_full[i] = h[i] + damping[i] * dq[i] + friction[i] * math.tanh(dq[i] / friction_speed)
         qdd[i] = (dq[i] - dq_prev[i]) / dt if started else 0.0
@@ -125,26 +135,24 @@ class MomentumObserver:
             raise ValueError(f"latency_ticks must be an integer >= 0, got {latency_ticks!r}")
         self.nv, self.dt, self.bandwidth_hz = nv, float(dt), float(bandwidth_hz)
         gain = 2.0 * math.pi * self.bandwidth_hz  # K_O, 1/s
-        self.alpha = 1.0 - math.exp(-gain * self.dt)
-        self.decay = math.exp(-gain * self.dt / 10.0)  # the bound's peak, held over ten time constants
         self.latency_ticks = latency_ticks
-        # periods from the middle of the one measured to the end of the one the estimate is used in
-        self.horizon = 1.5 + latency_ticks
-        self.damping = np.ascontiguousarray(damping, dtype=float)
-        self.friction = np.ascontiguousarray(friction, dtype=float)
-        self.friction_speed = float(friction_speed)
-        self.d_max = np.full(nv, np.inf) if d_max is None else np.ascontiguousarray(d_max, dtype=float)
-        self.mass_error, self.friction_error = float(mass_error), float(friction_error)
-        self.floor = np.zeros(nv) if floor is None else np.ascontiguousarray(floor, dtype=float)
-        self.bound_floor = np.zeros(nv) if bound_floor is None else np.ascontiguousarray(bound_floor, dtype=float)
-        self.envelope = np.ones(nv)  # Nm, the model's envelope at the last update
-        self.qdd = np.zeros(nv)  # rad/s^2, the last period's measured acceleration
-        self._h_scratch = np.zeros(nv)
-        self.d_hat = np.zeros(nv)  # Nm, the estimate
-        self.bound = np.zeros(nv)  # Nm, |d - d_hat| over the next periods
+        self._rows = rows = np.zeros((R_SCRATCH + 1, nv))
+        rows[R_DAMPING], rows[R_FRICTION] = damping, friction
+        rows[R_D_MAX] = np.inf if d_max is None else d_max
+        rows[R_BOUND_FLOOR] = 0.0 if bound_floor is None else bound_floor
+        rows[R_FLOOR] = 0.0 if floor is None else floor
+        self._scalars = np.zeros(7)
+        self._scalars[[S_FRICTION_SPEED, S_ALPHA, S_DECAY, S_HORIZON, S_DT, S_MASS_ERROR, S_FRICTION_ERROR]] = (
+            friction_speed, 1.0 - math.exp(-gain * self.dt),
+            math.exp(-gain * self.dt / 10.0),  # the bound's peak, held over ten time constants
+            1.5 + latency_ticks,  # periods from the middle of the one measured to the end of the one it is used in
+            self.dt, mass_error, friction_error)
+        self.d_hat = rows[R_HAT]  # Nm, the estimate (a view: rewritten in place)
+        self.bound = rows[R_BOUND]  # Nm, |d - d_hat| while it is in use
+        self.envelope = rows[R_ENVELOPE]  # Nm, the model's envelope at the last update
+        self.qdd = rows[R_QDD]  # rad/s^2, the last period's measured acceleration
         self._M_prev = np.zeros((nv, nv))
-        self._h_prev = np.zeros(nv)
-        self._dq_prev = np.zeros(nv)
+        self._h_out = np.zeros(nv)
         self._sent: deque[np.ndarray] = deque(maxlen=latency_ticks + 1)
         self.started = False
 
@@ -160,14 +168,15 @@ class MomentumObserver:
         """Update the estimate at the state whose M (upper triangle filled), h = C dq + g and dq are
         given; ``tau_sent``: the torque sent at the previous tick (None at the first). ``h_out``
         (may be ``h``) receives h - d_hat. Returns the estimate's largest share of ``envelope``."""
-        sent = self._sent
-        if self.started and tau_sent is not None:
-            sent.append(tau_sent)
-        full = len(sent) == sent.maxlen  # the torque of the period just ended is known
-        share = observer_step(M_upper, h, dq, sent[0] if full else self.d_hat, self.damping, self.friction,
-                              self.friction_speed, self.alpha, self.decay, self.horizon, self.dt, self.d_max,
-                              self.bound_floor, self.mass_error, self.friction_error, self.floor, self._M_prev,
-                              self._h_prev, self._dq_prev, self.d_hat, self.bound, self.envelope, self.qdd,
-                              self._h_scratch if h_out is None else h_out, full)
+        if self.latency_ticks == 0:  # the torque of the period just ended is the one sent last
+            tau, full = tau_sent, self.started and tau_sent is not None
+        else:
+            sent = self._sent
+            if self.started and tau_sent is not None:
+                sent.append(tau_sent)
+            full = len(sent) == sent.maxlen
+            tau = sent[0] if full else None
+        share = observer_step(M_upper, h, dq, self.d_hat if tau is None else tau, self._M_prev, self._rows,
+                              self._scalars, self._h_out if h_out is None else h_out, full)
         self.started = True
         return share
