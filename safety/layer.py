@@ -5,7 +5,10 @@ One tick (``filter``):
 1. watchdog and input guard: a late call, a command of the wrong shape or with NaN/Inf, or an
    invalid state never reaches the robot; each triggers the stop configured for its cause;
 2. dynamics from Pinocchio at (q, dq): M, M^-1, h, and the braking deceleration the torque limits
-   leave (``a_brake``);
+   leave (``a_brake``); the momentum observer (:mod:`tether.safety.observer`) takes the state and
+   the torque sent at the last tick, and h becomes h - d_hat, the torque the model does not
+   explain taken into it; an estimate outside the declared envelope for ``mismatch_ticks`` ticks
+   is the ``model_mismatch`` stop;
 3. constraints (see :mod:`tether.safety.constraints`): torque and torque-rate box, position and
    velocity barriers on qdd, self-collision rows;
 4. if ``tau_cmd`` satisfies all of them it is returned bit for bit; otherwise one dense QP (daqp)
@@ -237,6 +240,7 @@ class SafetyLayer:
         self._payload_error_kg = max((rated_kg or 0.0) - cfg.payload_kg, cfg.model_mass_error * cfg.payload_kg)
         self._mismatch_run = 0  # ticks in a row with the estimate outside the envelope
         self._mismatch_share = 0.0  # the estimate's largest share of the model's envelope, this tick
+        self._mismatch_limit = 1.0 + cfg.mismatch_margin
         self._gravity_vector = np.asarray(robot.model.gravity.linear, dtype=float).copy()
         self.tick = 0
         self.stop_state: StopState | None = None
@@ -450,7 +454,9 @@ class SafetyLayer:
         if self.stop_state is None and outside is not None:
             reason = f"outside the safe set: {outside}"
             self.stop(self.config.stop_category["outside_safe_set"], reason, "outside_safe_set", now)
-        if self.stop_state is None and self.observer is not None and self.observer.started:  # after its update
+        if self._mismatch_share <= self._mismatch_limit:  # this tick's estimate inside the model's envelope
+            self._mismatch_run = 0
+        elif self.stop_state is None and self.observer is not None and self.observer.started:
             mismatch = self._model_mismatch(s)
             if mismatch is not None:
                 reason = f"model_mismatch: {mismatch}"
@@ -529,6 +535,7 @@ class SafetyLayer:
         if observe and obs is not None:
             if self.brake_engaged or not self.power:  # brakes or no torque: the plant is not the model
                 obs.reset()
+                self._mismatch_share = 0.0
             else:  # h - d_hat in place of Pinocchio's nle: every term of the tick plans with it
                 self._mismatch_share = obs.update(self._M_upper, self._h, dq, self.tau_prev, h_out=self._h)
         positions = self.robot.joint_positions(q)
@@ -580,10 +587,7 @@ class SafetyLayer:
         payload error (kg) as a point mass at the end effector."""
         cfg, obs = self.config, self.observer
         assert obs is not None
-        limit = 1.0 + cfg.mismatch_margin
-        if self._mismatch_share <= limit:  # inside without the payload's part
-            self._mismatch_run = 0
-            return None
+        limit = self._mismatch_limit
         envelope = obs.envelope
         if self._payload_error_kg > 0:  # a point mass at the end effector: J^T m (a - g), a its acceleration
             model, data, frame = self.robot.model, self._data, self.robot.ee_frame_id
