@@ -116,6 +116,30 @@ class SafetyConfig:
     tcp_speed_max: float | None = None
     #: the frame whose speed ``tcp_speed_max`` limits (None = the robot's end-effector frame).
     tcp_frame: str | None = None
+    # The declared robustness envelope: the barriers hold for every arm (or twin) that differs from
+    # the model by no more than this (see SafetyLayer.set_disturbance for how it enters them).
+    #: Fraction: the arm's link masses and inertias may differ from the model's by up to this (+-).
+    model_mass_error: float = 0.25
+    #: kg: a payload at the end-effector frame the model does not carry (None: the robot's rated
+    #: payload, its config's ``payload_kg``; 0 where that is unknown).
+    payload_max_kg: float | None = None
+    #: Control periods between computing a torque and the arm applying it (a CAN or network hop);
+    #: the barriers hold the torque for this many periods plus one (sample-and-hold).
+    latency_ticks: int = 1
+    #: The barriers hold each torque for the latency and a whole period (the damping acting over it,
+    #: the position moving by up to the period at the end speed). False: as if it acted only at the
+    #: instant it is computed (continuous time; for comparisons: the guarantee needs True).
+    sample_and_hold: bool = True
+    #: rad (m): bound on a position reading's noise; and the reading's quantisation step.
+    q_noise: float = 3e-4
+    q_quantum: float = 4e-4
+    #: rad/s (m/s): bound on a velocity reading's noise; and its quantisation step.
+    dq_noise: float = 1.5e-2
+    dq_quantum: float = 5e-3
+    #: Fraction: the joints' viscous damping and dry friction may differ from the model's by up to
+    #: this (+-); plus up to ``friction_error_nm`` Nm (N) of friction the model does not have.
+    friction_error: float = 1.0
+    friction_error_nm: float = 0.05
     #: IEC 60204-1 stop category per cause (0 torque off + brakes, 1 brake then off, 2 brake then hold).
     stop_category: dict[str, int] = field(default_factory=lambda: {
         "invalid_command": 2, "invalid_state": 1, "watchdog": 1, "infeasible": 2,
@@ -141,6 +165,17 @@ class SafetyConfig:
                   "brake_settle_time",
                   "hold_stiffness", "hold_damping"):
             nonneg(k, getattr(self, k))
+        for k in ("model_mass_error", "q_noise", "q_quantum", "dq_noise", "dq_quantum", "friction_error",
+                  "friction_error_nm"):
+            nonneg(k, getattr(self, k))
+        if self.model_mass_error >= 1.0:
+            raise ConfigError("safety.model_mass_error", f"{self.model_mass_error!r} must be below 1 (a fraction)")
+        nonneg("payload_max_kg", self.payload_max_kg, allow_none=True)
+        if not isinstance(self.sample_and_hold, bool):
+            raise ConfigError("safety.sample_and_hold", f"{self.sample_and_hold!r} must be true or false")
+        if (not isinstance(self.latency_ticks, int) or isinstance(self.latency_ticks, bool)
+                or not 0 <= self.latency_ticks <= 100):
+            raise ConfigError("safety.latency_ticks", f"{self.latency_ticks!r} must be an integer in 0..100")
         for k in ("collision_influence_distance", "rest_velocity"):
             nonneg(k, getattr(self, k), positive=True)
         nonneg("collision_min_distance", self.collision_min_distance)

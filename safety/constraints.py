@@ -157,20 +157,27 @@ class PositionBarrier(JointConstraint):
     kind = "position"
     kernel_code = kernels.JC_POSITION
 
-    def __init__(self, q_min: np.ndarray, q_max: np.ndarray, tolerance: float = 1e-3) -> None:
+    def __init__(self, q_min: np.ndarray, q_max: np.ndarray, tolerance: float = 1e-3, latency_s: float = 0.0,
+                 band: float = 0.0, held: bool = True) -> None:
         self.q_min = np.asarray(q_min, dtype=float)
         self.q_max = np.asarray(q_max, dtype=float)
         self.tolerance = float(tolerance)
+        self.latency_s = float(latency_s)  # s the command waits before it acts (held for this plus a period)
+        self.band = float(band)  # rad (m) a position reading may be off
+        self.held = bool(held)  # sample-and-hold: the position moves by the period at the end speed
         self._no_unknown = np.zeros(len(self.q_min))
 
     def kernel_params(self) -> np.ndarray:
-        return np.vstack([self.q_min, self.q_max, np.full(len(self.q_min), self.tolerance)])
+        n = len(self.q_min)
+        return np.vstack([self.q_min, self.q_max, np.full(n, self.tolerance), np.full(n, self.latency_s),
+                          np.full(n, self.band), np.full(n, float(self.held))])
 
     def tighten(self, s: TickState, b: Bounds, full: bool = False) -> int:
         unknown = self._no_unknown if full or s.qdd_unknown is None else s.qdd_unknown
         return kernels.tighten_position(s.positions, s.dq, s.qdd_prev, self.q_min, self.q_max, s.a_brake, s.jerk,
                                         s.frac if full else 1.0, s.jump, s.dt, unknown, b.qlo, b.qhi, b.ids[2],
-                                        b.ids[3], self.name_base, self.tolerance)
+                                        b.ids[3], self.name_base, self.tolerance, self.latency_s, self.band, s.frac,
+                                        self.held)
 
     def outside_reason(self, s: TickState, joint: int, joint_names: tuple[str, ...]) -> str:
         return (f"{joint_names[joint]} at {s.positions[joint]:.4f} outside "
@@ -186,19 +193,25 @@ class VelocityBarrier(JointConstraint):
     kind = "velocity"
     kernel_code = kernels.JC_VELOCITY
 
-    def __init__(self, v_max: np.ndarray, v_plan: np.ndarray | None = None, tolerance: float = 0.02) -> None:
+    def __init__(self, v_max: np.ndarray, v_plan: np.ndarray | None = None, tolerance: float = 0.02,
+                 latency_s: float = 0.0, band: float = 0.0) -> None:
         self.v_max = np.asarray(v_max, dtype=float)
         self.v_plan = self.v_max if v_plan is None else np.asarray(v_plan, dtype=float)
         self.tolerance = float(tolerance)
+        self.latency_s = float(latency_s)  # s the command waits before it acts (held for this plus a period)
+        self.band = float(band)  # rad/s (m/s) a velocity reading may be off
         self._no_unknown = np.zeros(len(self.v_max))
 
     def kernel_params(self) -> np.ndarray:
-        return np.vstack([self.v_plan, self.v_max, np.full(len(self.v_max), self.tolerance)])
+        n = len(self.v_max)
+        return np.vstack([self.v_plan, self.v_max, np.full(n, self.tolerance), np.full(n, self.latency_s),
+                          np.full(n, self.band)])
 
     def tighten(self, s: TickState, b: Bounds, full: bool = False) -> int:
         unknown = self._no_unknown if full or s.qdd_unknown is None else s.qdd_unknown
         return kernels.tighten_velocity(s.dq, self.v_plan, self.v_max, s.jerk, s.frac if full else 1.0, s.dt,
-                                        unknown, b.qlo, b.qhi, b.ids[2], b.ids[3], self.name_base, self.tolerance)
+                                        unknown, b.qlo, b.qhi, b.ids[2], b.ids[3], self.name_base, self.tolerance,
+                                        s.qdd_prev, self.latency_s, self.band)
 
     def outside_reason(self, s: TickState, joint: int, joint_names: tuple[str, ...]) -> str:
         return f"{joint_names[joint]} at {s.dq[joint]:.3f} rad/s beyond v_max {self.v_max[joint]:.3f}"

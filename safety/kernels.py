@@ -19,24 +19,39 @@ from numba import njit, types
 
 
 @njit(cache=True)
-def past_curve_bound(D: float, v: float, a: float) -> float:
+def past_curve_bound(D: float, v: float, a: float, a_all: float = math.inf, band: float = 0.0) -> float:
     """Bound for a state already past the braking curve (the planned ``a`` no longer suffices):
-    the deceleration that stops exactly at the boundary, ``v^2 / (2 D)``, at least ``a``. Where no
-    torque achieves it, the QP's miss reports the state infeasible and the stop controller brakes."""
+    the deceleration that stops exactly at the boundary, ``v^2 / (2 D)``, at least ``a``. ``band``
+    (m or rad) is how far a reading may be off (quantisation, noise): a reading that far past the
+    boundary may still be inside, so D counts from ``-band``; and the bound asks no more than
+    ``a_all`` (all the braking the limits give): a row no torque can meet would only make the
+    least-miss QP trade other joints' rows for it. Where no torque achieves it, the QP's miss
+    reports the state infeasible and the stop controller brakes."""
     vp = v if v > 0.0 else 0.0
-    return -max(vp * vp / (2.0 * max(D, 1e-6)), a)
+    return -min(max(vp * vp / (2.0 * max(D + band, 1e-6)), a), max(a_all, a))
 
 
 @njit(cache=True)
-def stopping_margin(D: float, v: float, u: float, a: float, j: float, T: float) -> float:
+def stopping_margin(D: float, v: float, u: float, a: float, j: float, T: float, pre: float = 0.0,
+                    u_pre: float = 0.0, held: bool = True) -> float:
     """F(u): distance left after one tick at acceleration u toward the boundary and the plan from
     there: ramp the acceleration from u down to -a at jerk j (in t_r = (u + a) / j), then brake at
     a. The excursion is the farthest point reached: where the velocity falls to zero (during the
-    ramp, or in the braking phase after it). F is decreasing in u."""
+    ramp, or in the braking phase after it). F is decreasing in u.
+
+    ``pre`` (s): the command latency; for that long before the tick at u, the acceleration already
+    sent (``u_pre``) or u, whichever is larger, is held (sample-and-hold: a command acts for the
+    latency plus one whole period, not from the instant it is computed). ``held``: toward the
+    boundary, the position moves by at most the period at the end speed (a heavily damped joint
+    reaches that speed at once); False: as a constant acceleration moves it (continuous time)."""
+    if pre > 0.0:
+        w = max(u, u_pre)
+        D = D - pre * v - (pre * pre * w if w > 0.0 and held else 0.5 * pre * pre * w)
+        v = v + pre * w
     u_r = max(u, -a)
     t_r = (u_r + a) / j
     v_n = v + T * u
-    D_n = D - T * v - 0.5 * T * T * u
+    D_n = D - T * v - (T * T * u if u > 0.0 and held else 0.5 * T * T * u)
     # velocity during the ramp: v_n + u_r t - j t^2 / 2; it rises until t = u_r / j, then falls
     if v_n <= 0.0 and u_r <= 0.0:
         return D_n  # moving away and decelerating toward it: never comes closer
@@ -69,28 +84,31 @@ def _fixed_start_bound(D: float, v: float, u_r: float, a: float, j: float, T: fl
 
 
 @njit(cache=True)
-def approach_bound(D: float, v: float, u_now: float, a: float, j: float, T: float, jump: float) -> float:
+def approach_bound(D: float, v: float, u_now: float, a: float, j: float, T: float, jump: float, pre: float = 0.0,
+                   a_all: float = math.inf, band: float = 0.0, held: bool = True) -> float:
     """Largest acceleration toward a boundary this tick that keeps the next state safe
     (:func:`stopping_margin` >= 0), among those the rate box can reach (<= u_now + jump).
 
     D distance (> 0 inside), v approach speed, u_now current acceleration toward it, a planned
     braking deceleration, j planned jerk, T control period, jump the most the acceleration can
-    change in one tick. Every value returned is checked with F: the bound is the largest reachable
-    acceleration if that is safe; else bracketed between -a (safe, if the state is viable) and it,
-    starting from the closed-form guess and tightened by false position and bisection. A state
-    where even -a is unsafe is past the braking curve (:func:`past_curve_bound`).
+    change in one tick, pre the command latency (s; u_now is held meanwhile) and ``held`` (see
+    :func:`stopping_margin`). Every value returned is checked with F: the bound is the largest
+    reachable acceleration if that is safe; else bracketed between -a (safe, if the state is
+    viable) and it, starting from the closed-form guess and tightened by false position and
+    bisection. A state where even -a is unsafe is past the braking curve (:func:`past_curve_bound`,
+    with ``a_all`` and ``band``).
     """
     u_top = u_now + jump
-    if stopping_margin(D, v, u_top, a, j, T) >= 0.0:
+    if stopping_margin(D, v, u_top, a, j, T, pre, u_now, held) >= 0.0:
         return u_top
-    if stopping_margin(D, v, -a, a, j, T) < 0.0:
-        return min(-a, past_curve_bound(D, v, a))
+    if stopping_margin(D, v, -a, a, j, T, pre, u_now, held) < 0.0:
+        return min(-a, past_curve_bound(D - pre * max(v, 0.0), v, a, a_all, band))
     lo, hi = -a, u_top
-    f_lo = stopping_margin(D, v, lo, a, j, T)
-    f_hi = stopping_margin(D, v, hi, a, j, T)
-    guess = _fixed_start_bound(D, v, u_top, a, j, T)
+    f_lo = stopping_margin(D, v, lo, a, j, T, pre, u_now, held)
+    f_hi = stopping_margin(D, v, hi, a, j, T, pre, u_now, held)
+    guess = _fixed_start_bound(D - pre * v, v, u_top, a, j, T + pre)
     if lo < guess < hi:
-        fg = stopping_margin(D, v, guess, a, j, T)
+        fg = stopping_margin(D, v, guess, a, j, T, pre, u_now, held)
         if fg >= 0.0:
             lo, f_lo = guess, fg
         else:
@@ -98,7 +116,7 @@ def approach_bound(D: float, v: float, u_now: float, a: float, j: float, T: floa
     for it in range(6):
         # false position, alternating with bisection (which guards against one-sided convergence)
         uc = lo + f_lo * (hi - lo) / (f_lo - f_hi) if it % 2 == 0 and f_lo > f_hi else 0.5 * (lo + hi)
-        fc = stopping_margin(D, v, uc, a, j, T)
+        fc = stopping_margin(D, v, uc, a, j, T, pre, u_now, held)
         if fc >= 0.0:
             lo, f_lo = uc, fc
         else:
@@ -107,10 +125,25 @@ def approach_bound(D: float, v: float, u_now: float, a: float, j: float, T: floa
 
 
 @njit(cache=True)
-def velocity_bound(room: float, j: float, T: float) -> float:
+def velocity_bound(room: float, j: float, T: float, pre: float = 0.0, u_pre: float = -math.inf) -> float:
     """Largest acceleration that a velocity ``room = v_max - v`` below its limit allows: the
     acceleration must ramp down to zero at jerk j before the limit, so after one tick
-    ``room - T u >= u^2 / (2 j)``: u <= -j T + sqrt((j T)^2 + 2 j room). Above the limit: come back."""
+    ``room - T u >= u^2 / (2 j)``: u <= -j T + sqrt((j T)^2 + 2 j room). Above the limit: come back.
+
+    ``pre`` (s): the command latency, during which max(u, ``u_pre``) (the acceleration already sent)
+    is held first: for u >= u_pre the same bound over T + pre, else over T from the room u_pre
+    leaves after the latency."""
+    if pre > 0.0:
+        b = _velocity_bound_held(room, j, T + pre)
+        if b >= u_pre:
+            return b
+        return _velocity_bound_held(room - pre * u_pre, j, T)
+    return _velocity_bound_held(room, j, T)
+
+
+@njit(cache=True)
+def _velocity_bound_held(room: float, j: float, T: float) -> float:
+    """:func:`velocity_bound` for an acceleration held for T (s)."""
     if room < 0.0:
         return room / T
     jT = j * T
@@ -162,23 +195,33 @@ def tighten_rate_box(tau_prev, rate_max, T, lo, hi, lo_id, hi_id, base):  # noqa
 
 @njit(cache=True)
 def tighten_position(positions, dq, qdd_prev, q_min, q_max, a, jerk, frac, jump, T, unknown, qlo, qhi, qlo_id,
-                     qhi_id, base, tolerance):  # noqa: ANN001,ANN201
+                     qhi_id, base, tolerance, pre=0.0, band=0.0, braking_fraction=1.0,
+                     held=True):  # noqa: ANN001,ANN201
     """The position barrier's bounds on qdd (rad/s^2), intersected with [qlo, qhi] in place as
     :func:`tighten_box` does: each boundary approached with :func:`approach_bound` at braking
-    ``a / frac`` and jerk ``jerk / frac``, then tightened by ``unknown`` (the acceleration the
-    model cannot predict). Returns the first joint beyond a limit by more than ``tolerance``
-    (-1: none)."""
+    ``a / frac`` and jerk ``jerk / frac`` (the command held for the latency ``pre`` (s) and one
+    period), then tightened by ``unknown`` (the acceleration the model cannot predict), but never
+    beyond all the braking the limits give (``a / braking_fraction``: a row no torque meets helps no
+    one). ``band``: how far a reading may be off (see :func:`past_curve_bound`). Returns the first
+    joint beyond a limit by more than ``tolerance`` (-1: none)."""
     outside = -1
     for i in range(positions.shape[0]):
         a_i = a[i] / frac
         j_i = jerk[i] / frac
+        a_all = a[i] / braking_fraction
+        # the rate box's reach (jump) is no safety bound: only what lies below it is tightened
+        reach = jump[i] + unknown[i]
         if math.isfinite(q_max[i]):
-            b = approach_bound(q_max[i] - positions[i], dq[i], qdd_prev[i], a_i, j_i, T, jump[i]) - unknown[i]
+            b = approach_bound(q_max[i] - positions[i], dq[i], qdd_prev[i], a_i, j_i, T, reach, pre, a_all,
+                               band, held) - unknown[i]
+            b = max(b, -a_all)
             if b < qhi[i]:
                 qhi[i] = b
                 qhi_id[i] = base + 2 * i + 1
         if math.isfinite(q_min[i]):
-            b = -approach_bound(positions[i] - q_min[i], -dq[i], -qdd_prev[i], a_i, j_i, T, jump[i]) + unknown[i]
+            b = -approach_bound(positions[i] - q_min[i], -dq[i], -qdd_prev[i], a_i, j_i, T, reach, pre, a_all,
+                                band, held) + unknown[i]
+            b = min(b, a_all)
             if b > qlo[i]:
                 qlo[i] = b
                 qlo_id[i] = base + 2 * i
@@ -189,18 +232,20 @@ def tighten_position(positions, dq, qdd_prev, q_min, q_max, a, jerk, frac, jump,
 
 @njit(cache=True)
 def tighten_velocity(dq, v_plan, v_max, jerk, frac, T, unknown, qlo, qhi, qlo_id, qhi_id, base,
-                     tolerance):  # noqa: ANN001,ANN201
+                     tolerance, qdd_prev, pre=0.0, band=0.0):  # noqa: ANN001,ANN201
     """The velocity barrier's bounds on qdd (:func:`velocity_bound` toward ``v_plan`` at jerk
-    ``jerk / frac``), intersected as :func:`tighten_position` does. Returns the first joint faster
-    than ``v_max (1 + tolerance)`` (-1: none)."""
+    ``jerk / frac``, the command held for the latency ``pre`` (s) and one period after the
+    acceleration already sent, ``qdd_prev``; the reading up to ``band`` rad/s off), intersected as
+    :func:`tighten_position` does. Returns the first joint faster than ``v_max (1 + tolerance)``
+    (-1: none)."""
     outside = -1
     for i in range(dq.shape[0]):
         j_i = jerk[i] / frac
-        b = velocity_bound(v_plan[i] - dq[i], j_i, T) - unknown[i]
+        b = velocity_bound(v_plan[i] - band - dq[i], j_i, T, pre, qdd_prev[i]) - unknown[i]
         if b < qhi[i]:
             qhi[i] = b
             qhi_id[i] = base + 2 * i + 1
-        b = -velocity_bound(v_plan[i] + dq[i], j_i, T) + unknown[i]
+        b = -velocity_bound(v_plan[i] - band + dq[i], j_i, T, pre, -qdd_prev[i]) + unknown[i]
         if b > qlo[i]:
             qlo[i] = b
             qlo_id[i] = base + 2 * i
@@ -579,27 +624,40 @@ W_MINV = 9
 FRICTION_SPEED = 0.01
 
 
+#: envelope (dynamics_terms' ``envelope``): mass/inertia error (fraction), friction and damping error
+#: (fraction), friction error (Nm), payload (kg) the model may be missing, gravity (m/s^2)
+#: (s), and the period the damping acts implicitly over (s; 0: at the instant the torque is set)
+E_MASS, E_FRICTION, E_FRICTION_NM, E_PAYLOAD, E_GRAVITY, E_HOLD = range(6)
+
+
 @njit(cache=True)
 def dynamics_terms(Mu, h, g, tau_prev, dq, damping, friction, tau_max, rate_max, frac, T, a_cap, M, Minv, work,
-                   h_rigid, bounds, ids):  # noqa: ANN001,ANN201
+                   h_rigid, bounds, ids, d_hat, d_extra, envelope, Jp, d_bound):  # noqa: ANN001,ANN201
     """What every constraint needs at one tick, in one call, into preallocated buffers: M, M^-1
     (from M's Cholesky factor), ``h_rigid`` (``h`` as Pinocchio gives it), the rows W_* of ``work``
     (:func:`braking_parameters`, :func:`accelerations`, ``h`` with the joints' damping and friction,
-    and the acceleration that friction at rest leaves unknown); and the empty problem the
-    constraints then tighten (``bounds``: lo, hi, qlo, qhi = -inf, inf, -inf, inf; ``ids`` -1).
-    False when M is not positive definite (a broken model: nothing can be controlled).
+    and the acceleration the model cannot predict); and the empty problem the constraints then
+    tighten (``bounds``: lo, hi, qlo, qhi = -inf, inf, -inf, inf; ``ids`` -1). False when M is not
+    positive definite (a broken model: nothing can be controlled).
 
     ``h`` is Pinocchio's C dq + g; the joints' own viscous damping and dry friction (from the robot
-    description, which the twin and the hardware have too) are added: h + b dq + f tanh(dq / v_f).
-    A joint (nearly) at rest holds with any friction torque in [-f, f], which no model predicts;
-    through M^-1 it moves every joint's acceleration by up to sum_k |M^-1_ik| f_k (1 - |tanh|)
-    (``work[W_UNKNOWN]``), by which the acceleration bounds are tightened (a robust constraint).
+    description, which the twin and the hardware have too) are added: h + b dq + f tanh(dq / v_f),
+    and the estimated disturbance ``d_hat`` taken off (the arm obeys M qdd + h = tau + d).
+
+    The acceleration the model cannot predict (``work[W_UNKNOWN]``), by which the acceleration
+    bounds are tightened (a robust barrier), for a disturbance d within the declared ``envelope``
+    and ``d_extra`` (Nm, an observer's bound on |d - d_hat|): a mass and inertia error e scales the
+    rigid terms C dq + g, e |(M^-1 h)_i|; a payload m at the point whose linear Jacobian is ``Jp``
+    (3 x n, world) adds m |(M^-1 Jp^T g)_i|; the joints' damping and friction may be off by a
+    fraction and some Nm, and a joint at rest holds with any friction torque in [-f, f], which no
+    model predicts: these and ``d_extra`` are per joint, through sum_k |M^-1_ik| d_k. ``d_bound``
+    (written, Nm per joint) is the envelope's own bound on d: e |h| + m |Jp^T g| + the friction terms.
     """
     n = h.shape[0]
-    h_full = work[W_H]  # h with the joints' damping and friction
+    h_full = work[W_H]  # h with the joints' damping and friction, less the estimated disturbance
     for i in range(n):
         h_rigid[i] = h[i]
-        h_full[i] = h[i] + (damping[i] * dq[i] + friction[i] * math.tanh(dq[i] / FRICTION_SPEED))
+        h_full[i] = h[i] + (damping[i] * dq[i] + friction[i] * math.tanh(dq[i] / FRICTION_SPEED)) - d_hat[i]
         bounds[0, i] = -math.inf
         bounds[1, i] = math.inf
         bounds[2, i] = -math.inf
@@ -609,23 +667,43 @@ def dynamics_terms(Mu, h, g, tau_prev, dq, damping, friction, tau_max, rate_max,
     for i in range(n):
         for k in range(n):
             M[i, k] = Mu[i, k] if k >= i else Mu[k, i]
+    # the damping acts implicitly over the held period (as the twin's integrator and the hardware
+    # do): M + T b. A joint whose damping outweighs its inertia within a period moves at the speed
+    # its torque and damping balance at, not at the acceleration of the instant the torque is set.
+    for i in range(n):
+        M[i, i] += envelope[E_HOLD] * damping[i]
     if not spd_inverse(M, Minv):
         return False
+    d_fric = np.empty(n)
+    e_m, e_f, e_nm = envelope[E_MASS], envelope[E_FRICTION], envelope[E_FRICTION_NM]
+    m_pay, g0 = envelope[E_PAYLOAD], envelope[E_GRAVITY]
+    for i in range(n):
+        tanh_i = abs(math.tanh(dq[i] / FRICTION_SPEED))
+        # per joint (Nm): what the joints' friction and damping may be off by, and at rest, the
+        # friction torque in [-f, f] that holds the joint; d_bound adds the rigid terms' bounds
+        d_fric[i] = e_f * (abs(damping[i] * dq[i]) + friction[i] * tanh_i) + e_nm + friction[i] * (1.0 - tanh_i)
+        d_bound[i] = d_fric[i] + e_m * abs(h[i]) + m_pay * g0 * abs(Jp[2, i])
     a, jerk, jump = braking_parameters(M, Minv, g, tau_max, rate_max, frac, T, a_cap)
     free, prev = accelerations(Minv, h_full, tau_prev)
     for i in range(n):
         work[W_DQ, i] = dq[i]
         work[W_TAU_PREV, i] = tau_prev[i]
+        # the rigid terms' errors have known directions: a mass error e scales C dq + g (the
+        # acceleration error e |M^-1 h|), a payload m adds m Jp^T g (at most m |(M^-1 Jp^T g)_i|);
+        # the friction terms and the observer's bound are per joint (sum_k |M^-1_ik| d_k)
+        rigid = 0.0
+        pay = 0.0
         delta = 0.0
         for k in range(n):
-            f_unknown = friction[k] * (1.0 - abs(math.tanh(dq[k] / FRICTION_SPEED)))
-            delta += abs(Minv[i, k]) * f_unknown
+            rigid += Minv[i, k] * h[k]
+            pay += Minv[i, k] * Jp[2, k]
+            delta += abs(Minv[i, k]) * (d_fric[k] + d_extra[k])
         work[W_A, i] = a[i]
         work[W_J, i] = jerk[i]
         work[W_JUMP, i] = jump[i]
         work[W_FREE, i] = free[i]
         work[W_PREV, i] = prev[i]
-        work[W_UNKNOWN, i] = delta
+        work[W_UNKNOWN, i] = delta + e_m * abs(rigid) + m_pay * g0 * abs(pay)
     return True
 
 
@@ -1425,12 +1503,13 @@ def tighten_joint_bounds(program, params, positions, dq, tau_prev, work, T, frac
         elif code == JC_TORQUE_RATE:
             if not full:
                 tighten_rate_box(tau_prev, params[p], T, lo, hi, ids[0], ids[1], base)
-        elif code == JC_POSITION:
+        elif code == JC_POSITION:  # params: q_min, q_max, tolerance, latency (s), reading band, held
             out = tighten_position(positions, dq, prev, params[p], params[p + 1], a, jerk, div, jump, T, unknown,
-                                   qlo, qhi, ids[2], ids[3], base, params[p + 2, 0])
-        elif code == JC_VELOCITY:
+                                   qlo, qhi, ids[2], ids[3], base, params[p + 2, 0], params[p + 3, 0],
+                                   params[p + 4, 0], frac, params[p + 5, 0] > 0.0)
+        elif code == JC_VELOCITY:  # params: v_plan, v_max, tolerance, latency (s), reading band
             out = tighten_velocity(dq, params[p], params[p + 1], jerk, div, T, unknown, qlo, qhi, ids[2], ids[3],
-                                   base, params[p + 2, 0])
+                                   base, params[p + 2, 0], prev, params[p + 3, 0], params[p + 4, 0])
         if out >= 0 and first < 0:
             first, where = k, out
     return first, where
@@ -1438,13 +1517,13 @@ def tighten_joint_bounds(program, params, positions, dq, tau_prev, work, T, frac
 
 @njit(cache=True)
 def tick_terms(Mu, h, g, tau_prev, positions, dq, damping, friction, tau_max, rate_max, frac, T, a_cap, M, Minv, work,
-               h_rigid, values, ids, program, params):  # noqa: ANN001,ANN201
+               h_rigid, values, ids, program, params, d_hat, d_extra, envelope, Jp, d_bound):  # noqa: ANN001,ANN201
     """:func:`dynamics_terms`, then :func:`tighten_joint_bounds` (the built-in joint constraints'
     own kernels, in the layer's order), in one call: every compiled call costs its dispatch and the
     unboxing of each argument. Returns (M positive definite, and tighten_joint_bounds' (program row,
     joint) of the first state outside the safe set)."""
     if not dynamics_terms(Mu, h, g, tau_prev, dq, damping, friction, tau_max, rate_max, frac, T, a_cap, M, Minv,
-                          work, h_rigid, values, ids):
+                          work, h_rigid, values, ids, d_hat, d_extra, envelope, Jp, d_bound):
         return False, -1, -1
     k, joint = tighten_joint_bounds(program, params, positions, dq, tau_prev, work, T, frac, False, values, ids)
     return True, k, joint

@@ -149,8 +149,22 @@ class SafetyLayer:
         # own bounds or rows at a tick; filter stacks what they return and solves one QP.
         self.torque = TorqueLimit(self.tau_max)
         self.torque_rate = TorqueRateLimit(self.rate_max)
-        self.position = PositionBarrier(self.q_min, self.q_max, cfg.position_tolerance)
-        self.velocity = VelocityBarrier(self.v_max, self._v_plan, cfg.velocity_tolerance)
+        # the declared envelope (SafetyConfig): latency, reading bands, and the disturbance terms
+        held = cfg.sample_and_hold
+        self.latency_s = cfg.latency_ticks * self.dt if held else 0.0
+        q_band = 0.5 * cfg.q_quantum + cfg.q_noise
+        dq_band = 0.5 * cfg.dq_quantum + cfg.dq_noise
+        payload = cfg.payload_max_kg if cfg.payload_max_kg is not None else (robot.config.payload_kg or 0.0)
+        self.payload_max_kg = float(payload)
+        self._envelope = np.zeros(6)
+        self._envelope[[kernels.E_MASS, kernels.E_FRICTION, kernels.E_FRICTION_NM, kernels.E_PAYLOAD,
+                        kernels.E_GRAVITY, kernels.E_HOLD]] = (
+            cfg.model_mass_error, cfg.friction_error, cfg.friction_error_nm, self.payload_max_kg,
+            float(np.linalg.norm(robot.model.gravity.linear)), self.dt if held else 0.0)
+        self._payload_frame = robot.ee_frame_id
+        self._Jp = np.zeros((3, nv))  # the payload point's linear Jacobian (world), when there is a payload
+        self.position = PositionBarrier(self.q_min, self.q_max, cfg.position_tolerance, self.latency_s, q_band, held)
+        self.velocity = VelocityBarrier(self.v_max, self._v_plan, cfg.velocity_tolerance, self.latency_s, dq_band)
         self.collision: SelfCollisionBarrier | None = None
         if cfg.self_collision and robot.collision.pairs:
             self.collision = SelfCollisionBarrier(robot, cfg.collision_min_distance,
@@ -489,6 +503,8 @@ class SafetyLayer:
         m, d = self.robot.model, self._data
         # M, h = C dq + g, g, the joint placements, Jacobians and their time variation in one pass
         pin.computeAllTerms(m, d, q, dq)
+        if self.payload_max_kg > 0.0:
+            self._Jp[:] = pin.getFrameJacobian(m, d, self._payload_frame, pin.LOCAL_WORLD_ALIGNED)[:3]
         positions = self.robot.joint_positions(q)
         s = self._tick_state_buf  # its arrays are the buffers dynamics_terms rewrites
         b = self._joint_bounds
@@ -496,7 +512,8 @@ class SafetyLayer:
         ok, self._compiled_outside, self._compiled_joint = kernels.tick_terms(
             self._M_upper, self._h, self._g, self.tau_prev, positions, dq, self.robot.damping, self.robot.friction,
             self.tau_max, self.rate_max, self.config.braking_fraction, self.dt, self._a_cap, self._M, self._Minv,
-            self._work, s.h_rigid, b.values, b.ids, self._program, self._program_params)
+            self._work, s.h_rigid, b.values, b.ids, self._program, self._program_params, self.disturbance_hat,
+            self.disturbance_bound, self._envelope, self._Jp, self.envelope_bound)
         if not ok:
             return None
         s.q, s.positions, s.dq, s.tau_prev = q, positions, dq, self.tau_prev  # type: ignore[assignment]
@@ -762,6 +779,12 @@ class SafetyLayer:
         # cannot all be, a least miss would trade the joint limits for the rows' margins, so the
         # stop keeps the joint barriers alone, as without the rows.
         rows = self._rows
+        if st.phase == "braking":
+            # braking slows every moving joint or holds its speed: no joint is sped up to meet another's
+            # row (a bound toward rest on each moving joint's acceleration, kept as the barriers are)
+            moving = np.abs(s.dq) > self.config.rest_velocity
+            qhi = np.where(moving & (s.dq > 0.0), np.minimum(qhi, np.maximum(qlo, 0.0)), qhi)
+            qlo = np.where(moving & (s.dq < 0.0), np.maximum(qlo, np.minimum(qhi, 0.0)), qlo)
         qdd = s.Minv @ tau + s.qdd_free
         breaks_joints = bool(np.any(qdd < qlo) or np.any(qdd > qhi))
         kept = False
