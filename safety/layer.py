@@ -6,9 +6,9 @@ One tick (``filter``):
    invalid state never reaches the robot; each triggers the stop configured for its cause;
 2. dynamics from Pinocchio at (q, dq): M, M^-1, h, and the braking deceleration the torque limits
    leave (``a_brake``); the momentum observer (:mod:`tether.safety.observer`) takes the state and
-   the torque sent at the last tick, and h becomes h - d_hat, the torque the model does not
-   explain taken into it; an estimate outside the declared envelope for ``mismatch_ticks`` ticks
-   is the ``model_mismatch`` stop;
+   the torque sent at the last tick: its estimate d_hat of the torque the model does not explain
+   is taken off h (and its bound tightens the barriers, see ``set_disturbance``); an estimate
+   outside the declared envelope for ``mismatch_ticks`` ticks is the ``model_mismatch`` stop;
 3. constraints (see :mod:`tether.safety.constraints`): torque and torque-rate box, position and
    velocity barriers on qdd, self-collision rows;
 4. if ``tau_cmd`` satisfies all of them it is returned bit for bit; otherwise one dense QP (daqp)
@@ -161,8 +161,22 @@ class SafetyLayer:
         # own bounds or rows at a tick; filter stacks what they return and solves one QP.
         self.torque = TorqueLimit(self.tau_max)
         self.torque_rate = TorqueRateLimit(self.rate_max)
-        self.position = PositionBarrier(self.q_min, self.q_max, cfg.position_tolerance)
-        self.velocity = VelocityBarrier(self.v_max, self._v_plan, cfg.velocity_tolerance)
+        # the declared envelope (SafetyConfig): latency, reading bands, and the disturbance terms
+        held = cfg.sample_and_hold
+        self.latency_s = cfg.latency_ticks * self.dt if held else 0.0
+        q_band = 0.5 * cfg.q_quantum + cfg.q_noise
+        dq_band = 0.5 * cfg.dq_quantum + cfg.dq_noise
+        payload = cfg.payload_max_kg if cfg.payload_max_kg is not None else (robot.config.payload_kg or 0.0)
+        self.payload_max_kg = float(payload)
+        self._envelope = np.zeros(6)
+        self._envelope[[kernels.E_MASS, kernels.E_FRICTION, kernels.E_FRICTION_NM, kernels.E_PAYLOAD,
+                        kernels.E_GRAVITY, kernels.E_HOLD]] = (
+            cfg.model_mass_error, cfg.friction_error, cfg.friction_error_nm, self.payload_max_kg,
+            float(np.linalg.norm(robot.model.gravity.linear)), self.dt if held else 0.0)
+        self._payload_frame = robot.ee_frame_id
+        self._Jp = np.zeros((3, nv))  # the payload point's linear Jacobian (world), when there is a payload
+        self.position = PositionBarrier(self.q_min, self.q_max, cfg.position_tolerance, self.latency_s, q_band, held)
+        self.velocity = VelocityBarrier(self.v_max, self._v_plan, cfg.velocity_tolerance, self.latency_s, dq_band)
         self.collision: SelfCollisionBarrier | None = None
         if cfg.self_collision and robot.collision.pairs:
             self.collision = SelfCollisionBarrier(robot, cfg.collision_min_distance,
@@ -235,9 +249,9 @@ class SafetyLayer:
         self._compiled_outside = self._compiled_joint = -1  # the last tick_terms' verdict (see _constrain)
         self._q_shape = (robot.nq,)
         self._v_shape = (nv,)
-        # kg: how far the actual payload may be from the declared one: more, up to the rated one; less,
-        # by the model's mass error (a declaration is a measurement, not a guess)
-        self._payload_error_kg = max((rated_kg or 0.0) - cfg.payload_kg, cfg.model_mass_error * cfg.payload_kg)
+        # kg: how far the actual payload may be from the declared one: more, up to payload_max_kg in
+        # all (the rated one); less, by the model's mass error (a declaration is a measurement)
+        self._payload_error_kg = max(self.payload_max_kg - cfg.payload_kg, cfg.model_mass_error * cfg.payload_kg)
         self._mismatch_run = 0  # ticks in a row with the estimate outside the envelope
         self._mismatch_share = 0.0  # the estimate's largest share of the model's envelope, this tick
         self._mismatch_limit = 1.0 + cfg.mismatch_margin
@@ -278,8 +292,10 @@ class SafetyLayer:
         predicted motion uses ``d_hat``, and every acceleration bound on joint i is tightened by
         ``sum_j |M^-1_ij| (d_bound_j + e_j)`` (a robust barrier). Defaults: ``d_hat = 0``,
         ``d_bound = 0`` (the envelope alone). The values hold until the next call (the layer's
-        attributes ``disturbance_hat`` and ``disturbance_bound``). A non-finite value, a negative
-        bound or a wrong shape is a ValueError (and nothing changes).
+        attributes ``disturbance_hat`` and ``disturbance_bound``); with the layer's own momentum
+        observer (``observer_bandwidth_hz`` > 0, the default) they are its estimate and bound,
+        rewritten every tick. A non-finite value, a negative bound or a wrong shape is a ValueError
+        (and nothing changes).
         """
         hat = np.asarray(d_hat, dtype=float)
         bound = np.asarray(d_bound, dtype=float)
@@ -536,8 +552,10 @@ class SafetyLayer:
             if self.brake_engaged or not self.power:  # brakes or no torque: the plant is not the model
                 obs.reset()
                 self._mismatch_share = 0.0
-            else:  # h - d_hat in place of Pinocchio's nle: every term of the tick plans with it
-                self._mismatch_share = obs.update(self._M_upper, self._h, dq, self.tau_prev, h_out=self._h)
+            else:  # its estimate is disturbance_hat, which tick_terms takes off h
+                self._mismatch_share = obs.update(self._M_upper, self._h, dq, self.tau_prev)
+        if self.payload_max_kg > 0.0:
+            self._Jp[:] = pin.getFrameJacobian(m, d, self._payload_frame, pin.LOCAL_WORLD_ALIGNED)[:3]
         positions = self.robot.joint_positions(q)
         s = self._tick_state_buf  # its arrays are the buffers dynamics_terms rewrites
         b = self._joint_bounds
@@ -545,7 +563,8 @@ class SafetyLayer:
         ok, self._compiled_outside, self._compiled_joint = kernels.tick_terms(
             self._M_upper, self._h, self._g, self.tau_prev, positions, dq, self.robot.damping, self.robot.friction,
             self.tau_max, self.rate_max, self.config.braking_fraction, self.dt, self._a_cap, self._M, self._Minv,
-            self._work, s.h_rigid, b.values, b.ids, self._program, self._program_params)
+            self._work, s.h_rigid, b.values, b.ids, self._program, self._program_params, self.disturbance_hat,
+            self.disturbance_bound, self._envelope, self._Jp, self.envelope_bound)
         if not ok:
             return None
         s.q, s.positions, s.dq, s.tau_prev = q, positions, dq, self.tau_prev  # type: ignore[assignment]
@@ -811,13 +830,14 @@ class SafetyLayer:
         # braking that keeps them (or misses them least). Holding (category 2): gravity
         # compensation plus a PD law on the stop posture, within the box, barriers kept alike.
         friction = self.robot.friction
+        h_rigid = s.h_rigid - self.disturbance_hat  # the braking and the hold compensate the estimate too
         if st.phase == "braking":
-            qdd_des, weight, inside = kernels.stop_acceleration(s.M, s.h_rigid, s.dq, lo, hi, s.positions, self.q_min,
+            qdd_des, weight, inside = kernels.stop_acceleration(s.M, h_rigid, s.dq, lo, hi, s.positions, self.q_min,
                                                                 self.q_max, s.jerk, s.dt)
             # the joints' damping and friction help braking: no feed-forward for them, except to
             # pull a joint that ended past its limit back (there friction holds it where it is)
             past = np.where(s.positions > self.q_max, -1.0, np.where(s.positions < self.q_min, 1.0, 0.0))
-            tau = np.clip(s.M @ qdd_des + s.h_rigid + friction * past, lo, hi)
+            tau = np.clip(s.M @ qdd_des + h_rigid + friction * past, lo, hi)
             if not inside:  # closest to it in acceleration (per v_max, weighted), within the box
                 ok, tau_ls, _ = self._solve(s, tau, lo, hi, self._qdd_unbounded_lo, self._qdd_unbounded_hi, None,
                                             qdd_target=qdd_des, qdd_weight=weight)
@@ -828,7 +848,7 @@ class SafetyLayer:
             qdd_des = -self.config.hold_stiffness * err - self.config.hold_damping * s.dq
             weight = None
             # friction would hold a joint a little off its hold posture: push through it when off by > 1 mrad
-            tau = np.clip(s.M @ qdd_des + s.h_rigid - friction * np.tanh(err / 1e-3), lo, hi)
+            tau = np.clip(s.M @ qdd_des + h_rigid - friction * np.tanh(err / 1e-3), lo, hi)
         # Both phases: the position and velocity barriers (bounds on qdd) and the rows (self-collision,
         # planes, TCP speed) still apply: braking along the path is no promise that the path stays
         # clear. Where the torque would break them, take the torque closest to the law's
@@ -839,6 +859,12 @@ class SafetyLayer:
         # cannot all be, a least miss would trade the joint limits for the rows' margins, so the
         # stop keeps the joint barriers alone, as without the rows.
         rows = self._rows
+        if st.phase == "braking":
+            # braking slows every moving joint or holds its speed: no joint is sped up to meet another's
+            # row (a bound toward rest on each moving joint's acceleration, kept as the barriers are)
+            moving = np.abs(s.dq) > self.config.rest_velocity
+            qhi = np.where(moving & (s.dq > 0.0), np.minimum(qhi, np.maximum(qlo, 0.0)), qhi)
+            qlo = np.where(moving & (s.dq < 0.0), np.maximum(qlo, np.minimum(qhi, 0.0)), qlo)
         qdd = s.Minv @ tau + s.qdd_free
         breaks_joints = bool(np.any(qdd < qlo) or np.any(qdd > qhi))
         kept = False

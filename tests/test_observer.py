@@ -164,7 +164,7 @@ def test_without_the_observer_the_same_hidden_payload_breaks_the_limits(panda) -
     off, _, _ = _zero_torque_episodes(panda, 500.0, 2.0, SafetyConfig(observer_bandwidth_hz=0), episodes=4,
                                       seconds=0.6)
     assert sum(on.values()) == 0
-    assert off["position"] > 0 and off["velocity"] > 0, off
+    assert off["position"] > 0, off  # the declared envelope's robust barriers alone do not hold it
 
 
 def test_a_correct_declaration_is_no_stop_and_no_violation(panda) -> None:
