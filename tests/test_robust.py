@@ -84,9 +84,10 @@ def test_quantised_positions_past_a_limit_tighten_smoothly_and_braking_never_spe
 
 def test_a_stop_never_speeds_a_moving_joint_up():
     """A category-2 stop latched while every joint moves, one reading a little past its limit: the
-    braking slows every moving joint or holds its speed (in the twin: no joint faster than 10 % of
-    its v_max speeds up by more than 0.5 % of it in a tick; the model's acceleration of a moving joint away from
-    rest, while it moves faster than 10 % of v_max, stays below 1 % of its braking): no joint is accelerated to meet another's row."""
+    braking slows every moving joint or holds its speed. In the twin, no joint faster than 10 % of
+    its v_max speeds up by more than 0.5 % of it in a tick; in the model, no such joint's
+    acceleration points away from rest by more than 1 % of its braking (until it first comes to
+    rest): no joint is accelerated to meet another joint's row."""
     robot = load("panda")
     layer = SafetyLayer(robot, dt=0.002)
     pos = robot.joint_positions(robot.home).copy()
@@ -161,3 +162,30 @@ def test_the_disturbance_interface_tightens_the_barriers_and_refuses_bad_values(
             layer.set_disturbance(*bad)
     np.testing.assert_array_equal(layer.disturbance_bound, bound)
     assert layer.envelope_bound.shape == (robot.nv,) and (layer.envelope_bound > 0).all()
+
+
+@pytest.mark.parametrize("name", ["panda", "ur5", "ur10", "z1", "so101", "xarm7"])
+def test_every_attack_on_the_nominal_twin_at_250_500_and_1000_hz_without_a_violation(name):
+    """`tether fuzz --attack all` on the nominal twin, CI-sized (700 ticks per rate; the README has
+    the full campaign): zero violations at 250, 500 and 1000 Hz (position within 1 mrad, velocity
+    within 2 %), and no infeasible stop."""
+    robot = load(name)
+    for rate in (250.0, 500.0, 1000.0):
+        res = run_campaign(robot, "all", ticks=700, rate_hz=rate, seed=0)
+        assert res.total_violations == 0, (rate, res.violations, res.first_violations)
+        assert "infeasible" not in res.stops_by_cause, (rate, res.stops_by_cause)
+
+
+@pytest.mark.parametrize("name", ["ur5", "so101"])
+def test_every_attack_on_twins_inside_the_default_envelope_without_a_violation(name):
+    """`tether fuzz --attack all --mismatch default` (each episode's twin drawn from the declared
+    envelope: masses x0.75-1.25, the rated payload, one tick of latency, friction and damping
+    x0.5-2, noise and quantisation), CI-sized: zero violations at 250, 500 and 1000 Hz. (The arms
+    with a heavy rated payload on light wrists, panda and ur10 at 250-500 Hz and xarm7, do not hold
+    it yet.)"""
+    from tether.tools.fuzz_cmd import _mismatch
+
+    robot = load(name)
+    for rate in (250.0, 500.0, 1000.0):
+        res = run_campaign(robot, "all", ticks=700, rate_hz=rate, seed=0, mismatch=_mismatch("default", robot))
+        assert res.total_violations == 0, (rate, res.violations, res.first_violations)

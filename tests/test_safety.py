@@ -705,8 +705,8 @@ def test_warm_up_loads_every_kernel_a_run_uses():
 
 
 def test_least_miss_when_even_the_full_bounds_fail_is_the_least_miss(panda):
-    """Joint 4 at v_max, 2 mrad from its limit: no torque in the box meets even the full braking
-    bound, so the layer takes the torque that misses the planned rows least (box hard, one slack
+    """Joint 4 at v_max, 2 mrad from its limit, the torque pushing on: no torque in the box meets
+    even the full braking bound, so the layer takes the torque that misses the planned rows least (box hard, one slack
     per row, each on its row's scale) and reports by how much. That torque must be the minimiser of
     that problem: checked against an independent solve (L-BFGS-B on the same convex objective with
     the slack eliminated). Regression: the fallback QP was handed one bound vector of the wrong
@@ -722,7 +722,8 @@ def test_least_miss_when_even_the_full_bounds_fail_is_the_least_miss(panda):
     q[i] = layer.q_max[i] - 0.002
     dq = np.zeros(panda.nv)
     dq[i] = 0.98 * layer.v_max[i]
-    layer.start(q, now=0.0)
+    # pushing on toward the limit: within the rate box no torque brakes it in time
+    layer.start(q, tau=panda.gravity(q) + 0.5 * layer.tau_max, now=0.0)
     s = layer._tick_state(q, dq)
     layer._constrain(s)
     b = layer._joint_bounds

@@ -39,12 +39,19 @@ def record() -> dict:
         log.append({"ev": "reset"})
         reset(self)
 
+    inside = [False]  # a stop the layer latches itself (in filter) is replayed by its filter call
+
     def do_stop(self, category=2, reason="stop requested", cause="user", now=None):  # noqa: ANN001,ANN202
-        log.append({"ev": "stop", "category": category, "reason": reason, "cause": cause, "now": now})
+        if not inside[0]:
+            log.append({"ev": "stop", "category": category, "reason": reason, "cause": cause, "now": now})
         return stop(self, category, reason, cause, now)
 
     def do_filter(self, q, dq, tau_cmd, now=None):  # noqa: ANN001,ANN202
-        out = filt(self, q, dq, tau_cmd, now)
+        inside[0] = True
+        try:
+            out = filt(self, q, dq, tau_cmd, now)
+        finally:
+            inside[0] = False
         r = out.report
         log.append({"ev": "filter", "q": _encode(np.asarray(q, float)), "dq": _encode(np.asarray(dq, float)),
                     "cmd": _encode(tau_cmd), "now": now, "tau": [float(v).hex() for v in out.tau],
