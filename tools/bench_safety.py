@@ -121,7 +121,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         full, tps = _campaigns(robot, SafetyConfig(), args)
         no_col, _ = _campaigns(robot, SafetyConfig(self_collision=False), args)
         all_tps += tps
-        out["robots"][name] = {"filter_us": full, "filter_us_without_collision": no_col}
+        cfg = SafetyConfig()
+        rated = cfg.payload_max_kg if cfg.payload_max_kg is not None else (robot.config.payload_kg or 0.0)
+        # the declared envelope the barriers planned for in these figures (their price)
+        envelope = {"model_mass_error": cfg.model_mass_error, "payload_max_kg": rated,
+                    "latency_ticks": cfg.latency_ticks, "sample_and_hold": cfg.sample_and_hold,
+                    "q_quantum": cfg.q_quantum, "friction_error": cfg.friction_error}
+        out["robots"][name] = {"filter_us": full, "filter_us_without_collision": no_col, "envelope": envelope}
         if not args.no_baseline:
             out["robots"][name]["baseline"] = _baseline(robot, SafetyConfig(), args)
         out["robots"][name]["cartesian"] = _cartesian_cost(robot, args)

@@ -45,8 +45,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "x0.5-2, position/velocity noise and quantisation steps of an MIT reply) | "
                         "[default,]KEY=LO:HI|KEY=VALUE,... with KEY one of " + ", ".join(MISMATCH_KEYS)
                         + ". Each key is at one end of its range in half the episodes. The layer keeps the "
-                          "nominal model; the monitor checks the twin's own state. Outside the envelope the "
-                          "guarantee is not claimed")
+                          "nominal model and plans for the envelope its [safety] table declares "
+                          "(model_mass_error, payload_max_kg, latency_ticks, q/dq noise and quantum, "
+                          "friction_error); the monitor checks the twin's own state. Outside the declared "
+                          "envelope the guarantee is not claimed (violations are counted, not excused)")
     p.add_argument("--log", metavar="PATH.rrd", help="record the campaign to a Rerun recording (fuzz layout: "
                                                      "each episode's attack and every stop as events; one campaign)")
     p.add_argument("--ray", action="store_true", help="run the campaigns as Ray tasks (one CPU each)")
