@@ -176,7 +176,7 @@ def test_every_attack_on_the_nominal_twin_at_250_500_and_1000_hz_without_a_viola
         assert "infeasible" not in res.stops_by_cause, (rate, res.stops_by_cause)
 
 
-@pytest.mark.parametrize("name", ["ur5", "so101"])
+@pytest.mark.parametrize("name", ["ur5", "z1", "so101"])
 def test_every_attack_on_twins_inside_the_default_envelope_without_a_violation(name):
     """`tether fuzz --attack all --mismatch default` (each episode's twin drawn from the declared
     envelope: masses x0.75-1.25, the rated payload, one tick of latency, friction and damping

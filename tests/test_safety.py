@@ -805,7 +805,7 @@ def test_stops_keep_the_self_collision_barrier_wherever_a_torque_can(robot_facto
     SO-101 collision sweeps with an operator stop (categories 1 and 2 in turn) every 97 ticks: before
     the stop law kept the collision rows, 380 of 624 stop ticks near a pair broke a row. Now a stop
     tick breaks one only where no torque in the box keeps every row and the position / velocity
-    barriers (checked with daqp on exactly those rows)."""
+    barriers, and while braking slows every moving joint (checked with daqp on exactly those rows)."""
     import daqp
 
     from tether.safety import layer as layer_module
@@ -826,6 +826,10 @@ def test_stops_keep_the_self_collision_barrier_wherever_a_torque_can(robot_facto
         miss = float(np.max((rows.G @ out.tau - rows.h) / np.maximum(rows.scale, 1.0)))
         if miss > 1e-6:
             n, m = self.nv, len(rows.h)
+            if st.phase == "braking":  # braking also slows every moving joint or holds it (never speeds it up)
+                moving = np.abs(s.dq) > self.config.rest_velocity
+                qhi = np.where(moving & (s.dq > 0.0), np.minimum(qhi, np.maximum(qlo, 0.0)), qhi)
+                qlo = np.where(moving & (s.dq < 0.0), np.maximum(qlo, np.minimum(qhi, 0.0)), qlo)
             A = np.vstack([s.Minv, rows.G])
             bu = np.concatenate([hi, qhi - s.qdd_free, rows.h])
             bl = np.concatenate([lo, qlo - s.qdd_free, np.full(m, -1e30)])
@@ -927,7 +931,7 @@ def test_the_view_and_the_getters_give_the_same_torques(panda):
     col._block = np.zeros_like(col._block)
     col._min_distance = col._block[:, 0]
     states: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-    run_campaign(panda, "collision", ticks=600, rate_hz=500.0, seed=4,  # the campaign's states, recorded
+    run_campaign(panda, "collision", ticks=600, rate_hz=500.0, seed=2,  # the campaign's states, recorded
                  baseline=lambda: lambda q, dq, tau: states.append((q.copy(), dq.copy(), np.array(tau, copy=True))))
     assert len(states) == 600
     near = 0
