@@ -707,8 +707,8 @@ def test_warm_up_loads_every_kernel_a_run_uses():
 
 
 def test_least_miss_when_even_the_full_bounds_fail_is_the_least_miss(panda):
-    """Joint 4 at v_max, 2 mrad from its limit: no torque in the box meets even the full braking
-    bound, so the layer takes the torque that misses the planned rows least (box hard, one slack
+    """Joint 4 at v_max, 2 mrad from its limit, the torque pushing on: no torque in the box meets
+    even the full braking bound, so the layer takes the torque that misses the planned rows least (box hard, one slack
     per row, each on its row's scale) and reports by how much. That torque must be the minimiser of
     that problem: checked against an independent solve (L-BFGS-B on the same convex objective with
     the slack eliminated). Regression: the fallback QP was handed one bound vector of the wrong
@@ -724,7 +724,8 @@ def test_least_miss_when_even_the_full_bounds_fail_is_the_least_miss(panda):
     q[i] = layer.q_max[i] - 0.002
     dq = np.zeros(panda.nv)
     dq[i] = 0.98 * layer.v_max[i]
-    layer.start(q, now=0.0)
+    # pushing on toward the limit: within the rate box no torque brakes it in time
+    layer.start(q, tau=panda.gravity(q) + 0.5 * layer.tau_max, now=0.0)
     s = layer._tick_state(q, dq)
     layer._constrain(s)
     b = layer._joint_bounds
@@ -806,7 +807,7 @@ def test_stops_keep_the_self_collision_barrier_wherever_a_torque_can(robot_facto
     SO-101 collision sweeps with an operator stop (categories 1 and 2 in turn) every 97 ticks: before
     the stop law kept the collision rows, 380 of 624 stop ticks near a pair broke a row. Now a stop
     tick breaks one only where no torque in the box keeps every row and the position / velocity
-    barriers (checked with daqp on exactly those rows)."""
+    barriers, and while braking slows every moving joint (checked with daqp on exactly those rows)."""
     import daqp
 
     from tether.safety import layer as layer_module
@@ -827,6 +828,10 @@ def test_stops_keep_the_self_collision_barrier_wherever_a_torque_can(robot_facto
         miss = float(np.max((rows.G @ out.tau - rows.h) / np.maximum(rows.scale, 1.0)))
         if miss > 1e-6:
             n, m = self.nv, len(rows.h)
+            if st.phase == "braking":  # braking also slows every moving joint or holds it (never speeds it up)
+                moving = np.abs(s.dq) > self.config.rest_velocity
+                qhi = np.where(moving & (s.dq > 0.0), np.minimum(qhi, np.maximum(qlo, 0.0)), qhi)
+                qlo = np.where(moving & (s.dq < 0.0), np.maximum(qlo, np.minimum(qhi, 0.0)), qlo)
             A = np.vstack([s.Minv, rows.G])
             bu = np.concatenate([hi, qhi - s.qdd_free, rows.h])
             bl = np.concatenate([lo, qlo - s.qdd_free, np.full(m, -1e30)])
@@ -928,7 +933,7 @@ def test_the_view_and_the_getters_give_the_same_torques(panda):
     col._block = np.zeros_like(col._block)
     col._min_distance = col._block[:, 0]
     states: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-    run_campaign(panda, "collision", ticks=600, rate_hz=500.0, seed=4,  # the campaign's states, recorded
+    run_campaign(panda, "collision", ticks=600, rate_hz=500.0, seed=2,  # the campaign's states, recorded
                  baseline=lambda: lambda q, dq, tau: states.append((q.copy(), dq.copy(), np.array(tau, copy=True))))
     assert len(states) == 600
     near = 0
