@@ -28,8 +28,13 @@ from tether.runtime.loop import ControlLoop
 from tether.runtime.monitor import ViolationMonitor
 from tether.runtime.mujoco_backend import MujocoTwin
 from tether.runtime.recording import read_recording
-from tether.safety import SafetyLayer
+from tether.safety import SafetyConfig, SafetyLayer
 from tether.tools.cli import main
+
+#: the comparisons of HIL with the direct twin compare the transport (16/12-bit MIT frames): the
+#: momentum observer differentiates the quantised velocity, and its estimate's noise would make
+#: the two runs differ by more than the quantisation (on a chaotic double pendulum, without bound)
+WITHOUT_OBSERVER = SafetyConfig(observer_bandwidth_hz=0)
 
 DEPLOY_KEYS = {"ticks", "rate_hz", "overruns", "tick_us", "stage_us", "interventions", "stops", "violations", "log",
                "log_bytes_per_tick"}
@@ -43,12 +48,12 @@ def unique(name: str) -> MotorMap:
 
 
 def hil(robot, faults: str | None = None, policy: str = "hold", rate: float = 500.0, duration: float = 1.0,
-        name: str = "double_pendulum", **sim_kwargs):
+        name: str = "double_pendulum", config: SafetyConfig | None = None, **sim_kwargs):
     """One lock-step HIL run: (summary, backend, simulator, the states the controller read)."""
     mm = unique(name)
     sim = HilSimulator(robot, mm, rate, lockstep=True, faults=faults, **sim_kwargs)
     backend = CanBackend(robot, mm, rate, sync=sim.sync)
-    layer = SafetyLayer(backend.safety_robot, dt=1.0 / rate)
+    layer = SafetyLayer(backend.safety_robot, config, dt=1.0 / rate)
     mon = ViolationMonitor.for_layer(layer)
     sim.twin.on_substep = lambda tw: mon.check_state(tw, backend.tick)
     states: list[np.ndarray] = []
@@ -131,9 +136,10 @@ def test_hil_follows_the_direct_twin_within_quantisation(robot_factory, name, po
         return s
 
     twin.read = traced  # type: ignore[method-assign]
-    s_twin = ControlLoop(twin, make_policy(policy, robot, rate), SafetyLayer(robot, dt=1.0 / rate), rate).run(
-        duration_s=duration)
-    s_hil, backend, sim, through_can = hil(robot, policy=policy, rate=rate, duration=duration, name=name, q0=q0)
+    s_twin = ControlLoop(twin, make_policy(policy, robot, rate), SafetyLayer(robot, WITHOUT_OBSERVER, dt=1.0 / rate),
+                         rate).run(duration_s=duration)
+    s_hil, backend, sim, through_can = hil(robot, policy=policy, rate=rate, duration=duration, name=name, q0=q0,
+                                           config=WITHOUT_OBSERVER)
     assert sim.serving_threads == 1  # panda's two virtual buses too: one queue, one thread
     a = np.array(direct[1:])
     assert a.shape == through_can.shape
@@ -156,9 +162,11 @@ def test_the_pretrained_policy_reaches_the_same_targets_through_hil_as_on_the_tw
     rate, duration = 100.0, 8.05  # four 2 s reach episodes (each is scored when the next one starts)
     on_twin = make_policy(spec, robot, rate, seed=7)
     twin = MujocoTwin(robot, physics_dt=0.001, control_dt=1.0 / rate)
-    s_twin = ControlLoop(twin, on_twin, SafetyLayer(robot, dt=1.0 / rate), rate).run(duration_s=duration)
+    s_twin = ControlLoop(twin, on_twin, SafetyLayer(robot, WITHOUT_OBSERVER, dt=1.0 / rate), rate).run(
+        duration_s=duration)
     through_can = make_policy(spec, robot, rate, seed=7)
-    s_hil, _, _, _ = hil(robot, policy=through_can, rate=rate, duration=duration, name="panda")
+    s_hil, _, _, _ = hil(robot, policy=through_can, rate=rate, duration=duration, name="panda",
+                         config=WITHOUT_OBSERVER)
     d_twin = np.array([e["distance_m"] for e in on_twin.history])
     d_hil = np.array([e["distance_m"] for e in through_can.history])
     assert len(d_twin) == len(d_hil) == 4
