@@ -40,6 +40,7 @@ closed (complete, with footer) before the previous signal handlers are restored.
 from __future__ import annotations
 
 import abc
+import collections
 import contextlib
 import gc
 import math
@@ -233,6 +234,51 @@ class RealTimeClock(Clock):
         return skipped
 
 
+# ------------------------------------------------------------------------ sustained overruns
+
+
+class OverrunGuard:
+    """When overruns are sustained, a real-time run must stop (the layer's barriers assume each torque
+    is held for one period): more than ``max_fraction`` of the ticks of any ``window_s`` window, or
+    ``max_consecutive`` ticks in a row, finished after their deadline.
+
+    :meth:`overran` is told each tick that overran; it returns why the overruns are sustained, else None.
+    """
+
+    def __init__(self, rate_hz: float, window_s: float = 1.0, max_fraction: float = 0.01,
+                 max_consecutive: int = 3) -> None:
+        if not (window_s > 0 and math.isfinite(window_s)):
+            raise LoopConfigError(f"overrun window must be > 0 s, got {window_s!r}")
+        if not 0 <= max_fraction < 1:
+            raise LoopConfigError(f"overrun fraction must be in [0, 1), got {max_fraction!r}")
+        if not (isinstance(max_consecutive, int) and max_consecutive >= 1):
+            raise LoopConfigError(f"overruns in a row must be an integer >= 1, got {max_consecutive!r}")
+        self.window_ticks = max(1, round(window_s * rate_hz))
+        self.window_s, self.max_fraction, self.max_consecutive = float(window_s), float(max_fraction), max_consecutive
+        self.max_in_window = math.floor(max_fraction * self.window_ticks + 1e-9)  # more than this: sustained
+        self.recent: collections.deque[int] = collections.deque()  # ticks that overran in the window
+        self._run, self._last = 0, -2
+
+    def start(self) -> None:
+        self.recent.clear()
+        self._run, self._last = 0, -2
+
+    def overran(self, k: int) -> str | None:
+        """Tick ``k`` overran: why the overruns are now sustained, or None."""
+        self._run = self._run + 1 if k == self._last + 1 else 1
+        self._last = k
+        recent = self.recent
+        recent.append(k)
+        while recent[0] <= k - self.window_ticks:
+            recent.popleft()
+        if self._run >= self.max_consecutive:
+            return f"{self._run} ticks in a row overran"
+        if len(recent) > self.max_in_window:
+            return (f"{len(recent)} of the last {self.window_ticks} ticks overran (more than "
+                    f"{self.max_fraction * 100:g} % in {self.window_s:g} s)")
+        return None
+
+
 # ------------------------------------------------------------------------ summary
 
 
@@ -274,6 +320,13 @@ class RunSummary:
     mean_us: dict[str, float] = field(default_factory=dict)  # per stage, "service" and "tick" (us)
     stop_times_s: list[float] = field(default_factory=list)  # clock time of each stop in ``stops`` (s)
     cpu_latency: str | None = None  # real time: the PM QoS request's status during the run (RealTimeClock)
+    #: the control part (read -> policy -> safety -> write) of each tick, and its bookkeeping
+    #: (monitor, record, and the slack's sends and progress), p50/p99/max in us
+    control_us: dict[str, float] | None = None
+    bookkeeping_us: dict[str, float] | None = None
+    #: every tick's stage times (ns), one row per tick in ``stages`` order (the pre-flight and the bench read it)
+    tick_stage_ns: np.ndarray | None = None
+    stages: tuple[str, ...] = ()
 
     @property
     def realtime_factor(self) -> float | None:
@@ -282,7 +335,8 @@ class RunSummary:
     def as_dict(self) -> dict[str, Any]:
         return {"ticks": self.ticks, "rate_hz": self.rate_hz, "overruns": self.overruns, "tick_us": self.tick_us,
                 "stage_us": self.stage_us, "interventions": self.interventions, "stops": self.stops,
-                "violations": self.violations, "log": self.log}
+                "violations": self.violations, "log": self.log, "control_us": self.control_us,
+                "bookkeeping_us": self.bookkeeping_us}
 
 
 # ------------------------------------------------------------------------ the loop
@@ -307,10 +361,12 @@ class _Run:
     wall0: float = 0.0
     sim0: float = 0.0
     cpu_latency: str | None = None
+    overrun_stage: str | None = None  # the stage named by a sustained-overrun stop
     events: dict[str, int] = field(default_factory=lambda: {"overrun": 0, "policy": 0, "fault": 0})
 
     def __post_init__(self) -> None:
         self.stage_ns = np.zeros((self.cap, self.n_stages), dtype=np.int64)
+        self.control_ns = np.zeros(self.cap, dtype=np.int64)
         self.total_ns = np.zeros(self.cap, dtype=np.int64)
         self.service_ns = np.zeros(self.cap, dtype=np.int64)
         self.t_tick = np.zeros(self.cap)
@@ -346,6 +402,10 @@ class ControlLoop:
         stop_at_end: at the end of the duration, stop (cause ``user``) and tick until at rest, instead
             of ending with the last command applied (a hardware backend wants this).
         progress: called about every ``progress_every_s`` of clock time, in the slack time.
+        overrun_guard: in real time, sustained overruns (:class:`OverrunGuard`, default: more than
+            1 % of the ticks of any 1 s, or 3 in a row) latch the stop configured for the cause
+            ``overrun`` (category 2 by default), naming the stage that took the time; the loop then
+            ticks until the stop reaches rest and ends. None: overruns are only counted.
     """
 
     def __init__(self, backend: Backend, policy: Policy, safety_layer: SafetyLayer, rate_hz: float,
@@ -353,7 +413,8 @@ class ControlLoop:
                  clock: Clock | None = None, *, policy_budget_s: float | None = None,
                  policy_late_ticks: int = 3, stop_timeout_s: float = 5.0, stop_at_end: bool = False,
                  progress: Callable[[Progress], None] | None = None, progress_every_s: float = 1.0,
-                 service_guard_s: float | None = None, handle_signals: bool = True) -> None:
+                 service_guard_s: float | None = None, handle_signals: bool = True,
+                 overrun_guard: OverrunGuard | None | str = "default") -> None:
         self.rate_hz = check_rate(rate_hz)
         self.period_s = 1.0 / self.rate_hz
         self.clock = clock if clock is not None else SimulatedClock(self.rate_hz)
@@ -393,6 +454,7 @@ class ControlLoop:
         self.progress, self.progress_every_s = progress, float(progress_every_s)
         self.service_guard_s = 0.35 * self.period_s if service_guard_s is None else float(service_guard_s)
         self.handle_signals = handle_signals
+        self.overrun_guard = OverrunGuard(self.rate_hz) if overrun_guard == "default" else overrun_guard
         self.stages: tuple[str, ...] = stages(monitor is not None)
         if recorder is not None and tuple(recorder.stages) != self.stages:
             missing = set(self.stages) - set(recorder.stages)
@@ -505,6 +567,10 @@ class ControlLoop:
         clock.start()
         run.cpu_latency = clock.cpu_latency.status if clock.cpu_latency is not None else None
         prev_record_ns = 0  # the record stage of the tick before (ns): a tick's is known after it
+        guard = self.overrun_guard if clock.realtime else None
+        if guard is not None:
+            guard.start()
+        control_ns = run.control_ns
         skipped = 0
         k = 0
         signals, n_target, cap = self._signals, run.n_target, run.cap
@@ -539,6 +605,7 @@ class ControlLoop:
             else:
                 stage_ns[k] = (st[1] - st[0], st[2] - st[1], st[3] - st[2], st[4] - st[3], prev_record_ns)
             total_ns[k] = t6 - st[0]
+            control_ns[k] = st[4] - st[0]
             rep = cmd.report
             if run.stopping and rep.mode == "stopped" and (rep.stop is None or rep.stop.category != 1
                                                            or rep.stop.phase == "off"):
@@ -551,8 +618,27 @@ class ControlLoop:
             if skipped:
                 tick.events.append(("overrun", "WARN", f"{OVERRUN_PREFIX}: tick {k} took {took_us:.0f} us (period "
                                     f"{self.period_s * 1e6:.0f} us), skipped {skipped} period(s)", k, tick.stamp))
+                if guard is not None and not run.stopping:
+                    why = guard.overran(k)
+                    if why is not None:
+                        self._overrun_stop(run, guard, why)
             k += 1
         return self._summary(run, k, tick, book)
+
+    def _overrun_stop(self, run: _Run, guard: OverrunGuard, why: str) -> None:
+        """Sustained overruns: the ``overrun`` stop, naming the stage that took the most time in the
+        ticks that overran; the loop ticks on until the stop reaches rest."""
+        ticks = np.fromiter(guard.recent, dtype=np.int64)
+        names = (*self.stages, "service")
+        per_stage = np.concatenate([run.stage_ns[ticks].sum(axis=0), [run.service_ns[ticks].sum()]])
+        i = int(np.argmax(per_stage))
+        stage_us = per_stage[i] / len(ticks) * 1e-3
+        reason = (f"sustained overruns at {self.rate_hz:g} Hz: {why}; most of their time in the {names[i]} stage "
+                  f"({stage_us:.0f} us per tick of the {self.period_s * 1e6:.0f} us period)")
+        layer = self.layer
+        layer.stop(layer.config.stop_category["overrun"], reason, "overrun", now=self.clock.now())
+        run.stopping, run.stop_until = True, self.clock.index + self._stop_ticks
+        run.overrun_stage = names[i]
 
     def _event(self, run: _Run, kind: str, level: str, text: str, tick: int, stamp: float) -> None:
         """An overrun / policy error / fault to the recording, at most MAX_EVENTS_PER_KIND of a kind."""
@@ -651,6 +737,9 @@ class ControlLoop:
             margins=mon.margins.as_dict() if mon is not None else None,
             first_violations=dict(mon.first) if mon is not None else {}, service_us=service, mean_us=mean_us,
             stop_times_s=book.stop_times, cpu_latency=run.cpu_latency,
+            control_us=_percentiles_us(run.control_ns[:n] * 1e-3),
+            bookkeeping_us=_percentiles_us((total_ns[:n] - run.control_ns[:n] + service_ns[:n]) * 1e-3),
+            tick_stage_ns=stage_ns[:n], stages=self.stages,
         )
 
 

@@ -264,7 +264,7 @@ class Bookkeeping:
         self._index = {n: i for i, n in enumerate(constraint_names)}
         self.counts: dict[str, int] = {}  # constraint name -> ticks active
         self.any_active = 0  # ticks with any active constraint
-        self.stops: list[dict[str, Any]] = []  # {category, reason, tick} in order
+        self.stops: list[dict[str, Any]] = []  # {category, cause, reason, tick} in order
         self.stop_times: list[float] = []  # clock time of each
         self.unknown_names: set[str] = set()
         self._set_masks: dict[tuple[str, ...], np.ndarray] = {}  # a tuple of active names -> its mask
@@ -296,7 +296,7 @@ class Bookkeeping:
         rec = self.recorder
         if rep.stop is not None and rep.stop is not self._last_stop:
             st = rep.stop
-            self.stops.append({"category": st.category, "reason": st.reason, "tick": k})
+            self.stops.append({"category": st.category, "cause": st.cause, "reason": st.reason, "tick": k})
             self.stop_times.append(tick.now)
             if rec is not None:
                 rec.stop_event(k, tick.stamp, st.category, st.reason, cause=st.cause)

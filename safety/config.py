@@ -20,7 +20,8 @@ from typing import Any
 from tether.robots.errors import ConfigError
 
 #: Causes of a stop, each with a configurable IEC 60204-1 category.
-STOP_CAUSES = ("invalid_command", "invalid_state", "watchdog", "infeasible", "outside_safe_set", "fault", "user")
+STOP_CAUSES = ("invalid_command", "invalid_state", "watchdog", "infeasible", "outside_safe_set", "fault", "user",
+               "overrun")
 
 
 @dataclass(frozen=True)
@@ -119,7 +120,7 @@ class SafetyConfig:
     #: IEC 60204-1 stop category per cause (0 torque off + brakes, 1 brake then off, 2 brake then hold).
     stop_category: dict[str, int] = field(default_factory=lambda: {
         "invalid_command": 2, "invalid_state": 1, "watchdog": 1, "infeasible": 2,
-        "outside_safe_set": 1, "fault": 1, "user": 2,
+        "outside_safe_set": 1, "fault": 1, "user": 2, "overrun": 2,
     })
 
     def __post_init__(self) -> None:

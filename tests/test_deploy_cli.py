@@ -21,6 +21,7 @@ from tether.tools.cli import main
 
 VIOLATION_KEYS = {"position", "velocity", "torque", "torque_rate", "self_collision", "non_finite", "plane", "tcp_speed"}
 DEPLOY_KEYS = {"ticks", "rate_hz", "overruns", "tick_us", "stage_us", "interventions", "stops", "violations", "log",
+               "control_us", "bookkeeping_us", "preflight",
                "log_bytes_per_tick"}
 
 

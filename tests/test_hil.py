@@ -32,6 +32,7 @@ from tether.safety import SafetyLayer
 from tether.tools.cli import main
 
 DEPLOY_KEYS = {"ticks", "rate_hz", "overruns", "tick_us", "stage_us", "interventions", "stops", "violations", "log",
+               "control_us", "bookkeeping_us", "preflight",
                "log_bytes_per_tick"}
 CAN_KEYS = {"frames_sent", "frames_received", "missed_replies", "missed_reply_fraction", "cycle_us", "bus_load"}
 

@@ -47,7 +47,8 @@ _FIELD = {"payload": "payload_kg", "extra_friction": "extra_friction_nm", "q_noi
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("deploy", help="run a policy on the MuJoCo twin or CAN actuators behind the safety layer",
                        description="Run a policy at a fixed rate: read -> policy -> safety -> write -> record. "
-                                   "Exit 0 done, 1 a guarantee violation was seen, 2 bad input, 130 interrupted.")
+                                   "Exit 0 done, 1 a guarantee violation was seen or sustained overruns stopped "
+                                   "the run, 2 bad input or a rate the pre-flight refuses, 130 interrupted.")
     p.add_argument("--robot", required=True, help="robot name (see `tether robots`), URDF path or robot TOML")
     p.add_argument("--policy", required=True,
                    help="zero | hold | pd:<target> (pd:home, pd:neutral, pd:q1,q2,...) | sine | random | ARTIFACT_DIR")
@@ -72,6 +73,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                                         "in a row stop the robot (default: half the period)")
     p.add_argument("--stop-timeout", default="5", metavar="S", help="after Ctrl-C, tick at most this long for "
                                                                     "the stop to reach rest (default 5)")
+    add_preflight_arguments(p)
     c = p.add_argument_group("CAN backend (--backend can)")
     from tether.tools.hil_cmd import add_bus_arguments
 
@@ -83,6 +85,53 @@ def register(sub: argparse._SubParsersAction) -> None:
     for flag, (unit, text) in PERTURBATION_FLAGS.items():
         g.add_argument("--" + flag.replace("_", "-"), metavar=unit.upper().replace("/", "_"), help=f"{text} ({unit})")
     p.set_defaults(func=run_deploy)
+
+
+# ------------------------------------------------------------------------ pre-flight
+
+
+def add_preflight_arguments(p: argparse.ArgumentParser) -> None:
+    """``--no-preflight`` and ``--preflight-share``: every real-time command has them."""
+    p.add_argument("--no-preflight", action="store_true",
+                   help="real time: skip the pre-flight check that this machine holds the rate (the summary and "
+                        "the recording say it was skipped)")
+    p.add_argument("--preflight-share", default="0.5", metavar="FRACTION",
+                   help="real time: refuse a rate whose control part (read -> policy -> safety -> write) takes more "
+                        "than this share of the period at p99 in a 1 s simulated pre-flight (default 0.5)")
+
+
+PREFLIGHT_SKIPPED_WARNING = "pre-flight skipped (--no-preflight): nothing checked that this machine holds the rate"
+
+
+def preflight_or_refuse(robot: Robot, policy: Any, rate_hz: float, *, no_preflight: bool = False,
+                        share: float = 0.5, safety_config: Any = None, seed: int = 0, physics_dt: float = 0.001,
+                        monitor: bool = True, quiet: bool = False) -> dict[str, Any]:
+    """The pre-flight of a real-time run (``deploy --realtime``, ``deploy --backend can``, ``hil``),
+    before anything is built or moves: the configuration for 1 s in simulated time on the twin
+    (:func:`tether.runtime.preflight.preflight`). A rate the machine cannot hold is a CommandError
+    (exit 2) naming the rate it holds and the costliest stage. Returns what goes into the summary
+    and the recording: the measurement, or ``{"skipped": True, "warning": ...}``."""
+    if no_preflight:
+        return {"skipped": True, "warning": PREFLIGHT_SKIPPED_WARNING}
+    from tether.runtime.preflight import PreflightRefused, preflight
+
+    if not quiet:
+        info(f"pre-flight: 1 s of this run in simulated time at {rate_hz:g} Hz ...")
+    result = preflight(robot, policy, rate_hz, safety_config=safety_config, seed=seed, physics_dt=physics_dt,
+                       monitor=monitor, share=share)
+    try:
+        result.check()
+    except PreflightRefused as exc:
+        raise CommandError(f"{exc} (--no-preflight runs anyway)") from None
+    if not quiet:
+        info(f"  {result.message()}: held")
+    return {"skipped": False, **result.as_dict()}
+
+
+def preflight_note(rec: Recorder | None, checked: dict[str, Any] | None) -> None:
+    """A skipped pre-flight is a WARN event at the start of the recording."""
+    if rec is not None and checked is not None and checked.get("skipped"):
+        rec.event(0, 0.0, "WARN", PREFLIGHT_SKIPPED_WARNING)
 
 
 # ------------------------------------------------------------------------ argument checks
@@ -286,6 +335,7 @@ def run_deploy(args: argparse.Namespace) -> int:
     stop_timeout = number(args.stop_timeout, "--stop-timeout", positive=True)
     check_run_length_args(duration, stop_timeout, rate)
     cpu_latency = cpu_latency_arg(args.cpu_latency_us)
+    share = number(args.preflight_share, "--preflight-share", fraction=True)
     perturbations = perturbations_from_args(args)
     if args.no_log and args.log:
         raise CommandError("--log and --no-log contradict each other")
@@ -313,7 +363,13 @@ def run_deploy(args: argparse.Namespace) -> int:
     make_policy(args.policy, robot, rate, seed)  # checks the spec before anything is built
     if log_path is None and not args.no_log:
         log_path = check_log_path(default_log_path(robot.name, args.policy))
-    # 3. build and run
+    # 3. real time: the pre-flight (nothing is built or written before it passes)
+    checked = None
+    if args.realtime:
+        checked = preflight_or_refuse(robot, args.policy, rate, no_preflight=args.no_preflight, share=share,
+                                      safety_config=safety_config, seed=seed, physics_dt=physics_dt,
+                                      quiet=args.json)
+    # 4. build and run
     progress = None if args.json else _progress_printer(duration)
     loop, rec = None, None
     try:
@@ -321,7 +377,9 @@ def run_deploy(args: argparse.Namespace) -> int:
                               safety_config=safety_config, seed=seed, physics_dt=physics_dt,
                               perturbations=perturbations, spawn=args.spawn, connect_url=args.connect,
                               policy_budget_s=budget, stop_timeout_s=stop_timeout, progress=progress,
-                              cpu_latency_us=cpu_latency)
+                              cpu_latency_us=cpu_latency,
+                              run_info={"preflight": checked} if checked is not None else None)
+        preflight_note(rec, checked)
         if not args.json:
             where = f" -> {log_path}" if log_path else ""
             info(f"deploy: {robot.name}, policy {args.policy}, {rate:g} Hz, {duration:g} s on the MuJoCo twin "
@@ -335,15 +393,12 @@ def run_deploy(args: argparse.Namespace) -> int:
             rec.close()  # also when building or a Ctrl-C before the loop took over failed
     out = summary.as_dict()
     out["log_bytes_per_tick"] = rec.log_bytes_per_tick if rec is not None else None
+    out["preflight"] = checked
     if args.json:
         emit_json(out)
     else:
-        print_summary(summary, args.realtime, out["log_bytes_per_tick"])
-    if summary.interrupted:
-        return EXIT_INTERRUPTED
-    if summary.violations and any(summary.violations.values()):
-        return EXIT_FAILED
-    return EXIT_OK
+        print_summary(summary, args.realtime, out["log_bytes_per_tick"], checked)
+    return exit_code(summary)
 
 
 def checked_rate(rate: float) -> float:
@@ -385,6 +440,7 @@ def run_deploy_can(args: argparse.Namespace) -> int:
     budget = number(args.policy_budget, "--policy-budget", positive=True)
     stop_timeout = number(args.stop_timeout, "--stop-timeout", positive=True)
     check_run_length_args(duration, stop_timeout, rate)
+    share = number(args.preflight_share, "--preflight-share", fraction=True)
     stale = number(args.stale_ticks, "--stale-ticks", positive=True, integer=True)
     if args.no_log and args.log:
         raise CommandError("--log and --no-log contradict each other")
@@ -400,11 +456,16 @@ def run_deploy_can(args: argparse.Namespace) -> int:
     make_policy(args.policy, robot, rate, seed)
     if log_path is None and not args.no_log:
         log_path = check_log_path(default_log_path(robot.name, args.policy))
+    cpu_latency = cpu_latency_arg(args.cpu_latency_us)
+    # the pre-flight before the bus is opened: a refused rate sends no frame
+    checked = preflight_or_refuse(robot, args.policy, rate, no_preflight=args.no_preflight, share=share,
+                                  safety_config=safety_config, seed=seed, quiet=args.json)
     progress = None if args.json else _progress_printer(duration)
     loop, backend, rec = hil_cmd.build_can_loop(
         robot, mm, rate, args.policy, realtime=True, log_path=log_path, can_log=can_log, safety_config=safety_config,
         seed=seed, stale_ticks=stale, policy_budget_s=budget, stop_timeout_s=stop_timeout, progress=progress,
-        cpu_latency_us=cpu_latency_arg(args.cpu_latency_us))
+        cpu_latency_us=cpu_latency, run_info={"preflight": checked})
+    preflight_note(rec, checked)
     try:
         if not args.json:
             buses = ", ".join(f"{b.name} ({b.interface} {b.channel}, {backend.bus_loads[b.name] * 100:.0f} %)"
@@ -420,14 +481,22 @@ def run_deploy_can(args: argparse.Namespace) -> int:
     out = summary.as_dict()
     out["can"] = backend.stats()
     out["log_bytes_per_tick"] = rec.log_bytes_per_tick if rec is not None else None
+    out["preflight"] = checked
     if args.json:
         emit_json(out)
     else:
-        print_summary(summary, True, out["log_bytes_per_tick"])
+        print_summary(summary, True, out["log_bytes_per_tick"], checked)
         hil_cmd.print_can(out["can"])
-    if summary.interrupted:
+    return exit_code(summary)
+
+
+def exit_code(s: RunSummary) -> int:
+    """130 interrupted; 1 a guarantee violation was seen or the run stopped for sustained overruns; else 0."""
+    if s.interrupted:
         return EXIT_INTERRUPTED
-    if summary.violations and any(summary.violations.values()):
+    if s.violations and any(s.violations.values()):
+        return EXIT_FAILED
+    if any(st.get("cause") == "overrun" for st in s.stops):
         return EXIT_FAILED
     return EXIT_OK
 
@@ -445,15 +514,22 @@ def _fmt_us(p: dict[str, float] | None) -> str:
     return "n/a" if not p else f"p50 {p['p50']:.0f} us, p99 {p['p99']:.0f} us, max {p['max']:.0f} us"
 
 
-def print_summary(s: RunSummary, realtime: bool, log_bytes_per_tick: float | None = None) -> None:
+def print_summary(s: RunSummary, realtime: bool, log_bytes_per_tick: float | None = None,
+                  preflight: dict[str, Any] | None = None) -> None:
     how = "real time" if realtime else f"simulated time, {s.realtime_factor or 0:.1f}x real time"
     rate = f"{s.rate_hz:.1f} Hz" if s.rate_hz else "n/a"
     print(f"ran {s.ticks} ticks at {rate} (nominal {s.nominal_rate_hz:g} Hz; {how}; {s.wall_s:.1f} s wall)")
     if s.interrupted:
         rest = {True: "reached rest", False: "did NOT reach rest within the timeout", None: ""}[s.stop_reached_rest]
         print(f"interrupted by {s.interrupted}: controlled stop, {rest}")
+    if preflight is not None:
+        print(f"WARNING: {preflight['warning']}" if preflight.get("skipped") else
+              f"pre-flight: control p99 {preflight['control_p99_us']:.0f} us of the {preflight['period_us']:.0f} us "
+              f"period (limit {preflight['share'] * 100:g} %), held")
     print(f"tick compute: {_fmt_us(s.tick_us)}; overruns {s.overruns}"
           + (f" ({s.skipped_periods} periods skipped)" if s.skipped_periods else ""))
+    print(f"control part (read -> write): {_fmt_us(s.control_us)}; bookkeeping (monitor, record, sends): "
+          f"{_fmt_us(s.bookkeeping_us)}")
     if s.cpu_latency is not None:
         print(f"CPU wake-up latency request: {s.cpu_latency}")
     print("stages: " + "; ".join(f"{k} p50 {v['p50']:.0f} / p99 {v['p99']:.0f} us" for k, v in s.stage_us.items()))

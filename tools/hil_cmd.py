@@ -298,6 +298,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lockstep", action="store_true", help="deterministic: simulated time, the actuators step "
                                                            "one control period per command batch (default: real time)")
     p.add_argument("--log", metavar="PATH.rrd", help="record the run")
+    from tether.tools.deploy_cmd import add_preflight_arguments
+
+    add_preflight_arguments(p)
     p.add_argument("--can-log", metavar="PATH.blf", help="log every CAN frame (.blf or .asc, python-can's logger)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--seed", default="0", help="seed of the policy and the faults (default 0)")
@@ -351,7 +354,10 @@ def run_hil(args: argparse.Namespace) -> int:
         check_log_path,
         check_run_length_args,
         cpu_latency_arg,
+        exit_code,
         number,
+        preflight_note,
+        preflight_or_refuse,
         print_summary,
     )
 
@@ -374,6 +380,10 @@ def run_hil(args: argparse.Namespace) -> int:
 
     safety_config = SafetyConfig.from_toml(args.safety_config) if args.safety_config else None
     make_policy(args.policy, robot, rate, seed)  # checks the spec before anything is built
+    share = number(args.preflight_share, "--preflight-share", fraction=True)
+    checked = None if args.lockstep else preflight_or_refuse(
+        robot, args.policy, rate, no_preflight=args.no_preflight, share=share, safety_config=safety_config,
+        seed=seed, quiet=args.json)
     sim = HilSimulator(robot, mm, rate, lockstep=args.lockstep, faults=faults, seed=seed, cpu_latency_us=cpu_latency)
     realtime = not args.lockstep
     sim.start()
@@ -383,7 +393,8 @@ def run_hil(args: argparse.Namespace) -> int:
             robot, mm, rate, args.policy, realtime=realtime, sim=sim, log_path=log_path, can_log=can_log,
             safety_config=safety_config, seed=seed, stale_ticks=stale, policy_budget_s=budget,
             stop_timeout_s=stop_timeout, progress=progress, cpu_latency_us=cpu_latency,
-            run_info={"hil": True, "faults": faults.as_dict(), "lockstep": args.lockstep})
+            run_info={"hil": True, "faults": faults.as_dict(), "lockstep": args.lockstep, "preflight": checked})
+        preflight_note(rec, checked)
         if not args.json:
             buses = ", ".join(f"{b.name} ({b.interface} {b.channel}, {backend.bus_loads[b.name] * 100:.0f} %)"
                               for b in mm.buses.values())
@@ -402,16 +413,13 @@ def run_hil(args: argparse.Namespace) -> int:
     out = summary.as_dict()
     out["can"] = {**backend.stats(), "simulator": sim.stats()}
     out["log_bytes_per_tick"] = rec.log_bytes_per_tick if rec is not None else None
+    out["preflight"] = checked
     if args.json:
         emit_json(out)
     else:
-        print_summary(summary, realtime, out["log_bytes_per_tick"])
+        print_summary(summary, realtime, out["log_bytes_per_tick"], checked)
         print_can(out["can"])
-    if summary.interrupted:
-        return EXIT_INTERRUPTED
-    if summary.violations and any(summary.violations.values()):
-        return EXIT_FAILED
-    return EXIT_OK
+    return exit_code(summary)
 
 
 # ------------------------------------------------------------------------ tether can-sim
