@@ -175,6 +175,7 @@ def throughput_vs_sb3(
         "threads": torch.get_num_threads(),
         "device": device,
         "gemm": gemm.backend(),  # tether's float32 CPU GEMM (SB3 runs torch's own: MKL)
+        "gemm_choice": gemm.choice(),  # what was measured on this machine and why it was chosen
         "tether": {},
         "sb3": {},
         "throughput_ratio_vs_sb3": {},

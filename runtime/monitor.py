@@ -21,11 +21,13 @@ Limits are the ones the safety layer enforces (robot limits with the layer's der
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from tether.robots import Robot
 from tether.robots.twin import Twin
+from tether.runtime.mujoco_backend import SubstepStates
 
 VIOLATION_KINDS = ("position", "velocity", "torque", "torque_rate", "self_collision", "non_finite", "plane",
                    "tcp_speed")
@@ -102,20 +104,21 @@ class _TwinPoints:
             raise ValueError(f"a frame of {frames} has no body in the twin")
         self._jacp = np.zeros((3, twin.model.nv))
 
-    def positions(self, twin: Twin) -> np.ndarray:
-        d = twin.data
+    def positions(self, d: Any) -> np.ndarray:
+        """The points in the world, from MjData ``d``'s body placements."""
         return np.array([d.xpos[b] + d.xmat[b].reshape(3, 3) @ o for b, o in zip(self.body, self.offset, strict=True)])
 
-    def speed(self, twin: Twin, k: int, p: np.ndarray) -> float:
+    def speed(self, twin: Twin, d: Any, k: int, p: np.ndarray) -> float:
         import mujoco
 
-        mujoco.mj_jac(twin.model, twin.data, self._jacp, None, p, self.body[k])
-        return float(np.linalg.norm(self._jacp @ twin.data.qvel))
+        mujoco.mj_jac(twin.model, d, self._jacp, None, p, self.body[k])
+        return float(np.linalg.norm(self._jacp @ d.qvel))
 
 
 @dataclass
 class ViolationMonitor:
-    """Counts guarantee violations; call :meth:`check_command` per tick and :meth:`check_state` per step."""
+    """Counts guarantee violations; call :meth:`check_command` per tick and :meth:`check_states` with
+    the twin's states after every physics step (or :meth:`check_state` after each step)."""
 
     robot: Robot
     q_min: np.ndarray
@@ -131,6 +134,8 @@ class ViolationMonitor:
     cartesian: CartesianLimits = field(default_factory=CartesianLimits)
     _tau_prev: np.ndarray | None = None
     _points: dict[int, tuple[_TwinPoints | None, _TwinPoints | None]] = field(default_factory=dict)
+    _one: dict[int, SubstepStates] = field(default_factory=dict)  # check_state's one-row buffer per twin
+    _scratch: dict[int, Any] = field(default_factory=dict)  # an MjData per twin model for Cartesian checks
 
     @classmethod
     def for_layer(cls, layer: object) -> ViolationMonitor:
@@ -169,31 +174,62 @@ class ViolationMonitor:
         self._tau_prev = tau.copy() if powered else None
 
     def check_state(self, twin: Twin, tick: int) -> None:
-        """The twin after a physics step: positions, velocities, robot-robot contacts."""
-        pos = twin.data.qpos[twin.qpos_adr]
-        vel = twin.data.qvel[twin.dof_adr]
+        """The twin now, after a physics step: :meth:`check_states` of this one state."""
+        one = self._one.get(id(twin))
+        if one is None:
+            one = self._one[id(twin)] = SubstepStates(twin, capacity=1)
+        one.clear()
+        one.keep()
+        self.check_states(one, tick)
+
+    def check_states(self, states: SubstepStates, tick: int) -> None:
+        """The twin after each of its physics steps (``states``' rows): positions, velocities and
+        robot-robot contacts of every row at once, each row counted as a step; then the Cartesian
+        limits row by row."""
+        n = states.n
+        if not n:
+            return
+        twin = states.twin
+        pos = states.qpos[:n, twin.qpos_adr]
+        vel = states.qvel[:n, twin.dof_adr]
         inside = np.minimum(pos - self.q_min, self.q_max - pos)
-        m = float(inside.min())
-        self.margins.position_rad = min(self.margins.position_rad, m)
-        if m < -self.position_tolerance:
-            i = int(np.argmin(inside))
-            self._hit("position", f"tick {tick}: {self.robot.joint_names[i]} at {pos[i]:.4f} outside "
-                      f"[{self.q_min[i]:.4f}, {self.q_max[i]:.4f}]")
-        vf = float(np.min(1.0 - np.abs(vel) / self.v_max))
-        self.margins.velocity_fraction = min(self.margins.velocity_fraction, vf)
-        if vf < -self.velocity_tolerance:
-            i = int(np.argmax(np.abs(vel) / self.v_max))
-            self._hit("velocity", f"tick {tick}: {self.robot.joint_names[i]} at {vel[i]:.3f} rad/s "
-                      f"(v_max {self.v_max[i]:.3f})")
-        contacts = twin.robot_contacts()
-        if contacts:
+        row_min = inside.min(axis=1)
+        self.margins.position_rad = min(self.margins.position_rad, float(row_min.min()))
+        bad = row_min < -self.position_tolerance
+        if bad.any():
+            r = int(np.argmax(bad))
+            i = int(np.argmin(inside[r]))
+            self.counts["position"] += int(bad.sum())
+            self.first.setdefault("position", f"tick {tick}: {self.robot.joint_names[i]} at {pos[r, i]:.4f} outside "
+                                  f"[{self.q_min[i]:.4f}, {self.q_max[i]:.4f}]")
+        frac = np.abs(vel) / self.v_max
+        row_vf = 1.0 - frac.max(axis=1)
+        self.margins.velocity_fraction = min(self.margins.velocity_fraction, float(row_vf.min()))
+        bad = row_vf < -self.velocity_tolerance
+        if bad.any():
+            r = int(np.argmax(bad))
+            i = int(np.argmax(frac[r]))
+            self.counts["velocity"] += int(bad.sum())
+            self.first.setdefault("velocity", f"tick {tick}: {self.robot.joint_names[i]} at {vel[r, i]:.3f} rad/s "
+                                  f"(v_max {self.v_max[i]:.3f})")
+        for _row, contacts in states.contacts:
             a, b, dist = contacts[0]
             self._hit("self_collision", f"tick {tick}: MuJoCo contact {a}~{b} ({dist * 1e3:.1f} mm)")
         if self.cartesian.point_frames or self.cartesian.tcp_frame is not None:
-            self._check_cartesian(twin, tick)
+            import mujoco
 
-    def _check_cartesian(self, twin: Twin, tick: int) -> None:
-        """Safety planes and TCP speed from the twin's bodies (after a physics step)."""
+            d = self._scratch.get(id(twin.model))
+            if d is None:
+                d = self._scratch[id(twin.model)] = mujoco.MjData(twin.model)
+            for r in range(n):  # MuJoCo's own kinematics at each kept state
+                d.qpos[:] = states.qpos[r]
+                d.qvel[:] = states.qvel[r]
+                mujoco.mj_kinematics(twin.model, d)
+                mujoco.mj_comPos(twin.model, d)
+                self._check_cartesian(twin, d, tick)
+
+    def _check_cartesian(self, twin: Twin, d: Any, tick: int) -> None:
+        """Safety planes and TCP speed from MjData ``d`` of the twin's model (its kinematics computed)."""
         c = self.cartesian
         points = self._points.get(id(twin.model))
         if points is None:
@@ -202,13 +238,13 @@ class ViolationMonitor:
                 _TwinPoints(self.robot, twin, (c.tcp_frame,)) if c.tcp_frame is not None else None)
         planes, tcp = points
         if planes is not None:
-            dist = np.einsum("ij,ij->i", planes.positions(twin), c.normals) - c.offsets
+            dist = np.einsum("ij,ij->i", planes.positions(d), c.normals) - c.offsets
             k = int(np.argmin(dist))
             self.margins.plane_distance_m = min(self.margins.plane_distance_m, float(dist[k]))
             if dist[k] < -self.position_tolerance:
                 self._hit("plane", f"tick {tick}: {c.names[k]} {-dist[k] * 1e3:.1f} mm past the plane")
         if tcp is not None and c.tcp_speed_max is not None:
-            speed = tcp.speed(twin, 0, tcp.positions(twin)[0])
+            speed = tcp.speed(twin, d, 0, tcp.positions(d)[0])
             self.margins.tcp_speed_fraction = min(self.margins.tcp_speed_fraction, 1.0 - speed / c.tcp_speed_max)
             if speed > c.tcp_speed_max * (1.0 + self.velocity_tolerance):
                 self._hit("tcp_speed", f"tick {tick}: {c.tcp_frame} at {speed:.3f} m/s "

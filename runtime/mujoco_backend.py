@@ -126,6 +126,38 @@ class Perturbations:
         return {k: v for k, v in asdict(self).items() if v != nominal[k]}
 
 
+class SubstepStates:
+    """The twin's state after each physics substep since the last :meth:`clear`: full ``qpos`` /
+    ``qvel`` rows and the penetrating robot-robot contacts of the rows that had any. The backend
+    keeps them while it steps (copies only); a checker reads them after the write and clears them."""
+
+    def __init__(self, twin: Twin, capacity: int = 8) -> None:
+        self.twin = twin
+        m = twin.model
+        self.qpos = np.zeros((capacity, m.nq))
+        self.qvel = np.zeros((capacity, m.nv))
+        self.contacts: list[tuple[int, list[tuple[str, str, float]]]] = []  # (row, contacts) where any
+        self.n = 0
+
+    def clear(self) -> None:
+        self.n = 0
+        self.contacts.clear()
+
+    def keep(self) -> None:
+        """The twin's state now (after a physics step) as the next row."""
+        n, d = self.n, self.twin.data
+        if n == len(self.qpos):  # an overrun's skipped periods: more substeps than usual
+            self.qpos = np.concatenate([self.qpos, np.zeros_like(self.qpos)])
+            self.qvel = np.concatenate([self.qvel, np.zeros_like(self.qvel)])
+        self.qpos[n] = d.qpos
+        self.qvel[n] = d.qvel
+        if d.ncon:
+            c = self.twin.robot_contacts()
+            if c:
+                self.contacts.append((n, c))
+        self.n = n + 1
+
+
 def _as_slice(index: np.ndarray) -> slice | np.ndarray:
     """``index`` as a basic slice when it is a contiguous ascending run, else itself."""
     idx = np.asarray(index)
@@ -181,8 +213,10 @@ class MujocoTwin(Backend):
         self.substeps = 0
         if control_dt is not None:
             self.set_control_period(control_dt)
-        #: called after every physics substep with the Twin (the loop's violation monitor uses it)
+        #: called after every physics substep with the Twin
         self.on_substep: Callable[[Twin], None] | None = None
+        #: where set, every physics substep's state is kept in it (the violation monitor checks them after the write)
+        self.substep_states: SubstepStates | None = None
         self.brake_engaged = False
         self.applied_torque = np.zeros(robot.nv)  # Nm, what the actuators applied at the last write
         self._fifo: deque[np.ndarray] = deque()
@@ -255,15 +289,8 @@ class MujocoTwin(Backend):
         if bool(brake) != self.brake_engaged:
             self._set_brake(bool(brake))
         self.applied_torque = np.array(applied)
-        m, d = self.model, self.data
         self._ctrl_view[:] = applied
-        cb = self.on_substep
-        if cb is None:
-            mujoco.mj_step(m, d, nstep=self.substeps)
-        else:
-            for _ in range(self.substeps):
-                mujoco.mj_step(m, d)
-                cb(self.twin)
+        self._step(self.substeps)
 
     def reset_state(self, q: np.ndarray, dq: np.ndarray) -> None:
         """Put the started twin at (q, dq) with the brakes released and no command in flight: a new
@@ -282,13 +309,20 @@ class MujocoTwin(Backend):
         command was written)."""
         if self._state != "started" or periods <= 0:
             return
-        m, d, cb = self.model, self.data, self.on_substep
-        d.ctrl[:] = self.applied_torque
-        if cb is None:
-            mujoco.mj_step(m, d, nstep=periods * self.substeps)
-        else:
-            for _ in range(periods * self.substeps):
-                mujoco.mj_step(m, d)
+        self.data.ctrl[:] = self.applied_torque
+        self._step(periods * self.substeps)
+
+    def _step(self, n: int) -> None:
+        """``n`` physics steps with the current ctrl, each kept / reported where asked."""
+        m, d, cb, kept = self.model, self.data, self.on_substep, self.substep_states
+        if cb is None and kept is None:
+            mujoco.mj_step(m, d, nstep=n)
+            return
+        for _ in range(n):
+            mujoco.mj_step(m, d)
+            if kept is not None:
+                kept.keep()
+            if cb is not None:
                 cb(self.twin)
 
     def stop(self) -> None:

@@ -270,25 +270,32 @@ class Bookkeeping:
         self._set_masks: dict[tuple[str, ...], np.ndarray] = {}  # a tuple of active names -> its mask
         self._set_counts: dict[tuple[str, ...], int] = {}  # ... -> ticks it was the active set
         self._last_stop: object = None
+        self._kept: Any = None  # the twin's kept substep states (watch)
 
     def start(self, layer: SafetyLayer) -> None:
         self._last_stop = layer.stop_state
 
     def check(self, tick: ControlTick, k: int) -> None:
-        """The ``monitor`` stage: the written torque, then the twin's hulls (its states after every
-        physics step are checked during the write, see :meth:`watch`)."""
+        """The ``monitor`` stage, after the write: the written torque, the twin's state after every
+        physics step since the last check (kept by the twin while it stepped, see :meth:`watch`),
+        then its hulls."""
         mon = self.monitor
         if tick.written:
             mon.check_command(tick.cmd.tau, k, powered=tick.cmd.report.power)  # type: ignore[union-attr]
+        kept = self._kept
+        if kept is not None:
+            mon.check_states(kept, k)  # type: ignore[union-attr]
+            kept.clear()
         if self.twin is not None:
             mon.check_hulls(self.twin.state()[0], k)  # type: ignore[union-attr]
 
     def watch(self, tick: ControlTick) -> None:
-        """Let the monitor see every physics substep of a backend that has them (the MuJoCo twin),
-        named by the running tick's index."""
-        mon = self.monitor
-        if mon is not None and hasattr(tick.backend, "on_substep"):
-            tick.backend.on_substep = lambda tw: mon.check_state(tw, tick.k)  # type: ignore[attr-defined]
+        """Have a backend with physics substeps (the MuJoCo twin) keep each substep's state for the
+        monitor, which checks them all after the write (not during it: the write is the robot's)."""
+        from .mujoco_backend import SubstepStates
+
+        if self.monitor is not None and hasattr(tick.backend, "substep_states"):
+            self._kept = tick.backend.substep_states = SubstepStates(tick.backend.twin)  # type: ignore[attr-defined]
 
     def record(self, tick: ControlTick, k: int, stage_us: tuple[float, ...]) -> None:
         """The ``record`` stage: a new stop, the active constraints, the recorder's row."""

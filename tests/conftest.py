@@ -9,6 +9,12 @@ import pytest
 
 # The project's own use of Rerun never sends analytics, tests included.
 os.environ.setdefault("RERUN_ANALYTICS", "0")
+# The GEMM measured at first use is cached in a file of this session, never the user's cache (the
+# processes the tests start inherit it)
+if "TETHER_GEMM_CACHE" not in os.environ:
+    import tempfile
+
+    os.environ["TETHER_GEMM_CACHE"] = os.path.join(tempfile.mkdtemp(prefix="tether-test-cache-"), "gemm.json")
 
 from tether.robots import SUPPORTED  # noqa: E402,F401
 

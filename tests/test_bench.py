@@ -40,6 +40,10 @@ def test_bench_train_throughput_json() -> None:
     d = bench("train", "--quick", "--parts", "throughput", "--threads", "1")
     tp = d["throughput"]
     assert tp["gemm"] == gemm.backend() and tp["steps"] == 200 and tp["threads"] == 1
+    c = tp["gemm_choice"]  # what was measured and chosen (auto), or who chose (TETHER_GEMM)
+    assert c["backend"] == tp["gemm"] and c["source"] in ("measured", "cache", "TETHER_GEMM", "set_backend")
+    if c["requested"] == "auto":
+        assert c["backend"] == gemm._pick(c["measured_us"])
     for algo in ("td3", "sac"):
         assert d["throughput_ratio_vs_sb3"][algo] == tp["throughput_ratio_vs_sb3"][algo] > 0
         assert tp["tether"][algo] > 0 and tp["sb3"][algo] > 0 and tp["chunk_ratio_median"][algo] > 0
@@ -74,7 +78,18 @@ def test_bench_loop_json() -> None:
     assert d["logging_overhead_fraction_runs"] == pytest.approx(pairs)
     assert d["logging_overhead_fraction"] == pytest.approx(float(np.median(pairs)))
     assert set(d["goals"]) == {"tick_p99_us", "overrun_fraction", "simulated_realtime_factor",
-                               "logging_overhead_fraction"}
+                               "logging_overhead_fraction", "tick_over_floor_p50", "tick_over_floor_p99"}
+    # the floor's parts, measured in the same run; the tick over it; the control / bookkeeping split
+    for mode in ("realtime", "simulated"):
+        x = d[mode]
+        f = x["floor"]
+        assert set(f["parts_us"]) == {"physics", "pinocchio", "policy", "qp"} and f["ticks"] > 0
+        assert all(f["parts_us"][p]["p50"] > 0 for p in ("physics", "pinocchio", "policy"))
+        assert 0.0 <= f["active_fraction"] <= 1.0
+        for p in ("p50", "p99"):
+            assert x["tick_over_floor"][p] == pytest.approx(x["tick_us"][p] / f["floor_us"][p])
+            assert x["control_over_floor"][p] == pytest.approx(x["control_us"][p] / f["floor_us"][p])
+        assert x["control_us"]["p50"] <= x["tick_us"]["p50"] and x["bookkeeping_us"]["p50"] >= 0.0
     # the empty-tick loop on the same clock, next to the real-time runs, spinning for their median tick
     b = d["realtime"]["machine_baseline"]
     assert b["busy_us"] == pytest.approx(d["realtime"]["without_logging"]["tick_us"]["p50"])

@@ -131,7 +131,9 @@ def test_ctrl_c_stops_the_robot_and_leaves_a_complete_recording(tmp_path, clock)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     # simulated: sweeps at full speed, so the stop brakes a fast arm; real time: the signal path and
     # the recording's completeness on the wall clock (hold: late ticks on a loaded machine stay benign)
-    policy, realtime = ("hold", ["--realtime"]) if clock == "realtime" else ("sine", [])
+    # (a loaded machine's pre-flight refusal or sustained overruns would end it first: tests/test_preflight.py)
+    policy, realtime = (("hold", ["--realtime", "--no-preflight", "--overrun-stop", "off"]) if clock == "realtime"
+                        else ("sine", []))
     proc = subprocess.Popen([sys.executable, "-m", "tether.tools.cli", "deploy", "--robot", "panda", "--policy",
                              policy, "--rate", "250", "--duration", "60", *realtime, "--log", str(log)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
@@ -221,7 +223,7 @@ def test_fuzz_with_operator_stops(capsys) -> None:
 def test_realtime_deploy_says_whether_it_holds_the_cpu_latency_request(tmp_path, monkeypatch, capsys) -> None:
     monkeypatch.chdir(tmp_path)
     base = ["deploy", "--robot", "double_pendulum", "--policy", "hold", "--rate", "250", "--duration", "0.2",
-            "--realtime", "--no-log"]
+            "--realtime", "--no-log", "--no-preflight", "--overrun-stop", "off"]  # not what is tested here
     assert tether(*base) == 0
     out = capsys.readouterr().out
     assert "CPU wake-up latency request: held: CPU wake-up latency <= 0 us" in out or \

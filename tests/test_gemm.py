@@ -4,6 +4,7 @@ backend is explicit and checked, and a seeded run is reproducible on either back
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -171,8 +172,10 @@ def test_backend_choice_is_explicit_and_checked(onednn: None) -> None:
     assert not gemm.uses_onednn(torch.zeros(8, 256), 256, 256)
     assert not gemm.uses_onednn(torch.zeros(80, 256), 256, 1)
     assert not gemm.uses_onednn(torch.zeros(80, 128), 128, 128)
-    vendor = gemm._cpu_vendor().lower()
-    assert gemm.set_backend("auto") == ("torch" if "intel" in vendor else "onednn")
+    chosen = gemm.set_backend("auto")  # measured (or read from this session's cache): the faster one
+    c = gemm.choice()
+    assert c["requested"] == "auto" and c["source"] in ("measured", "cache") and chosen == c["backend"]
+    assert chosen == gemm._pick(c["measured_us"])
 
 
 @pytest.mark.parametrize(("value", "expect"), [("torch", "torch"), (" OneDNN ", "onednn")])
@@ -199,3 +202,42 @@ def test_second_derivative_is_refused_not_wrong(onednn: None) -> None:
     (g,) = torch.autograd.grad(net(x).square().sum(), [x], create_graph=True)
     with pytest.raises(RuntimeError, match="once_differentiable|not differentiable|double backward"):
         g.sum().backward()
+
+
+def _auto_in_a_process(env: dict[str, str]) -> dict:
+    code = "import json; from tether.policies.agents import gemm; print(json.dumps(gemm.choice()))"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    return json.loads(out.stdout)
+
+
+def test_auto_is_measured_once_then_read_from_the_cache(tmp_path) -> None:
+    """The first process on this machine measures both GEMMs and keeps the faster (oneDNN only when it
+    is MIN_GAIN faster) in $XDG_CACHE_HOME/tether/gemm.json; the next one reads it. A cache for another
+    machine (CPU, torch, threads) or a damaged file is measured again, never trusted or raised."""
+    env = {k: v for k, v in os.environ.items() if k not in ("TETHER_GEMM", "TETHER_GEMM_CACHE", "TETHER_CACHE_DIR")}
+    env["XDG_CACHE_HOME"] = str(tmp_path / "xdg")
+    path = tmp_path / "xdg" / "tether" / "gemm.json"
+    first = _auto_in_a_process(env)
+    assert first["source"] == "measured" and first["cache"] == str(path) and path.is_file()
+    m = first["measured_us"]
+    assert m["torch_us"] > 0 and ("onednn_us" in m) == (gemm._LINEAR_POINTWISE is not None)
+    assert first["backend"] == gemm._pick(m) == json.loads(path.read_text())["backend"]
+    assert first["backend"] == ("onednn" if m["onednn_us"] < (1 - gemm.MIN_GAIN) * m["torch_us"] else "torch")
+    second = _auto_in_a_process(env)
+    assert second["source"] == "cache" and second["backend"] == first["backend"] and second["measured_us"] == m
+    stale = json.loads(path.read_text())
+    stale["key"]["torch"] = "0.0.1"
+    path.write_text(json.dumps(stale))
+    assert _auto_in_a_process(env)["source"] == "measured"
+    path.write_text("{not json")
+    again = _auto_in_a_process(env)
+    assert again["source"] == "measured" and json.loads(path.read_text())["key"] == first["key"]
+
+
+def test_tether_gemm_overrides_the_measurement_and_writes_nothing(tmp_path) -> None:
+    env = {**os.environ, "TETHER_GEMM": "torch", "XDG_CACHE_HOME": str(tmp_path)}
+    env.pop("TETHER_GEMM_CACHE", None)
+    env.pop("TETHER_CACHE_DIR", None)
+    c = _auto_in_a_process(env)
+    assert c == {"backend": "torch", "requested": "torch", "source": "TETHER_GEMM"}
+    assert not list(tmp_path.rglob("*"))

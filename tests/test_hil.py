@@ -300,7 +300,7 @@ def test_hil_in_real_time(tmp_path) -> None:
         "invalid_command", "invalid_state", "watchdog", "infeasible", "outside_safe_set", "fault", "user")))
     code, out, err = tether("hil", "--robot", "double_pendulum", "--policy", "hold", "--rate", "250", "--duration",
                             "0.6", "--stale-ticks", "1000", "--policy-budget", "0.004", "--safety-config", str(cfg),
-                            "--json")
+                            "--no-preflight", "--overrun-stop", "off", "--json")
     assert code == 0, err
     run = json.loads(out)
     c = run["can"]
@@ -351,7 +351,8 @@ def test_deploy_drives_can_sim(tmp_path) -> None:
     time.sleep(0.5)
     code, out, err = tether("deploy", "--robot", "double_pendulum", "--backend", "can", "--motors", "double_pendulum",
                             "--channel", channel, "--policy", "hold", "--rate", "250", "--duration", "0.5",
-                            "--stale-ticks", "1000", "--policy-budget", "0.004", "--no-log", "--json")
+                            "--stale-ticks", "1000", "--policy-budget", "0.004", "--no-log", "--json",
+                            "--no-preflight", "--overrun-stop", "off")
     t.join(timeout=15)
     assert code == 0, err
     run = json.loads(out)

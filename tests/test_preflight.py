@@ -19,7 +19,7 @@ from tether.policies import builtin
 from tether.runtime.loop import ControlLoop, OverrunGuard, RealTimeClock
 from tether.runtime.mujoco_backend import MujocoTwin
 from tether.runtime.policy import Observation, Policy
-from tether.runtime.preflight import candidate_rates, preflight
+from tether.runtime.preflight import PreflightRefused, candidate_rates, preflight
 from tether.runtime.recording import read_recording
 from tether.safety import SafetyLayer
 from tether.tools.cli import main
@@ -59,8 +59,16 @@ def slow_policy_spec(monkeypatch):
     return "sleepy"
 
 
-def _suggested(err: str) -> float:
-    return float(err.split("this machine holds --rate ")[1].split()[0])
+def _check_suggestion(line: str, share: float = 0.5) -> None:
+    """The refusal names the rate the machine holds: one the twin's 1 ms physics step divides whose
+    period fits the sleep in the share; or, on a machine so loaded that even the sleep takes longer
+    than the share of the slowest period, says that no rate down to 100 Hz is held."""
+    if "this machine holds no rate down to 100 Hz" in line:
+        p99 = float(line.split("control part takes p99 ")[1].split()[0])
+        assert p99 > share * 1e4  # (what the measurement saw: more than half of 10 ms)
+        return
+    rate = float(line.split("this machine holds --rate ")[1].split()[0])
+    assert rate in candidate_rates(0.001) and rate < 1000 and share / rate >= SLEEP_S
 
 
 def test_a_rate_the_machine_cannot_hold_is_refused_before_anything_moves(tmp_path, capsys, slow_policy_spec) -> None:
@@ -72,10 +80,7 @@ def test_a_rate_the_machine_cannot_hold_is_refused_before_anything_moves(tmp_pat
     line = [x for x in err.splitlines() if "pre-flight: at 1000 Hz" in x]
     assert len(line) == 1 and "most of it in the policy stage" in line[0] and "--no-preflight" in line[0]
     assert "Traceback" not in err
-    rate = _suggested(line[0])
-    # the suggestion is a rate the twin's 1 ms physics step divides, and its period fits the sleep
-    # in the 50 % share
-    assert rate in candidate_rates(0.001) and rate < 1000 and 0.5 / rate >= SLEEP_S
+    _check_suggestion(line[0])
     assert not log.exists()  # nothing written (and nothing was built to move)
 
 
@@ -87,19 +92,54 @@ def test_a_refused_can_run_sends_no_frame(capsys, slow_policy_spec) -> None:
                      "--channel", channel, "--policy", slow_policy_spec, "--rate", "1000", "--duration", "1",
                      "--no-log"])
         err = capsys.readouterr().err
-        assert code == 2 and "pre-flight: at 1000 Hz" in err and "this machine holds --rate" in err
+        line = [x for x in err.splitlines() if "pre-flight: at 1000 Hz" in x]
+        assert code == 2 and len(line) == 1
+        _check_suggestion(line[0])
         assert listener.recv(timeout=0.2) is None  # not a frame: no motor was enabled
     finally:
         listener.shutdown()
 
 
-def test_the_preflight_passes_a_rate_the_sleep_fits_and_reports_its_figures(panda) -> None:
-    rate = 100.0  # 1.5 ms of a 10 ms period
-    result = preflight(panda, SleepyHold(panda, rate, SLEEP_S), rate, seconds=0.5).check()
+def test_the_preflight_reports_what_it_measured(panda) -> None:
+    rate = 100.0
+    result = preflight(panda, SleepyHold(panda, rate, SLEEP_S), rate, seconds=0.5)
     d = result.as_dict()
-    assert d["ok"] and d["ticks"] == 50 and d["control_p99_us"] >= SLEEP_S * 1e6
+    assert d["ticks"] == 50 and d["control_p99_us"] >= SLEEP_S * 1e6 and d["period_us"] == pytest.approx(1e4)
     assert d["costliest_stage"] == "policy" and d["stage_p99_us"]["policy"] >= SLEEP_S * 1e6
-    assert d["max_rate_hz"] is not None and 0.5 / d["max_rate_hz"] >= SLEEP_S
+    assert d["ok"] == (d["control_p99_us"] <= 0.5 * 1e4)
+
+
+def _summary(stage_us: list[list[float]]):
+    """A RunSummary of a simulated run whose ticks took these control-stage times (us)."""
+    from tether.runtime.loop import RunSummary
+    from tether.runtime.tick import stages
+
+    ns = np.array([[*row, 1.0] for row in stage_us]) * 1e3  # + the record stage
+    return RunSummary(ticks=len(ns), rate_hz=None, overruns=0, tick_us=None, stage_us={}, interventions={},
+                      stops=[], violations=None, log=None, tick_stage_ns=ns.astype(np.int64), stages=stages(False))
+
+
+def test_the_suggested_rate_is_the_highest_whose_estimate_fits_the_share() -> None:
+    """The arithmetic on given stage times (no timing): p99 of read + policy + safety, plus the write
+    (scaled with the period where it steps one period of physics)."""
+    from tether.runtime.preflight import assess
+
+    rows = [[10.0, 300.0, 100.0, 100.0]] * 99 + [[10.0, 900.0, 100.0, 100.0]] * 2  # p99 control 1110 us
+    r = assess(_summary(rows), 1000.0, candidates=candidate_rates(0.001))
+    assert not r.ok and r.costliest_stage == "policy" and r.control_p99_us == pytest.approx(1110.0)
+    assert r.max_rate_hz == 250.0  # 500 Hz: 1.11 ms > 1 ms; 250 Hz: 1.11 ms <= 2 ms
+    # the write steps 4x the physics at 250 Hz: 1010 + 400 us <= 2 ms still
+    r = assess(_summary(rows), 1000.0, candidates=candidate_rates(0.001), write_scales_with_period=True)
+    assert r.max_rate_hz == 250.0
+    slow_write = [[10.0, 100.0, 100.0, 700.0]] * 100  # physics 700 us per 1 ms period: 2.8 ms at 250 Hz
+    r = assess(_summary(slow_write), 1000.0, candidates=candidate_rates(0.001), write_scales_with_period=True)
+    assert r.costliest_stage == "write" and r.max_rate_hz is None  # slower rates step more physics
+    assert "this machine holds no rate down to 100 Hz" in r.message()
+    r = assess(_summary(slow_write), 1000.0, candidates=candidate_rates(0.001))
+    assert r.max_rate_hz == 500.0  # a bus exchange does not grow with the period
+    assert "this machine holds --rate 500" in r.message() and "most of it in the write stage" in r.message()
+    with pytest.raises(PreflightRefused):
+        r.check()
 
 
 def test_no_preflight_runs_with_a_warning_in_the_summary_and_the_recording(tmp_path, capsys) -> None:

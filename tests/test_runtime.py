@@ -164,7 +164,8 @@ def test_policy_raising_mid_run_is_a_logged_stop(panda, tmp_path) -> None:
     summary = loop.run(ticks=400)
     assert summary.ticks == 400  # the loop went on
     cat = loop.layer.config.stop_category["invalid_command"]
-    assert summary.stops == [{"category": cat, "reason": "policy raised RuntimeError('boom')", "tick": 100}]
+    assert summary.stops == [{"category": cat, "cause": "invalid_command",
+                              "reason": "policy raised RuntimeError('boom')", "tick": 100}]
     assert summary.policy_errors == 1 and not any(summary.violations.values())
     data = read_recording(path)
     assert [(s.category, s.reason, s.tick) for s in data.stops] == [(cat, "policy raised RuntimeError('boom')", 100)]
@@ -250,7 +251,7 @@ def test_a_stop_asked_for_during_warm_up_is_not_lost(panda) -> None:
     loop = make_run(panda, InterruptsWarmUp(), monitor=False, stop_timeout_s=1.0)
     summary = loop.run(duration_s=5.0)
     assert summary.interrupted == "SIGINT" and summary.ticks < 5.0 * RATE
-    assert summary.stops[0] == {"category": loop.layer.config.stop_category["user"],
+    assert summary.stops[0] == {"category": loop.layer.config.stop_category["user"], "cause": "user",
                                 "reason": "interrupted by SIGINT", "tick": 0}
 
 
@@ -457,7 +458,7 @@ def test_a_realtime_run_holds_the_cpu_latency_request_only_while_it_runs(robot_f
 
     robot = robot_factory("double_pendulum")
     before = current_latency_us()
-    loop, _ = make_loop(robot, "hold", 250.0, realtime=True, log_path=None, monitor=False)
+    loop, _ = make_loop(robot, "hold", 250.0, realtime=True, log_path=None, monitor=False, overrun_guard=None)
     inner, seen = loop.policy, []
 
     class Probe:

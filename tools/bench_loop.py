@@ -20,6 +20,16 @@ with logging, so that machine load affects both sides alike.
   from this machine (a shared VM deschedules a vCPU for up to ~10 ms). Tether's overrun fraction
   is judged against the goal; the baseline says how much of it the machine alone accounts for.
 
+- ``floor``: the work any implementation of the tick must do, measured in the same run on the
+  states of a simulated run of the same configuration: the physics substeps of one period
+  (``mj_step``), the Pinocchio terms the layer needs (M^-1, the bias forces h(q, dq), the hull
+  distances of the checked pairs), the policy's forward pass and, on ticks where a constraint was
+  active, one dense QP of the layer's size (daqp through tether.safety.qp: the box and one row per
+  joint). ``tick_over_floor``: tick p50 / floor p50 and tick p99 / floor p99 (each run with logging);
+  ``control_over_floor``: the same for the control part alone.
+- ``control_us`` / ``bookkeeping_us``: each tick split into its control part (read -> policy ->
+  safety -> write) and its bookkeeping (monitor, record, and the slack's sends and progress).
+
 Goals (reported, not asserted; for Panda on a 2-core machine): tick p99 <= 300 us
 and overruns <= 0.1 % in real time at 1 kHz, simulated >= 20x real time at 500 Hz, logging <= 10 %.
 """
@@ -35,7 +45,9 @@ from typing import Any, NamedTuple
 import numpy as np
 
 GOALS = {"tick_p99_us": 300.0, "overrun_fraction": 0.001, "simulated_realtime_factor": 20.0,
-         "logging_overhead_fraction": 0.10}
+         "logging_overhead_fraction": 0.10, "tick_over_floor_p50": 1.5, "tick_over_floor_p99": 2.5}
+#: simulated ticks whose states the floor is measured on
+FLOOR_TICKS = 2000
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -58,7 +70,8 @@ def _one(robot: Any, policy: str, rate: float, seconds: float, realtime: bool, l
     from tether.tools.deploy_cmd import make_loop
 
     log = tmp / f"bench-{'rt' if realtime else 'sim'}-{int(logging)}.rrd" if logging else None
-    loop, _ = make_loop(robot, policy, rate, realtime=realtime, log_path=log, monitor=False)
+    # the bench counts overruns: a sustained run of them must not end the measured run
+    loop, _ = make_loop(robot, policy, rate, realtime=realtime, log_path=log, monitor=False, overrun_guard=None)
     t0 = time.perf_counter()
     s = loop.run(duration_s=seconds)
     wall = time.perf_counter() - t0
@@ -76,7 +89,73 @@ def _one(robot: Any, policy: str, rate: float, seconds: float, realtime: bool, l
         "_mean": s.mean_us,
         "cpu_latency": s.cpu_latency,
         "log_bytes": log.stat().st_size if log is not None and log.exists() else None,
+        "control_us": s.control_us,
+        "bookkeeping_us": s.bookkeeping_us,
     }
+
+
+def floor(robot: Any, policy_spec: str, rate_hz: float, ticks: int = FLOOR_TICKS) -> dict[str, Any]:
+    """The floor's parts (see the module doc), each timed on the states of ``ticks`` simulated ticks
+    of the configuration; per-tick sums give the floor's p50/p99 (us)."""
+    import mujoco
+    import pinocchio as pin
+
+    from tether.runtime.loop import _percentiles_us
+    from tether.runtime.policy import Observation
+    from tether.runtime.tick import ControlTick
+    from tether.safety import qp
+    from tether.tools.deploy_cmd import make_loop
+
+    loop, _ = make_loop(robot, policy_spec, rate_hz, monitor=False, overrun_guard=None)
+    backend, layer = loop.backend, loop.layer
+    backend.start()
+    tick = ControlTick(backend, loop.policy, layer)
+    states = []
+    for k in range(ticks):
+        cmd = tick.run(k, k / rate_hz)
+        st = tick.state
+        states.append((st.q.copy(), st.dq.copy(), st.tau_measured.copy(), cmd.tau.copy(), bool(cmd.report.active)))
+    backend.stop()
+    pc = time.perf_counter_ns
+    nv, n = robot.nv, len(states)
+    parts = {p: np.zeros(n) for p in ("physics", "pinocchio", "policy", "qp")}
+    # physics: one period of substeps from each visited state with its torque, on a fresh twin
+    twin = robot.twin(timestep=backend.physics_dt)
+    m, d = twin.model, twin.data
+    model, data = robot.model, robot.model.createData()
+    col = robot.collision
+    policy = loop.policy
+    policy.reset()
+    sense = np.zeros(2 * nv, dtype=np.int32)
+    for i, (q, dq, tau_m, tau, active) in enumerate(states):
+        twin.set_state(q, dq)
+        d.ctrl[:] = tau
+        t0 = pc()
+        mujoco.mj_step(m, d, nstep=backend.substeps)
+        t1 = pc()
+        minv = pin.computeMinverse(model, data, q)
+        h = pin.nonLinearEffects(model, data, q, dq)
+        if col.pairs:
+            col.compute(q)
+        t2 = pc()
+        policy.act(Observation(q, dq, tau_m, i / rate_hz, i, robot))
+        t3 = pc()
+        parts["physics"][i] = (t1 - t0) * 1e-3
+        parts["pinocchio"][i] = (t2 - t1) * 1e-3
+        parts["policy"][i] = (t3 - t2) * 1e-3
+        if active:  # one QP: the command's minimal change under the box and one row per joint
+            minv = np.ascontiguousarray(np.triu(minv) + np.triu(minv, 1).T)
+            H = np.ascontiguousarray(np.linalg.inv(minv))
+            qdd = minv @ (tau - h)
+            bu = np.concatenate([layer.tau_max, qdd - 0.1 * np.abs(qdd) - 1e-3])  # every row binds a little
+            bl = np.concatenate([-layer.tau_max, qdd - 10.0 * np.abs(qdd) - 10.0])
+            f = -(H @ tau)
+            t4 = pc()
+            qp.solve(H, f, minv, bu, bl, sense)
+            parts["qp"][i] = (pc() - t4) * 1e-3
+    total = sum(parts.values())
+    return {"ticks": n, "active_fraction": float(np.mean([s[4] for s in states])),
+            "floor_us": _percentiles_us(total), "parts_us": {k: _percentiles_us(v) for k, v in parts.items()}}
 
 
 class _EmptyLoop(NamedTuple):
@@ -157,6 +236,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             for logging in ((False, True) if i % 2 == 0 else (True, False)):  # a linear drift cancels out
                 (ons if logging else offs).append(_one(robot, args.policy, args.sim_rate, args.seconds, False,
                                                        logging, tmp))
+    # the floor on the same machine, right after the runs, at each run's rate
+    floors = {"realtime": floor(robot, args.policy, args.rate)}
+    floors["simulated"] = floor(robot, args.policy, args.sim_rate) if args.sim_rate != args.rate else floors["realtime"]
     m_on, m_off = rt_on.pop("_mean"), rt_off.pop("_mean")
     for x in offs + ons:
         x.pop("_mean")
@@ -181,6 +263,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     simulated = {**sim_on, "without_logging": {k: sim_off[k] for k in ("tick_us", "overrun_fraction",
                                                                          "realtime_factor", "realtime_factor_runs",
                                                                          "stops")}}
+    for key, x in (("realtime", realtime), ("simulated", simulated)):
+        f = floors[key]["floor_us"]
+        x["floor"] = floors[key]
+        x["tick_over_floor"] = {"p50": x["tick_us"]["p50"] / f["p50"], "p99": x["tick_us"]["p99"] / f["p99"]}
+        x["control_over_floor"] = {"p50": x["control_us"]["p50"] / f["p50"], "p99": x["control_us"]["p99"] / f["p99"]}
     goals = {
         "tick_p99_us": {"goal": f"<= {GOALS['tick_p99_us']:g}", "value": rt_on["tick_us"]["p99"],
                         "met": rt_on["tick_us"]["p99"] <= GOALS["tick_p99_us"]},
@@ -194,6 +281,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "logging_overhead_fraction": {"goal": f"<= {GOALS['logging_overhead_fraction']:g}", "value": throughput,
                                       "met": throughput <= GOALS["logging_overhead_fraction"]},
     }
+    for p in ("p50", "p99"):
+        v = simulated["tick_over_floor"][p]
+        goals[f"tick_over_floor_{p}"] = {"goal": f"<= {GOALS['tick_over_floor_' + p]:g} (simulated, logging)",
+                                         "value": v, "met": v <= GOALS["tick_over_floor_" + p],
+                                         "realtime": realtime["tick_over_floor"][p]}
     return {
         "benchmark": "loop", "robot": robot.name, "policy": args.policy, "seconds": args.seconds,
         "realtime": realtime, "simulated": simulated,
@@ -215,6 +307,13 @@ def print_human(r: dict[str, Any]) -> None:
         x = r[key]
         print(line(f"{key} {x['rate_hz']:g} Hz, logging", x))
         print(line(f"{key} {x['rate_hz']:g} Hz, no logging", x["without_logging"]))
+    for key in ("realtime", "simulated"):
+        x = r[key]
+        f = x["floor"]["floor_us"]
+        print(f"{key}: control part p50 {x['control_us']['p50']:.0f} p99 {x['control_us']['p99']:.0f} us, bookkeeping "
+              f"p50 {x['bookkeeping_us']['p50']:.0f} p99 {x['bookkeeping_us']['p99']:.0f} us; floor p50 {f['p50']:.0f} "
+              f"p99 {f['p99']:.0f} us; tick over floor p50 {x['tick_over_floor']['p50']:.2f}x "
+              f"p99 {x['tick_over_floor']['p99']:.2f}x")
     b = r["realtime"]["machine_baseline"]
     if b["ticks"]:
         print(f"{'machine baseline (empty tick)':<26} busy {b['busy_us']:6.0f} us per tick, wake-up late p99 "

@@ -100,12 +100,19 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
+def _gemm_why(tp: dict[str, Any]) -> str:
+    c = tp.get("gemm_choice", {})
+    m = c.get("measured_us")
+    figures = ", ".join(f"{k[:-3]} {v:.0f} us" for k, v in m.items()) if m else ""
+    return f"{c.get('source', '?')}" + (f": {figures} per 256-wide layer pass" if figures else "")
+
+
 def print_human(r: dict[str, Any]) -> None:
     if "throughput_ratio_vs_sb3" in r:
         tp = r["throughput_ratio_vs_sb3"]
         print("throughput vs SB3 (env steps/s with one update per step, same hyperparameters): "
               + ", ".join(f"{a.upper()} {v:.2f}x" for a, v in tp.items())
-              + f"  (goal >= 1.5x; tether's GEMM: {r['throughput']['gemm']})")
+              + f"  (goal >= 1.5x; tether's GEMM: {r['throughput']['gemm']}, {_gemm_why(r['throughput'])})")
     if "halfcheetah" in r:
         hc = r["halfcheetah"]
         for a in ("td3", "sac"):

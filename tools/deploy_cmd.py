@@ -98,6 +98,24 @@ def add_preflight_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preflight-share", default="0.5", metavar="FRACTION",
                    help="real time: refuse a rate whose control part (read -> policy -> safety -> write) takes more "
                         "than this share of the period at p99 in a 1 s simulated pre-flight (default 0.5)")
+    p.add_argument("--overrun-stop", default="1,3", metavar="PERCENT,N|off",
+                   help="real time: stop (category 2, cause overrun) when more than PERCENT %% of the ticks of any "
+                        "1 s overrun, or N in a row (default 1,3; off: only count them)")
+
+
+def overrun_guard_arg(value: str | None, rate_hz: float) -> Any:
+    """``--overrun-stop``: an OverrunGuard at ``rate_hz``, or None for ``off``."""
+    from tether.runtime.loop import OverrunGuard
+
+    text = (value or "1,3").strip().lower()
+    if text == "off":
+        return None
+    parts = text.split(",")
+    if len(parts) != 2:
+        raise CommandError(f"--overrun-stop {value!r}: expected PERCENT,N (e.g. 1,3) or off")
+    pct = number(parts[0], "--overrun-stop PERCENT", nonneg=True, maximum=99)
+    n = number(parts[1], "--overrun-stop N", positive=True, integer=True, maximum=10**6)
+    return OverrunGuard(rate_hz, max_fraction=pct / 100.0, max_consecutive=n)  # type: ignore[operator, arg-type]
 
 
 PREFLIGHT_SKIPPED_WARNING = "pre-flight skipped (--no-preflight): nothing checked that this machine holds the rate"
@@ -271,7 +289,7 @@ def make_loop(robot: Robot, policy_spec: str, rate_hz: float, *, realtime: bool 
               perturbations: Perturbations | None = None, monitor: bool = True, spawn: bool = False,
               connect_url: str | None = None, policy_budget_s: float | None = None, stop_timeout_s: float = 5.0,
               progress: Any = None, run_info: dict[str, Any] | None = None, cpu_latency_us: int | None = 0,
-              log_robot: bool = True) -> tuple[ControlLoop, Recorder | None]:
+              log_robot: bool = True, overrun_guard: Any = "default") -> tuple[ControlLoop, Recorder | None]:
     """The loop of one deploy on the MuJoCo twin (also used by `tether bench loop`)."""
     from tether.policies.builtin import make_policy
     from tether.runtime.loop import ControlLoop, RealTimeClock, SimulatedClock, make_recorder_stages
@@ -305,7 +323,8 @@ def make_loop(robot: Robot, policy_spec: str, rate_hz: float, *, realtime: bool 
     clock = (RealTimeClock(rate_hz, spin_s=period, cpu_latency_us=cpu_latency_us) if realtime
              else SimulatedClock(rate_hz))
     loop = ControlLoop(backend, policy, layer, rate_hz, recorder=rec, monitor=mon, clock=clock,
-                       policy_budget_s=policy_budget_s, stop_timeout_s=stop_timeout_s, progress=progress)
+                       policy_budget_s=policy_budget_s, stop_timeout_s=stop_timeout_s, progress=progress,
+                       overrun_guard=overrun_guard)
     return loop, rec
 
 
@@ -336,6 +355,7 @@ def run_deploy(args: argparse.Namespace) -> int:
     check_run_length_args(duration, stop_timeout, rate)
     cpu_latency = cpu_latency_arg(args.cpu_latency_us)
     share = number(args.preflight_share, "--preflight-share", fraction=True)
+    guard = overrun_guard_arg(args.overrun_stop, rate)
     perturbations = perturbations_from_args(args)
     if args.no_log and args.log:
         raise CommandError("--log and --no-log contradict each other")
@@ -377,7 +397,7 @@ def run_deploy(args: argparse.Namespace) -> int:
                               safety_config=safety_config, seed=seed, physics_dt=physics_dt,
                               perturbations=perturbations, spawn=args.spawn, connect_url=args.connect,
                               policy_budget_s=budget, stop_timeout_s=stop_timeout, progress=progress,
-                              cpu_latency_us=cpu_latency,
+                              cpu_latency_us=cpu_latency, overrun_guard=guard,
                               run_info={"preflight": checked} if checked is not None else None)
         preflight_note(rec, checked)
         if not args.json:
@@ -441,6 +461,7 @@ def run_deploy_can(args: argparse.Namespace) -> int:
     stop_timeout = number(args.stop_timeout, "--stop-timeout", positive=True)
     check_run_length_args(duration, stop_timeout, rate)
     share = number(args.preflight_share, "--preflight-share", fraction=True)
+    guard = overrun_guard_arg(args.overrun_stop, rate)
     stale = number(args.stale_ticks, "--stale-ticks", positive=True, integer=True)
     if args.no_log and args.log:
         raise CommandError("--log and --no-log contradict each other")
@@ -464,7 +485,7 @@ def run_deploy_can(args: argparse.Namespace) -> int:
     loop, backend, rec = hil_cmd.build_can_loop(
         robot, mm, rate, args.policy, realtime=True, log_path=log_path, can_log=can_log, safety_config=safety_config,
         seed=seed, stale_ticks=stale, policy_budget_s=budget, stop_timeout_s=stop_timeout, progress=progress,
-        cpu_latency_us=cpu_latency, run_info={"preflight": checked})
+        cpu_latency_us=cpu_latency, run_info={"preflight": checked}, overrun_guard=guard)
     preflight_note(rec, checked)
     try:
         if not args.json:

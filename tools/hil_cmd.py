@@ -192,7 +192,8 @@ def build_can_loop(robot: Robot, mm: MotorMap, rate_hz: float, policy_spec: str,
                    policy_budget_s: float | None = None, stop_timeout_s: float = 5.0, stop_at_end: bool = True,
                    progress: Callable[[Any], None] | None = None, monitor: bool = True,
                    run_info: dict[str, Any] | None = None,
-                   cpu_latency_us: int | None = 0) -> tuple[ControlLoop, CanBackend, Recorder | None]:
+                   cpu_latency_us: int | None = 0,
+                   overrun_guard: Any = "default") -> tuple[ControlLoop, CanBackend, Recorder | None]:
     """Start a CanBackend (start-up refusal -> CommandError, nothing enabled or recorded), then the
     safety layer with the motors' torque limits, the monitor (on the simulator's twin when there is
     one), the recorder and the loop. The caller runs the loop (which stops the backend at the end)."""
@@ -241,7 +242,7 @@ def build_can_loop(robot: Robot, mm: MotorMap, rate_hz: float, policy_spec: str,
         clock = RealTimeClock(rate_hz, cpu_latency_us=cpu_latency_us) if realtime else SimulatedClock(rate_hz)
         loop = ControlLoop(backend, policy, layer, rate_hz, recorder=rec, monitor=mon, clock=clock,
                            policy_budget_s=policy_budget_s, stop_timeout_s=stop_timeout_s, stop_at_end=stop_at_end,
-                           progress=on_progress)
+                           progress=on_progress, overrun_guard=overrun_guard)
     except BaseException:
         if rec is not None:
             rec.close()
@@ -356,6 +357,7 @@ def run_hil(args: argparse.Namespace) -> int:
         cpu_latency_arg,
         exit_code,
         number,
+        overrun_guard_arg,
         preflight_note,
         preflight_or_refuse,
         print_summary,
@@ -381,6 +383,7 @@ def run_hil(args: argparse.Namespace) -> int:
     safety_config = SafetyConfig.from_toml(args.safety_config) if args.safety_config else None
     make_policy(args.policy, robot, rate, seed)  # checks the spec before anything is built
     share = number(args.preflight_share, "--preflight-share", fraction=True)
+    guard = overrun_guard_arg(args.overrun_stop, rate)
     checked = None if args.lockstep else preflight_or_refuse(
         robot, args.policy, rate, no_preflight=args.no_preflight, share=share, safety_config=safety_config,
         seed=seed, quiet=args.json)
@@ -393,7 +396,8 @@ def run_hil(args: argparse.Namespace) -> int:
             robot, mm, rate, args.policy, realtime=realtime, sim=sim, log_path=log_path, can_log=can_log,
             safety_config=safety_config, seed=seed, stale_ticks=stale, policy_budget_s=budget,
             stop_timeout_s=stop_timeout, progress=progress, cpu_latency_us=cpu_latency,
-            run_info={"hil": True, "faults": faults.as_dict(), "lockstep": args.lockstep, "preflight": checked})
+            run_info={"hil": True, "faults": faults.as_dict(), "lockstep": args.lockstep, "preflight": checked},
+            overrun_guard=guard)
         preflight_note(rec, checked)
         if not args.json:
             buses = ", ".join(f"{b.name} ({b.interface} {b.channel}, {backend.bus_loads[b.name] * 100:.0f} %)"

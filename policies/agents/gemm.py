@@ -13,22 +13,31 @@ libraries.
   goes through torch as before;
 * ``"torch"``: ``torch.mm`` / ``torch.bmm`` everywhere (MKL on CPU).
 
-The default, ``"auto"``, is oneDNN on a CPU whose vendor is not Intel (where MKL is at its best and
-what every earlier figure of this project on Intel was measured with), when torch has oneDNN. The
-environment variable ``TETHER_GEMM`` (``auto``, ``onednn`` or ``torch``) or :func:`set_backend`
-chooses. A seeded CPU run is reproducible for one backend (and thread count); the two backends give
-runs that differ in the last bits and then diverge, as runs on two machines do.
+The default, ``"auto"``, is whichever is faster on this machine: at first use, a short measurement
+(:func:`measure`: the agents' 256-wide layer, forward and backward, batch 256, both GEMMs
+interleaved, about a tenth of a second) picks it, and the choice is cached in
+``<cache>/gemm.json`` (``TETHER_CACHE_DIR``, else ``$XDG_CACHE_HOME/tether``, else
+``~/.cache/tether``; ``TETHER_GEMM_CACHE`` names the file itself), keyed by the CPU, torch's
+version and the thread count, so later processes read it instead of measuring. The environment
+variable ``TETHER_GEMM`` (``auto``, ``onednn`` or ``torch``) or :func:`set_backend` chooses;
+:func:`choice` says what was measured and chosen, and why. A seeded CPU run is reproducible for
+one backend (and thread count); the two backends give runs that differ in the last bits and then
+diverge, as runs on two machines do.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import platform
+import time
+from pathlib import Path
+from typing import Any
 
 import torch
 from torch.autograd.function import once_differentiable
 
-__all__ = ["BACKENDS", "backend", "ensemble_linear", "linear", "set_backend", "uses_onednn"]
+__all__ = ["BACKENDS", "backend", "choice", "ensemble_linear", "linear", "measure", "set_backend", "uses_onednn"]
 
 BACKENDS = ("auto", "onednn", "torch")
 
@@ -54,31 +63,144 @@ def _cpu_vendor() -> str:
     return platform.processor()
 
 
-def _resolve(choice: str) -> str:
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo", encoding="ascii", errors="replace") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _onednn_ok() -> bool:
+    return _LINEAR_POINTWISE is not None and torch.backends.mkldnn.is_available()
+
+
+#: oneDNN is chosen only when it is this much faster (a tie keeps torch's own GEMM)
+MIN_GAIN = 0.03
+#: the measured layer: width x width, batch rows, the agents' defaults
+MEASURE_WIDTH, MEASURE_BATCH = 256, 256
+
+
+def cache_path() -> Path:
+    """Where the measured choice is kept (see the module doc)."""
+    explicit = os.environ.get("TETHER_GEMM_CACHE")
+    if explicit:
+        return Path(explicit).expanduser()
+    root = os.environ.get("TETHER_CACHE_DIR")
+    if root:
+        return Path(root).expanduser() / "gemm.json"
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg).expanduser() if xdg else Path.home() / ".cache") / "tether" / "gemm.json"
+
+
+def _machine_key() -> dict[str, Any]:
+    """What a cached measurement holds for: another CPU, torch or thread count measures again."""
+    return {"cpu": _cpu_model(), "vendor": _cpu_vendor(), "torch": torch.__version__,
+            "threads": torch.get_num_threads()}
+
+
+def measure(rounds: int = 5, iters: int = 3, budget_s: float = 1.0) -> dict[str, float]:
+    """Microseconds per forward + backward pass of one ``MEASURE_WIDTH``-wide layer on a batch of
+    ``MEASURE_BATCH`` rows, on each GEMM, interleaved round by round (a load change hits both); the
+    median round of each. Rounds after ``budget_s`` are left out (a loaded machine)."""
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(MEASURE_BATCH, MEASURE_WIDTH, generator=g, requires_grad=True)
+    w = (torch.randn(MEASURE_WIDTH, MEASURE_WIDTH, generator=g) * 0.05).requires_grad_()
+    b = torch.zeros(MEASURE_WIDTH, requires_grad=True)
+
+    def one(use_onednn: bool) -> None:
+        y = linear(x, w, b) if use_onednn else torch.nn.functional.linear(x, w, b)
+        y.sum().backward()
+
+    names = ("torch", "onednn") if _onednn_ok() else ("torch",)
+    times: dict[str, list[float]] = {n: [] for n in names}
+    for n in names:  # first calls (kernel selection, allocation) are not timed
+        for _ in range(2):
+            one(n == "onednn")
+    start = time.perf_counter()
+    for r in range(rounds):
+        if r and time.perf_counter() - start > budget_s:
+            break
+        for n in (names if r % 2 == 0 else names[::-1]):
+            t0 = time.perf_counter()
+            for _ in range(iters):
+                one(n == "onednn")
+            times[n].append((time.perf_counter() - t0) / iters * 1e6)
+    return {f"{n}_us": sorted(v)[len(v) // 2] for n, v in times.items()}
+
+
+def _pick(measured: dict[str, float]) -> str:
+    o = measured.get("onednn_us")
+    return "onednn" if o is not None and o < measured["torch_us"] * (1.0 - MIN_GAIN) else "torch"
+
+
+def _auto() -> tuple[str, dict[str, Any]]:
+    """The measured choice: from the cache when it holds for this machine, else measured and cached."""
+    key, path = _machine_key(), cache_path()
+    try:
+        cached = json.loads(path.read_text())
+        if cached.get("key") == key and cached.get("backend") in ("torch", "onednn") and (
+                cached["backend"] == "torch" or _onednn_ok()):
+            return cached["backend"], {"source": "cache", "measured_us": cached.get("measured_us"),
+                                       "cache": str(path), "key": key}
+    except (OSError, ValueError, TypeError, AttributeError):
+        pass  # none yet, unreadable or another format: measured again
+    measured = measure()
+    chosen = _pick(measured)
+    info: dict[str, Any] = {"source": "measured", "measured_us": measured, "cache": str(path), "key": key}
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}")
+        tmp.write_text(json.dumps({"key": key, "backend": chosen, "measured_us": measured}))
+        tmp.replace(path)  # atomic: a concurrent reader sees the old file or the new one
+    except OSError as exc:
+        info["cache_error"] = f"not cached: {exc.strerror or exc}"
+    return chosen, info
+
+
+_requested = os.environ.get("TETHER_GEMM", "auto").strip().lower() or "auto"
+_backend: str | None = None  # resolved at first use (auto measures then)
+_choice: dict[str, Any] = {}
+
+
+def _resolve(choice: str, source: str) -> str:
+    global _backend, _choice
     if choice not in BACKENDS:
         raise ValueError(f"GEMM backend must be one of {', '.join(BACKENDS)}, got {choice!r}")
-    onednn_ok = _LINEAR_POINTWISE is not None and torch.backends.mkldnn.is_available()
-    if choice == "onednn" and not onednn_ok:
+    if choice == "onednn" and not _onednn_ok():
         raise RuntimeError("GEMM backend 'onednn' requested but this torch has no oneDNN (mkldnn) linear")
     if choice == "auto":
-        return "onednn" if onednn_ok and "intel" not in _cpu_vendor().lower() else "torch"
-    return choice
+        chosen, info = _auto()
+    else:
+        chosen, info = choice, {"source": source}
+    _backend, _choice = chosen, {"backend": chosen, "requested": choice, **info}
+    return chosen
 
 
-_backend = _resolve(os.environ.get("TETHER_GEMM", "auto").strip().lower() or "auto")
+if _requested not in BACKENDS:  # a bad TETHER_GEMM is refused at import, by name
+    raise ValueError(f"GEMM backend must be one of {', '.join(BACKENDS)}, got {_requested!r}")
 
 
 def backend() -> str:
     """``"onednn"`` or ``"torch"``: the GEMM the agents' batched layers use on CPU float32."""
-    return _backend
+    return _backend if _backend is not None else _resolve(_requested, "TETHER_GEMM")
+
+
+def choice() -> dict[str, Any]:
+    """What is in use and why: ``backend``, ``requested`` (auto / onednn / torch), ``source``
+    (``measured``, ``cache``, ``TETHER_GEMM`` or ``set_backend``) and, for auto, ``measured_us``
+    (each GEMM's time per layer pass), the ``cache`` file and the machine ``key`` it holds for."""
+    backend()
+    return dict(_choice)
 
 
 def set_backend(choice: str) -> str:
     """Choose the GEMM (``"auto"``, ``"onednn"`` or ``"torch"``); returns the one in use. Applies
     to every later forward pass (a backward pass runs with the GEMM of its forward pass)."""
-    global _backend
-    _backend = _resolve(choice)
-    return _backend
+    return _resolve(choice, "set_backend")
 
 
 #: the narrowest layer and the smallest batch that go to oneDNN. Narrower, the copies and the Python
@@ -92,7 +214,7 @@ MIN_BATCH = 64
 def uses_onednn(x: torch.Tensor, in_features: int, out_features: int) -> bool:
     """Whether a batched layer ``in_features -> out_features`` on ``x (..., B, in)`` runs on oneDNN:
     the backend says so, ``x`` is float32 on the CPU, both widths are >= MIN_WIDTH and ``B`` >= MIN_BATCH."""
-    return (_backend == "onednn" and x.dtype == torch.float32 and x.device.type == "cpu"
+    return ((_backend or backend()) == "onednn" and x.dtype == torch.float32 and x.device.type == "cpu"
             and min(in_features, out_features) >= MIN_WIDTH and x.shape[-2] >= MIN_BATCH)
 
 
