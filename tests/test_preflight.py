@@ -21,7 +21,7 @@ from tether.runtime.mujoco_backend import MujocoTwin
 from tether.runtime.policy import Observation, Policy
 from tether.runtime.preflight import PreflightRefused, candidate_rates, preflight
 from tether.runtime.recording import read_recording
-from tether.safety import SafetyLayer
+from tether.safety import SafetyConfig, SafetyLayer
 from tether.tools.cli import main
 
 SLEEP_S = 1.5e-3  # the slow policy's sleep: 150 % of a 1 kHz period, 37.5 % of a 250 Hz one
@@ -158,19 +158,23 @@ def test_no_preflight_runs_with_a_warning_in_the_summary_and_the_recording(tmp_p
 
 
 def test_a_run_whose_ticks_start_overrunning_stops_with_cause_overrun_naming_the_stage(panda) -> None:
-    rate, after = 100.0, 20
+    rate, after = 100.0, 5
     backend = MujocoTwin(panda, control_dt=1 / rate)
-    layer = SafetyLayer(panda, dt=1 / rate)
-    # sleeps two periods from tick 20 on; its own budget is out of the way (1 s): the loop's
-    # overrun guard is what stops it
+    # sleeps two periods from tick 5 on: every tick from then on overruns, on any machine. Its own
+    # budget and the layer's watchdog are out of the way (1 s): the loop's overrun guard is what
+    # stops it. The guard counts only runs of 3 (a loaded machine's scattered stalls must not trip
+    # it before tick 5)
+    layer = SafetyLayer(panda, SafetyConfig(watchdog_timeout=1.0), dt=1 / rate)
     policy = SleepyHold(panda, rate, 2.0 / rate, after=after)
     loop = ControlLoop(backend, policy, layer, rate, clock=RealTimeClock(rate), policy_budget_s=1.0,
-                       stop_timeout_s=0.5, handle_signals=False)
+                       stop_timeout_s=0.3, handle_signals=False,
+                       overrun_guard=OverrunGuard(rate, max_fraction=0.5, max_consecutive=3))
     s = loop.run(duration_s=5.0)
     overrun = [st for st in s.stops if st["cause"] == "overrun"]
     assert len(overrun) == 1 and overrun[0]["category"] == 2
     assert overrun[0]["tick"] >= after
-    assert "policy stage" in overrun[0]["reason"] and "sustained overruns at 100 Hz" in overrun[0]["reason"]
+    assert "policy stage" in overrun[0]["reason"] and "sustained overruns at 100 Hz: 3 ticks in a row overran" \
+        in overrun[0]["reason"]
     assert layer.stop_state is not None and layer.stop_state.cause == "overrun"
     assert s.ticks < 5.0 * rate / 2  # it ended after the stop, long before its 5 s
 

@@ -138,8 +138,10 @@ def test_hardware_examples_parse_and_refuse_in_one_line_without_hardware(tmp_pat
     for line in lines:
         argv = shlex.split(line)[1:]
         build_parser().parse_args(argv)  # every flag exists (argparse exits 2 otherwise)
+        # (a deploy's pre-flight comes before the bus: a loaded machine would refuse its rate first)
         proc = subprocess.run([str(BIN / "tether"), *argv, "--duration", "1"] if "can-sim" in line else
-                              [str(BIN / "tether"), *argv, "--duration", "1", "--no-log"], cwd=tmp_path,
+                              [str(BIN / "tether"), *argv, "--duration", "1", "--no-log", "--no-preflight"],
+                              cwd=tmp_path,
                               env=_env(), capture_output=True, text=True, timeout=300)
         err = [ln for ln in proc.stderr.strip().splitlines() if not ln.startswith("compil")]
         assert proc.returncode == 2 and len(err) == 1 and "cannot open bus" in err[0], proc.stderr
