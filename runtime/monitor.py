@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 from tether.robots import Robot
 from tether.robots.twin import Twin
@@ -31,6 +32,61 @@ from tether.runtime.mujoco_backend import SubstepStates
 
 VIOLATION_KINDS = ("position", "velocity", "torque", "torque_rate", "self_collision", "non_finite", "plane",
                    "tcp_speed")
+
+
+@njit(cache=True)
+def _state_rows(qpos: np.ndarray, qvel: np.ndarray, n: int, qpos_adr: np.ndarray, dof_adr: np.ndarray,
+                q_min: np.ndarray, q_max: np.ndarray, v_max: np.ndarray, pos_tol: float,
+                vel_tol: float) -> tuple[float, int, int, int, float, int, int, int]:
+    """Over the first ``n`` kept states: the smallest position margin, the rows more than
+    ``pos_tol`` outside and the first such (row, joint); the same for the velocity fraction
+    1 - |dq| / v_max against ``-vel_tol`` (one compiled pass instead of a dozen numpy calls)."""
+    nj = len(qpos_adr)
+    min_p, bad_p, row_p, j_p = np.inf, 0, -1, -1
+    min_v, bad_v, row_v, j_v = np.inf, 0, -1, -1
+    for r in range(n):
+        rp, jp, rv, jv = np.inf, 0, np.inf, 0
+        for j in range(nj):
+            x = qpos[r, qpos_adr[j]]
+            a = min(x - q_min[j], q_max[j] - x)
+            if a < rp:
+                rp, jp = a, j
+            f = 1.0 - abs(qvel[r, dof_adr[j]]) / v_max[j]
+            if f < rv:
+                rv, jv = f, j
+        min_p, min_v = min(min_p, rp), min(min_v, rv)
+        if rp < -pos_tol:
+            bad_p += 1
+            if row_p < 0:
+                row_p, j_p = r, jp
+        if rv < -vel_tol:
+            bad_v += 1
+            if row_v < 0:
+                row_v, j_v = r, jv
+    return min_p, bad_p, row_p, j_p, min_v, bad_v, row_v, j_v
+
+
+@njit(cache=True)
+def _command_rows(tau: np.ndarray, tau_max: np.ndarray, tau_prev: np.ndarray, rate_check: bool,
+                  rate_step: np.ndarray) -> tuple[bool, int, float, int, float]:
+    """A forwarded torque: finite, the first joint over tau_max (-1: none), the smallest torque
+    fraction 1 - |tau| / tau_max, the first joint whose step from ``tau_prev`` exceeds the rate
+    bound (where ``rate_check``; -1: none) and that step."""
+    for i in range(len(tau)):
+        if not np.isfinite(tau[i]):
+            return False, -1, np.inf, -1, 0.0
+    over, frac, bad, step = -1, np.inf, -1, 0.0
+    for i in range(len(tau)):
+        a = abs(tau[i])
+        if a > tau_max[i] and over < 0:
+            over = i
+        frac = min(frac, 1.0 - a / tau_max[i])
+        if rate_check and bad < 0:
+            d = abs(tau[i] - tau_prev[i])
+            # 1e-9 relative: tau was clipped into [tau_prev - r dt, tau_prev + r dt] in floating point
+            if d > rate_step[i] * (1 + 1e-9) + 1e-12:
+                bad, step = i, d
+    return True, over, frac, bad, step
 
 
 @dataclass
@@ -136,6 +192,7 @@ class ViolationMonitor:
     _points: dict[int, tuple[_TwinPoints | None, _TwinPoints | None]] = field(default_factory=dict)
     _one: dict[int, SubstepStates] = field(default_factory=dict)  # check_state's one-row buffer per twin
     _scratch: dict[int, Any] = field(default_factory=dict)  # an MjData per twin model for Cartesian checks
+    _adr: dict[int, tuple[Any, Any]] = field(default_factory=dict)  # a twin's qpos / dof addresses as int64
 
     @classmethod
     def for_layer(cls, layer: object) -> ViolationMonitor:
@@ -154,23 +211,22 @@ class ViolationMonitor:
 
     def check_command(self, tau: np.ndarray, tick: int, powered: bool = True) -> None:
         """A forwarded torque: finite, within tau_max exactly, within the rate bound of the last one."""
-        tau = np.asarray(tau, dtype=float)
-        if not np.isfinite(tau).all():
+        tau = np.ascontiguousarray(tau, dtype=float)
+        prev = self._tau_prev
+        check_rate = powered and prev is not None
+        finite, over, frac, bad, step = _command_rows(tau, self.tau_max, prev if check_rate else tau, check_rate,
+                                                      self.rate_step)
+        if not finite:
             self._hit("non_finite", f"tick {tick}")
             return
-        over = np.abs(tau) > self.tau_max
-        if over.any():
-            i = int(np.argmax(over))
+        if over >= 0:
+            i = over
             self._hit("torque", f"tick {tick}: {self.robot.joint_names[i]} {tau[i]:.3f} Nm > {self.tau_max[i]:.3f}")
-        self.margins.torque_fraction = min(self.margins.torque_fraction, float(np.min(1 - np.abs(tau) / self.tau_max)))
-        if powered and self._tau_prev is not None:
-            step = np.abs(tau - self._tau_prev)
-            # 1e-9 relative: tau was clipped into [tau_prev - r dt, tau_prev + r dt] in floating point
-            bad = step > self.rate_step * (1 + 1e-9) + 1e-12
-            if bad.any():
-                i = int(np.argmax(bad))
-                self._hit("torque_rate", f"tick {tick}: {self.robot.joint_names[i]} step {step[i]:.4f} Nm "
-                          f"> {self.rate_step[i]:.4f}")
+        self.margins.torque_fraction = min(self.margins.torque_fraction, frac)
+        if bad >= 0:
+            i = bad
+            self._hit("torque_rate", f"tick {tick}: {self.robot.joint_names[i]} step {step:.4f} Nm "
+                      f"> {self.rate_step[i]:.4f}")
         self._tau_prev = tau.copy() if powered else None
 
     def check_state(self, twin: Twin, tick: int) -> None:
@@ -190,28 +246,25 @@ class ViolationMonitor:
         if not n:
             return
         twin = states.twin
-        pos = states.qpos[:n, twin.qpos_adr]
-        vel = states.qvel[:n, twin.dof_adr]
-        inside = np.minimum(pos - self.q_min, self.q_max - pos)
-        row_min = inside.min(axis=1)
-        self.margins.position_rad = min(self.margins.position_rad, float(row_min.min()))
-        bad = row_min < -self.position_tolerance
-        if bad.any():
-            r = int(np.argmax(bad))
-            i = int(np.argmin(inside[r]))
-            self.counts["position"] += int(bad.sum())
-            self.first.setdefault("position", f"tick {tick}: {self.robot.joint_names[i]} at {pos[r, i]:.4f} outside "
-                                  f"[{self.q_min[i]:.4f}, {self.q_max[i]:.4f}]")
-        frac = np.abs(vel) / self.v_max
-        row_vf = 1.0 - frac.max(axis=1)
-        self.margins.velocity_fraction = min(self.margins.velocity_fraction, float(row_vf.min()))
-        bad = row_vf < -self.velocity_tolerance
-        if bad.any():
-            r = int(np.argmax(bad))
-            i = int(np.argmax(frac[r]))
-            self.counts["velocity"] += int(bad.sum())
-            self.first.setdefault("velocity", f"tick {tick}: {self.robot.joint_names[i]} at {vel[r, i]:.3f} rad/s "
-                                  f"(v_max {self.v_max[i]:.3f})")
+        qa, va = self._adr.get(id(twin), (None, None))
+        if qa is None:
+            qa, va = self._adr[id(twin)] = (np.asarray(twin.qpos_adr, dtype=np.int64),
+                                            np.asarray(twin.dof_adr, dtype=np.int64))
+        min_p, bad_p, rp, jp, min_v, bad_v, rv, jv = _state_rows(
+            states.qpos, states.qvel, n, qa, va, self.q_min, self.q_max, self.v_max, self.position_tolerance,
+            self.velocity_tolerance)
+        self.margins.position_rad = min(self.margins.position_rad, min_p)
+        if bad_p:
+            self.counts["position"] += bad_p
+            x = states.qpos[rp, qa[jp]]
+            self.first.setdefault("position", f"tick {tick}: {self.robot.joint_names[jp]} at {x:.4f} outside "
+                                  f"[{self.q_min[jp]:.4f}, {self.q_max[jp]:.4f}]")
+        self.margins.velocity_fraction = min(self.margins.velocity_fraction, min_v)
+        if bad_v:
+            self.counts["velocity"] += bad_v
+            v = states.qvel[rv, va[jv]]
+            self.first.setdefault("velocity", f"tick {tick}: {self.robot.joint_names[jv]} at {v:.3f} rad/s "
+                                  f"(v_max {self.v_max[jv]:.3f})")
         for _row, contacts in states.contacts:
             a, b, dist = contacts[0]
             self._hit("self_collision", f"tick {tick}: MuJoCo contact {a}~{b} ({dist * 1e3:.1f} mm)")
