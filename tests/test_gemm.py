@@ -205,7 +205,9 @@ def test_second_derivative_is_refused_not_wrong(onednn: None) -> None:
 
 
 def _auto_in_a_process(env: dict[str, str]) -> dict:
-    code = "import json; from tether.policies.agents import gemm; print(json.dumps(gemm.choice()))"
+    # first use inside inference mode, as an agent's first action is: the measurement has its own grad mode
+    code = ("import json, torch\nwith torch.inference_mode():\n    from tether.policies.agents import gemm\n"
+            "    print(json.dumps(gemm.choice()))")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     return json.loads(out.stdout)
 
