@@ -105,7 +105,7 @@ def _machine_key() -> dict[str, Any]:
 def measure(rounds: int = 5, iters: int = 3, budget_s: float = 1.0) -> dict[str, float]:
     """Microseconds per forward + backward pass of one ``MEASURE_WIDTH``-wide layer on a batch of
     ``MEASURE_BATCH`` rows, on each GEMM, interleaved round by round (a load change hits both); the
-    median round of each. Rounds after ``budget_s`` are left out (a loaded machine)."""
+    fastest round of each. Rounds after ``budget_s`` are left out (a loaded machine)."""
     # first use may come inside an agent's no-grad / inference-mode action: the measurement has its own
     with torch.inference_mode(False), torch.enable_grad():
         return _measure(rounds, iters, budget_s)
@@ -135,7 +135,8 @@ def _measure(rounds: int, iters: int, budget_s: float) -> dict[str, float]:
             for _ in range(iters):
                 one(n == "onednn")
             times[n].append((time.perf_counter() - t0) / iters * 1e6)
-    return {f"{n}_us": sorted(v)[len(v) // 2] for n, v in times.items()}
+    # the fastest round: other processes only ever add time to a round
+    return {f"{n}_us": min(v) for n, v in times.items()}
 
 
 def _pick(measured: dict[str, float]) -> str:
