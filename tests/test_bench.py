@@ -39,8 +39,8 @@ def test_bench_train_throughput_json() -> None:
 
     d = bench("train", "--quick", "--parts", "throughput", "--threads", "1")
     tp = d["throughput"]
-    assert tp["gemm"] == gemm.backend() and tp["steps"] == 200 and tp["threads"] == 1
-    c = tp["gemm_choice"]  # what was measured and chosen (auto), or who chose (TETHER_GEMM)
+    assert tp["steps"] == 200 and tp["threads"] == 1
+    c = tp["gemm_choice"]  # what was measured (at 1 thread) and chosen (auto), or who chose (TETHER_GEMM)
     assert c["backend"] == tp["gemm"] and c["source"] in ("measured", "cache", "TETHER_GEMM", "set_backend")
     if c["requested"] == "auto":
         assert c["backend"] == gemm._pick(c["measured_us"])

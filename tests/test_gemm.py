@@ -223,17 +223,19 @@ def test_auto_is_measured_once_then_read_from_the_cache(tmp_path) -> None:
     assert first["source"] == "measured" and first["cache"] == str(path) and path.is_file()
     m = first["measured_us"]
     assert m["torch_us"] > 0 and ("onednn_us" in m) == (gemm._LINEAR_POINTWISE is not None)
-    assert first["backend"] == gemm._pick(m) == json.loads(path.read_text())["backend"]
+    assert first["backend"] == gemm._pick(m) == json.loads(path.read_text())["entries"][0]["backend"]
     assert first["backend"] == ("onednn" if m["onednn_us"] < (1 - gemm.MIN_GAIN) * m["torch_us"] else "torch")
     second = _auto_in_a_process(env)
     assert second["source"] == "cache" and second["backend"] == first["backend"] and second["measured_us"] == m
     stale = json.loads(path.read_text())
-    stale["key"]["torch"] = "0.0.1"
+    stale["entries"][0]["key"]["torch"] = "0.0.1"
     path.write_text(json.dumps(stale))
     assert _auto_in_a_process(env)["source"] == "measured"
+    entries = json.loads(path.read_text())["entries"]  # the other machine's entry stays beside this one's
+    assert [e["key"]["torch"] for e in entries] == ["0.0.1", first["key"]["torch"]]
     path.write_text("{not json")
     again = _auto_in_a_process(env)
-    assert again["source"] == "measured" and json.loads(path.read_text())["key"] == first["key"]
+    assert again["source"] == "measured" and json.loads(path.read_text())["entries"][0]["key"] == first["key"]
 
 
 def test_tether_gemm_overrides_the_measurement_and_writes_nothing(tmp_path) -> None:

@@ -147,21 +147,24 @@ def _pick(measured: dict[str, float]) -> str:
 def _auto() -> tuple[str, dict[str, Any]]:
     """The measured choice: from the cache when it holds for this machine, else measured and cached."""
     key, path = _machine_key(), cache_path()
+    entries: list[Any] = []  # one per machine key (thread counts differ between runs)
     try:
-        cached = json.loads(path.read_text())
-        if cached.get("key") == key and cached.get("backend") in ("torch", "onednn") and (
-                cached["backend"] == "torch" or _onednn_ok()):
-            return cached["backend"], {"source": "cache", "measured_us": cached.get("measured_us"),
-                                       "cache": str(path), "key": key}
-    except (OSError, ValueError, TypeError, AttributeError):
-        pass  # none yet, unreadable or another format: measured again
+        entries = [e for e in json.loads(path.read_text())["entries"] if isinstance(e, dict)]
+        for cached in entries:
+            if cached.get("key") == key and cached.get("backend") in ("torch", "onednn") and (
+                    cached["backend"] == "torch" or _onednn_ok()):
+                return cached["backend"], {"source": "cache", "measured_us": cached.get("measured_us"),
+                                           "cache": str(path), "key": key}
+    except (OSError, ValueError, TypeError, KeyError):
+        entries = []  # none yet, unreadable or another format: measured again
     measured = measure()
     chosen = _pick(measured)
     info: dict[str, Any] = {"source": "measured", "measured_us": measured, "cache": str(path), "key": key}
+    entries = [e for e in entries if e.get("key") != key] + [{"key": key, "backend": chosen, "measured_us": measured}]
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.{os.getpid()}")
-        tmp.write_text(json.dumps({"key": key, "backend": chosen, "measured_us": measured}))
+        tmp.write_text(json.dumps({"entries": entries}))
         tmp.replace(path)  # atomic: a concurrent reader sees the old file or the new one
     except OSError as exc:
         info["cache_error"] = f"not cached: {exc.strerror or exc}"
