@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import hashlib
 import importlib.metadata
 import importlib.util
 import json
@@ -70,6 +71,8 @@ import numpy as np
 import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
+
+from tether.robots.meshes import VIEWER_MESH_TRIANGLES
 
 from .tick import STAGES  # the tick defines its stages and their order
 
@@ -532,6 +535,7 @@ class Recorder:
         deferred_send: bool = False,
         log_robot: bool = True,
         max_batches: int = 8,
+        mesh_triangles: int | None = VIEWER_MESH_TRIANGLES,
     ) -> None:
         if rate_hz <= 0 or not math.isfinite(rate_hz):
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
@@ -558,6 +562,7 @@ class Recorder:
         self.path = Path(path) if path is not None else None
         self.recording_id = recording_id or str(uuid.uuid4())
         self.deferred_send = bool(deferred_send)
+        self.mesh_triangles = None if mesh_triangles is None else int(mesh_triangles)
         self._decimation = max(1, round(self.rate_hz / transform_rate_hz)) if transform_rate_hz > 0 else 0
         self._closed = False
         self._dropped = 0
@@ -595,6 +600,9 @@ class Recorder:
         self.viewer_url: str | None = None
         self.mesh_count = 0
         self.mesh_assets = 0
+        self._viewer_meshes: list[tuple[str, rr.Mesh3D]] = []  # (entity, decimated visual), logged once
+        self.mesh_triangles_drawn = 0  # triangles of the visual meshes as logged (decimated or not)
+        self.mesh_triangles_source = 0  # the same meshes' triangles in their files
         self.missing_meshes: list[str] = []
         self.urdf_robot_name: str | None = None
         self._moving: list[_MovingJoint] = []
@@ -670,9 +678,48 @@ class Recorder:
             # Geometry only; joint transforms are ours (see module docstring). Meshes are read while
             # streaming, so collect before the temporary file goes away.
             self._robot_chunks = tree.stream(include_joint_transforms=False).to_chunks()
-        self.mesh_assets = sum(1 for c in self._robot_chunks if "Asset3D:blob" in c.to_record_batch().schema.names)
+        if self.mesh_triangles is not None:
+            self._robot_chunks = self._decimate_visuals(self._robot_chunks, text)
+        self.mesh_assets = len(self._viewer_meshes) + sum(
+            1 for c in self._robot_chunks if "Asset3D:blob" in c.to_record_batch().schema.names)
         self.urdf_robot_name = tree.name
         return tree
+
+    def _decimate_visuals(self, chunks: list[rr.chunk.Chunk], urdf_text: str) -> list[rr.chunk.Chunk]:
+        """The importer's chunks less each visual mesh file (an ``Asset3D`` of the file's bytes), which goes
+        to ``_viewer_meshes`` as a ``Mesh3D`` of it decimated to ``mesh_triangles``
+        (:func:`tether.robots.meshes.viewer_mesh`): drawn alike, a fraction of the bytes and of a
+        viewer's work per frame. A file it cannot read is kept as it is."""
+        from tether.robots.meshes import viewer_mesh
+
+        by_digest: dict[str, Path] = {}  # the importer embeds each file's bytes: find its file by them
+        for visual in ET.fromstring(urdf_text).iter("visual"):
+            for mesh in visual.iter("mesh"):
+                path = Path(mesh.get("filename", ""))
+                if path.is_file():
+                    by_digest.setdefault(hashlib.sha256(path.read_bytes()).hexdigest(), path)
+        out = []
+        for chunk in chunks:
+            rb = chunk.to_record_batch()
+            path = None
+            if "/visual_geometries/" in chunk.entity_path and "Asset3D:blob" in rb.schema.names and rb.num_rows == 1:
+                blob = np.asarray(rb.column("Asset3D:blob").flatten().flatten())
+                path = by_digest.get(hashlib.sha256(blob.tobytes()).hexdigest())
+            if path is None:
+                out.append(chunk)
+                continue
+            try:
+                m = viewer_mesh(path, self.mesh_triangles)
+            except Exception as exc:  # noqa: BLE001 - any reader error: the file is drawn as it is
+                log.warning("mesh %s logged as it is (not decimated: %s)", path, exc)
+                out.append(chunk)
+                continue
+            self.mesh_triangles_drawn += len(m.triangles)
+            self.mesh_triangles_source += m.source_triangles
+            self._viewer_meshes.append((chunk.entity_path, rr.Mesh3D(
+                vertex_positions=m.positions, vertex_normals=m.normals, vertex_colors=m.colors,
+                triangle_indices=m.triangles)))
+        return out
 
     def _classify_joints(self, tree: rr.urdf.UrdfTree) -> list[tuple[rr.urdf.UrdfJoint, float]]:
         """Moving joints go to self._moving; returns (joint, value) of those logged once, statically."""
@@ -713,6 +760,9 @@ class Recorder:
         if self._robot_chunks:
             rr.send_chunks(self._robot_chunks, recording=rec)
             self._robot_chunks = []
+        for ent, mesh in self._viewer_meshes:  # where the importer had the file: its frame and pose are kept
+            rec.log(ent, mesh, static=True)
+        self._viewer_meshes = []
         for j, value in static_joints:
             rec.log(transform_entity(j.name), j.compute_transform(value, clamp=False), static=True)
         # one entity per quantity, one named series per joint (a joint has the same colour in each)
@@ -744,6 +794,9 @@ class Recorder:
             "moving_joints": [m.name for m in self._moving],
             "mesh_count": self.mesh_count,
             "mesh_assets": self.mesh_assets,
+            "mesh_triangle_budget": self.mesh_triangles,
+            "mesh_triangles_source": self.mesh_triangles_source,
+            "mesh_triangles_drawn": self.mesh_triangles_drawn,
             "missing_meshes": self.missing_meshes,
             "recording_id": self.recording_id,
             "created_unix_s": time.time(),

@@ -88,7 +88,7 @@ class RecordingData:
     events: list[Event]
     transform_rows: dict[str, int]  # temporal Transform3D rows per /transforms/<joint> entity
     static_transforms: set[str]  # /transforms/<joint> entities logged statically
-    assets: dict[str, int]  # Asset3D entity -> bytes of mesh data
+    assets: dict[str, int]  # mesh entity (Asset3D of a file, or the recorder's Mesh3D) -> bytes of mesh data
     entities: set[str] = field(default_factory=set)
     has_footer: bool = True
 
@@ -249,6 +249,9 @@ def read_recording(path: str | Path) -> RecordingData:
                 blob = rb.column("Asset3D:blob")
                 sizes = pc.list_value_length(blob.flatten()).fill_null(0).to_numpy(zero_copy_only=False)
                 assets[ent] = assets.get(ent, 0) + int(sizes.sum())
+            elif "Mesh3D:vertex_positions" in names:  # a mesh the recorder decimated for viewing
+                mesh = [rb.column(n).flatten() for n in names if n.startswith("Mesh3D:")]
+                assets[ent] = assets.get(ent, 0) + sum(int(c.nbytes) for c in mesh)
             if ent.startswith("/transforms/") and "Transform3D:child_frame" in names:
                 static_transforms.add(ent)
             continue
