@@ -24,7 +24,9 @@ Why the design is what it is (rerun-sdk 0.41):
   and (unless disabled) every joint at q = 0 as static rows on ``/tf_static``. We disable those and log
   each joint ourselves on ``/transforms/<joint>`` (``Transform3D`` with ``parent_frame`` = parent link,
   ``child_frame`` = child link): static for fixed/locked joints, temporal for moving ones, so no frame
-  has two sources and nothing static shadows a temporal transform.
+  has two sources and nothing static shadows a temporal transform. Each visual mesh file the importer
+  embeds is replaced by a ``Mesh3D`` of it decimated for viewing (``mesh_triangles`` per file), at the
+  importer's entity: CAD meshes are most of a file's bytes and of a viewer's work per frame.
 - The layout (:mod:`tether.runtime.layouts`) is sent twice: with the sinks (every constraint kind,
   the camera on the home posture: what a live viewer or a file cut off before close shows) and at
   close, built from the run (only the constraints that acted, the camera on where the arm went), with
