@@ -32,9 +32,10 @@ if TYPE_CHECKING:
 class BackendFault(TetherError):
     """A hardware-path fault raised by ``read``/``write``; ``motor`` names the joint or motor when known."""
 
-    def __init__(self, reason: str, motor: str | None = None) -> None:
+    def __init__(self, reason: str, motor: str | None = None, sent: bool = False) -> None:
         self.reason = reason
         self.motor = motor
+        self.sent = sent  # the tick's command reached the hardware before the fault was raised
         super().__init__(f"{motor}: {reason}" if motor else reason)
 
 

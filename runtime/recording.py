@@ -9,6 +9,7 @@ its text log, and the run info it logged statically.
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import warnings
 from collections.abc import Sequence
@@ -30,6 +31,7 @@ from .recorder import (
     STOP_EVENT_RE,
     TIMING_ENTITY,
     UNLOGGED_EVENTS_RE,
+    VIOLATION_PREFIX,
     constraint_activity_entity,
     constraint_kind,
     joint_series_entity,
@@ -313,6 +315,11 @@ def _percentiles(x: np.ndarray) -> dict[str, float] | None:
     return {"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)), "max": float(x.max())}
 
 
+#: a violation event's text (``Recorder.violation_events``)
+_VIOLATION_EVENT = re.compile(rf"{VIOLATION_PREFIX}: (?P<kind>\w+) on (?P<checks>\d+) check\(s\), "
+                              r"first at (?P<first>.*)$")
+
+
 def summarize(path_or_data: str | Path | RecordingData) -> dict[str, Any]:
     """The run summary, from the recording alone (same keys as ``tether deploy --json`` where shared)."""
     data = path_or_data if isinstance(path_or_data, RecordingData) else read_recording(path_or_data)
@@ -353,8 +360,12 @@ def summarize(path_or_data: str | Path | RecordingData) -> dict[str, Any]:
         if p is not None:
             stage_us[s] = p
     levels: dict[str, int] = {}
+    violations: dict[str, dict[str, Any]] = {}
     for e in data.events:
         levels[e.level] = levels.get(e.level, 0) + 1
+        m = _VIOLATION_EVENT.match(e.text)
+        if m:
+            violations[m["kind"]] = {"checks": int(m["checks"]), "first_tick": e.tick, "first": m["first"]}
     return {
         "path": str(data.path),
         "recording_id": data.recording_id,
@@ -375,6 +386,8 @@ def summarize(path_or_data: str | Path | RecordingData) -> dict[str, Any]:
                   for s in data.stops],
         "overruns": _overrun_count(data.events),
         "events": {"count": len(data.events), "by_level": levels},
+        # the violation monitor's findings (kind -> checks, first tick and where), from its events
+        "violations": violations,
         "min_collision_distance_m": min_dist,
         "min_collision_pair": pair,
         "min_collision_tick": min_tick,

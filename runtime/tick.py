@@ -173,7 +173,7 @@ class ControlTick:
             self.backend.write(cmd.tau, brake=cmd.report.brake)
             self.written = True
         except BackendFault as exc:
-            self.written = False
+            self.written = exc.sent  # a backend that sent the command first: the monitor checks it
             self._fault(f"write: {exc}", exc)
         stamps[4] = pc()
         return cmd
@@ -219,6 +219,9 @@ class ControlTick:
         if self.layer is None:
             raise exc
         self.layer.fault(what, now=self.now)
+        untrusted = getattr(self.backend, "untrusted", None)  # joints whose reading the backend froze
+        if untrusted is not None and untrusted.any():
+            self.layer.mark_unknown(np.flatnonzero(untrusted))
         self.events.append(("fault", "ERROR", f"fault: {what}", self.k, self.stamp))
 
 

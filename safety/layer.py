@@ -229,8 +229,24 @@ class SafetyLayer:
         self.last_call: float | None = None
         self.brake_engaged = False
         self.power = True
+        #: joints whose reading is known to be bad (see mark_unknown); None: every reading is trusted
+        self.unknown: np.ndarray | None = None
 
     # ------------------------------------------------------------------ lifecycle
+    def mark_unknown(self, joints: Sequence[int] | np.ndarray) -> None:
+        """Joints (indices) whose reading the caller knows is bad (a faulted sensor, a frozen reading):
+        from now on the stop controller computes no position or velocity barrier from them (their
+        rows are unbounded) and the brake/hold law sees them at rest where they were last trusted.
+        It stays for the layer's life: a reading once known bad is never trusted again."""
+        idx = np.asarray(joints, dtype=np.int64).ravel()
+        if idx.size and (idx.min() < 0 or idx.max() >= self.nv):
+            raise ValueError(f"unknown joints {idx.tolist()} outside 0..{self.nv - 1}")
+        if not idx.size:
+            return
+        u = np.zeros(self.nv, dtype=bool) if self.unknown is None else self.unknown.copy()
+        u[idx] = True
+        self.unknown = u
+
     def start(self, q: np.ndarray, tau: np.ndarray | None = None, now: float | None = None) -> None:
         """Take over a robot at configuration q currently applying ``tau`` (default: g(q), holding)."""
         self.robot.check_state(q)
@@ -731,6 +747,8 @@ class SafetyLayer:
         # The rows are taken only with every barrier held (at least to its full bound): where they
         # cannot all be, a least miss would trade the joint limits for the rows' margins, so the
         # stop keeps the joint barriers alone, as without the rows.
+        if self.unknown is not None:  # no barrier from a reading known to be bad
+            qlo, qhi = np.where(self.unknown, -np.inf, qlo), np.where(self.unknown, np.inf, qhi)
         rows = self._rows
         qdd = s.Minv @ tau + s.qdd_free
         breaks_joints = bool(np.any(qdd < qlo) or np.any(qdd > qhi))

@@ -191,8 +191,8 @@ def build_can_loop(robot: Robot, mm: MotorMap, rate_hz: float, policy_spec: str,
                    safety_config: Any = None, seed: int = 0, stale_ticks: int = 20,
                    policy_budget_s: float | None = None, stop_timeout_s: float = 5.0, stop_at_end: bool = True,
                    progress: Callable[[Any], None] | None = None, monitor: bool = True,
-                   run_info: dict[str, Any] | None = None,
-                   cpu_latency_us: int | None = 0) -> tuple[ControlLoop, CanBackend, Recorder | None]:
+                   run_info: dict[str, Any] | None = None, cpu_latency_us: int | None = 0,
+                   sensor_noise: float = 0.0) -> tuple[ControlLoop, CanBackend, Recorder | None]:
     """Start a CanBackend (start-up refusal -> CommandError, nothing enabled or recorded), then the
     safety layer with the motors' torque limits, the monitor (on the simulator's twin when there is
     one), the recorder and the loop. The caller runs the loop (which stops the backend at the end)."""
@@ -203,10 +203,12 @@ def build_can_loop(robot: Robot, mm: MotorMap, rate_hz: float, policy_spec: str,
     from tether.safety import SafetyLayer
 
     policy = make_policy(policy_spec, robot, rate_hz, seed)
+    if safety_config is None:
+        safety_config = can_safety_config()
     try:
         backend = CanBackend(robot, mm, rate_hz, stale_ticks=stale_ticks, can_log=can_log,
                              sync=sim.sync if sim is not None else None,
-                             startup_timeout_s=0.2 if sim is not None else 0.05)
+                             startup_timeout_s=0.2 if sim is not None else 0.05, sensor_noise=sensor_noise)
     except CanBackendError as exc:
         raise CommandError(str(exc)) from None
     try:
@@ -250,14 +252,25 @@ def build_can_loop(robot: Robot, mm: MotorMap, rate_hz: float, policy_spec: str,
     return loop, backend, rec
 
 
+def can_safety_config() -> Any:
+    """The SafetyConfig of a CAN run without ``--safety-config``: a motor fault is a category-2 stop
+    (the healthy joints brake, then hold with gravity compensation; the faulted motor is damped),
+    since MIT actuators have no brakes and a category 0/1 stop ends in motor-side damping alone."""
+    from tether.safety import SafetyConfig
+
+    defaults = SafetyConfig().stop_category
+    return SafetyConfig(stop_category={**defaults, "fault": 2})
+
+
 def print_startup_notes(backend: CanBackend, layer: Any) -> None:
     """Reduced torque limits, and what a category 0/1 stop means without brakes (stderr)."""
     for w in backend.warnings:
         info(f"  {w}")
     off = sorted(c for c, cat in layer.config.stop_category.items() if cat in (0, 1))
     if off:
-        info(f"  note: MIT actuators have no holding brakes; stops of category 0/1 ({', '.join(off)}) end with torque "
-             "off and an unbraked arm falls (stop_category = 2 holds it with gravity compensation)")
+        info(f"  note: MIT actuators have no holding brakes; stops of category 0/1 ({', '.join(off)}) end in "
+             "motor-side damping (kp = 0, kd = stop_kd): an arm under gravity sinks slowly (stop_category = 2 "
+             "holds it with gravity compensation)")
 
 
 def print_can(can_stats: dict[str, Any]) -> None:
@@ -286,8 +299,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "optional faults. Exit 0 done, 1 a guarantee violation was seen, 2 bad input or "
                                    "start-up refused, 130 interrupted.",
                        epilog="faults: drop=P, delay_us=US, jitter_us=US, noise=RAD, dead=JOINT@S, error=JOINT@S, "
-                              "stuck=JOINT@S, jump=JOINT@S, bus_error=BUS@S (comma-separated; times in s of "
-                              "simulated time, 0 = from the start)")
+                              "stuck=JOINT@S, jump=JOINT@S, overheat=JOINT@S, bus_error=BUS@S (comma-separated; "
+                              "times in s of simulated time, 0 = from the start)")
     p.add_argument("--robot", required=True, help="robot name (see `tether robots`), URDF path or robot TOML")
     p.add_argument("--policy", required=True, help="zero | hold | pd:<target> | sine | random | ARTIFACT_DIR")
     p.add_argument("--rate", metavar="HZ", help="control rate, 100-1000 (default: a policy artifact's own rate, "
@@ -382,7 +395,7 @@ def run_hil(args: argparse.Namespace) -> int:
         loop, backend, rec = build_can_loop(
             robot, mm, rate, args.policy, realtime=realtime, sim=sim, log_path=log_path, can_log=can_log,
             safety_config=safety_config, seed=seed, stale_ticks=stale, policy_budget_s=budget,
-            stop_timeout_s=stop_timeout, progress=progress, cpu_latency_us=cpu_latency,
+            stop_timeout_s=stop_timeout, progress=progress, cpu_latency_us=cpu_latency, sensor_noise=faults.noise,
             run_info={"hil": True, "faults": faults.as_dict(), "lockstep": args.lockstep})
         if not args.json:
             buses = ", ".join(f"{b.name} ({b.interface} {b.channel}, {backend.bus_loads[b.name] * 100:.0f} %)"

@@ -155,6 +155,12 @@ def print_summary(s: dict[str, Any]) -> None:
     if s["min_collision_distance_m"] is not None:
         print(f"closest collision approach: {s['min_collision_distance_m'] * 1e3:.1f} mm "
               f"({s['min_collision_pair']}) at tick {s['min_collision_tick']}")
+    viol = s.get("violations") or {}
+    if viol:
+        for kind, v in viol.items():
+            print(f"VIOLATION {kind}: {v['checks']} check(s), first at tick {v['first_tick']} ({v['first']})")
+    else:
+        print("violations: none recorded")
     ev = s["events"]
     if ev["count"]:
         print(f"events: {ev['count']} ({', '.join(f'{k} {v}' for k, v in ev['by_level'].items())})")

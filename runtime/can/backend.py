@@ -75,7 +75,7 @@ import numpy as np
 from tether.robots.errors import TetherError
 from tether.runtime.backend import Backend, BackendFault, BackendStateError, JointState
 
-from .frames import Payload
+from .frames import Payload, open_can_logger
 from .mit import (
     MIT_FRAME_BYTES,
     MotorReply,
@@ -106,6 +106,10 @@ CAN_LOG_SUFFIXES = (".blf", ".asc")
 MODES = ("torque", "impedance")
 #: consecutive fresh readings kept per motor for the encoder check (ring length, ticks)
 _RING = 1024
+#: a reading older than this many periods is late (a motor map's ``max_reply_age`` overrides it)
+DEFAULT_MAX_REPLY_AGE_PERIODS = 5
+#: the encoder check's allowance for position noise: this many standard deviations of a difference of two readings
+_NOISE_SIGMAS = 6.0
 
 BusFactory = Callable[[BusConfig], can.BusABC]
 
@@ -170,6 +174,14 @@ class _Motor:
     stale: int = 0  # consecutive command ticks without any reply
     stale_since: int = -1  # batch of the first missed reply of the current run
     faulted: bool = False
+    q_good: float = math.nan  # rad: the last reading every check passed (what a faulted motor keeps)
+    dq_good: float = 0.0
+    tau_good: float = 0.0
+    answered_since_fault: bool = False  # a faulted motor that still answers (its drive takes damping)
+    stop_kd: float = 0.0  # Nm s/rad motor side: the damping a stop or a fault leaves the motor in
+    hot_warned: bool = False
+    late_in_run: int = 0  # replies that came after their deadline during the current stale run
+    max_age_ticks: int = 1  # max_reply_age in periods (rounded up)
     # encoder check: per batch (mod _RING) the reading q (rad) and the running integral of dq dt (rad)
     enc_batch: list[int] = field(default_factory=lambda: [-1] * _RING)
     enc_epoch: list[int] = field(default_factory=lambda: [-1] * _RING)
@@ -178,6 +190,7 @@ class _Motor:
     enc_last: int = -1  # batch of the last entry
     enc_n: int = 0  # epoch: a gap longer than the window starts a new integral
     enc_dq: float = 0.0  # rad/s at the last entry
+    enc_t: list[float] = field(default_factory=lambda: [0.0] * _RING)  # s: backend time of each entry
 
 
 @dataclass
@@ -207,7 +220,8 @@ class CanBackend(Backend):
             and ``damping`` (Nm s/rad), joint side, around the last reading (target q and dq = the
             reading, so at the instant of the command the torque is exactly the safe one; between
             ticks the motor's fast loop resists deviations from it).
-        can_log: a .blf or .asc path: every frame sent and received, readable by ``can.LogReader``.
+        can_log: a .blf or .asc path: every frame sent and received, readable by ``can.LogReader``
+            (:func:`~.frames.read_can_log` also reads an .asc's error frame ids).
         bus_factory: BusConfig -> can.BusABC (default ``can.Bus(**bus.bus_kwargs())``).
         sync: a :class:`LockStep` of a lock-step simulator: simulated-time deadlines (module doc).
         bus_load_threshold: refuse a map whose bus load at ``rate_hz`` is above this fraction.
@@ -230,7 +244,8 @@ class CanBackend(Backend):
                  sync: LockStep | None = None, bus_load_threshold: float = 0.8, startup_timeout_s: float = 0.05,
                  startup_attempts: int = 3, position_tolerance: float = 0.02,
                  encoder_window_s: float | None = 0.1, encoder_tolerance: float = 0.02,
-                 lockstep_timeout_s: float = 5.0, max_events: int = 1000) -> None:
+                 lockstep_timeout_s: float = 5.0, max_events: int = 1000, sensor_noise: float = 0.0,
+                 max_reply_age_s: float | None = None) -> None:
         if isinstance(rate_hz, bool) or not isinstance(rate_hz, int | float) or not (
                 math.isfinite(rate_hz) and rate_hz > 0):
             raise CanBackendError(f"rate must be > 0 Hz, got {rate_hz!r}")
@@ -241,6 +256,7 @@ class CanBackend(Backend):
         if mode not in MODES:
             raise CanBackendError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
         for name, v in (("startup_timeout_s", startup_timeout_s), ("position_tolerance", position_tolerance),
+                        ("sensor_noise", sensor_noise),
                         ("encoder_tolerance", encoder_tolerance), ("lockstep_timeout_s", lockstep_timeout_s)):
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise CanBackendError(f"{name} must be a finite number >= 0, got {v!r}")
@@ -263,6 +279,13 @@ class CanBackend(Backend):
         self.startup_attempts = startup_attempts
         self.position_tolerance = float(position_tolerance)
         self.encoder_tolerance = float(encoder_tolerance)
+        self.sensor_noise = float(sensor_noise)
+        # a difference of two noisy readings has sqrt(2) x the noise
+        self._encoder_allowance = self.encoder_tolerance + _NOISE_SIGMAS * math.sqrt(2.0) * self.sensor_noise
+        if max_reply_age_s is None:
+            max_reply_age_s = DEFAULT_MAX_REPLY_AGE_PERIODS / self.rate_hz
+        if not (isinstance(max_reply_age_s, int | float) and math.isfinite(max_reply_age_s) and max_reply_age_s > 0):
+            raise CanBackendError(f"max_reply_age_s must be > 0 s, got {max_reply_age_s!r}")
         self.encoder_ticks = (None if encoder_window_s is None
                               else max(3, min(_RING - 2, round(encoder_window_s * self.rate_hz))))
         self.lockstep_timeout_s = float(lockstep_timeout_s)
@@ -302,7 +325,9 @@ class CanBackend(Backend):
                 t_per_tau=jm.direction / jm.gear_ratio, v_sat=m.v_max - 1.5 * m.step("v"),
                 unwrapper=PositionUnwrapper(m.p_max),
                 half=tuple(0.5 * m.step(f) for f in ("p", "v", "kp", "kd", "t")),  # type: ignore[arg-type]
-                encode_torque=TorqueCommandEncoder(m)))
+                encode_torque=TorqueCommandEncoder(m), stop_kd=jm.stop_kd_joint / jm.gear_ratio**2,
+                max_age_ticks=max(1, math.ceil((jm.max_reply_age if jm.max_reply_age is not None else
+                                                max_reply_age_s) * self.rate_hz - 1e-9))))
         self._buses: list[_Bus] = []
         for i, b in enumerate(buses):
             ms = [m for m in self._motors if m.bus == i]
@@ -314,6 +339,8 @@ class CanBackend(Backend):
             self._buses.append(_Bus(config=b, index=i, motors=ms, route=route, fd=b.fd))
         self._bus_names = [b.config.name for b in self._buses]
 
+        self._last_brake = False
+        self._final_states: dict[str, str] = {}
         self._state = "created"
         self._enabled = False
         self._enable_failed = False
@@ -367,6 +394,46 @@ class CanBackend(Backend):
     def enabled(self) -> bool:
         """True once motor mode was entered (the first write), until stop()."""
         return self._enabled
+
+    @property
+    def untrusted(self) -> np.ndarray:
+        """Per joint: True where the motor faulted (its reading is frozen at the last good one and
+        must not be trusted; see ``SafetyLayer.mark_unknown``)."""
+        return np.array([m.faulted for m in self._motors], dtype=bool)
+
+    def motor_states(self) -> dict[str, str]:
+        """What each motor is doing now, by joint: ``torque`` (commanded), ``damping`` (MIT kp = 0,
+        kd = stop_kd: a faulted motor that still answers, or every motor while the brake is engaged),
+        ``error: ...`` (it reports an error: its drive is off, the joint is free) or ``silent`` (no
+        answer since its fault: no torque can be assumed, the joint is free)."""
+        out = {}
+        for m in self._motors:
+            r = m.reply
+            if not self._enabled:
+                state = "off"
+            elif m.faulted and r is not None and not r.ok and m.answered_since_fault:
+                state = f"error: {r.status_text} (drive off, joint free)"
+            elif m.faulted and not m.answered_since_fault:
+                state = "silent (no answer since its fault: joint free)"
+            elif m.faulted or self._last_brake:
+                state = f"damping (kd {m.stop_kd * m.jm.gear_ratio**2:g} Nm s/rad)"
+            else:
+                state = "torque"
+            out[m.jm.joint] = state
+        return out
+
+    def enable(self) -> None:
+        """Enter motor mode now (the first write() does it otherwise): the control loop calls it after
+        its warm-up, so the handshake has its own timeout (``startup_timeout_s``) before the loop's
+        watchdog starts. A refusal (nothing commanded, motor mode exited) is the BackendFault the first
+        write() raises, so that the loop's first tick stops with it."""
+        if self._state != "started":
+            raise BackendStateError(f"CanBackend.enable: backend is {self._state}, call start() first")
+        if not self._enabled and not self._enable_failed:
+            try:
+                self._enable()
+            except BackendFault as exc:
+                self._pending_faults.append(exc)
 
     def set_control_period(self, dt: float) -> None:
         """The loop's period (s) must be the one the backend was built for (deadline, bus load)."""
@@ -426,7 +493,7 @@ class CanBackend(Backend):
         if self.can_log_path is not None:
             self.can_log_path.parent.mkdir(parents=True, exist_ok=True)
             try:
-                self._logger = can.Logger(str(self.can_log_path))
+                self._logger = open_can_logger(self.can_log_path)
             except (OSError, ValueError) as exc:
                 raise CanBackendError(f"CAN log {self.can_log_path}: {exc}") from None
         for b in self._buses:
@@ -458,6 +525,7 @@ class CanBackend(Backend):
         self._check_startup_replies("state query")
         for m in ms:
             m.fresh = False
+            m.q_good, m.dq_good, m.tau_good = m.q, m.dq, m.tau
         self._publish()
 
     def _check_startup_replies(self, what: str) -> None:
@@ -479,12 +547,18 @@ class CanBackend(Backend):
         for m in ms:
             m.reply, m.fresh = None, False
         self._enabled = True  # from here on stop() exits motor mode
+        sent = time.time()
         self._send_special(ms, SpecialFrame.ENTER_MOTOR_MODE)
         self._collect_until(time.perf_counter() + self.startup_timeout_s, ms)
         problem: tuple[str, str] | None = None
         for m in ms:
             r = m.reply
-            if r is None:
+            age = m.reply_stamp - sent
+            limit = m.max_age_ticks * self.control_dt  # type: ignore[operator]
+            if r is not None and self.sync is None and limit < age < 10.0:  # (a device clock on another epoch: no age)
+                problem = (m.jm.joint, f"answered enter motor mode after {age * 1e3:.1f} ms, above max_reply_age "
+                                       f"{limit * 1e3:g} ms: every reading would be that old ({m.describe})")
+            elif r is None:
                 problem = (m.jm.joint, f"no reply to enter motor mode within {self.startup_timeout_s * 1e3:g} ms "
                                        f"({m.describe})")
             elif not r.ok:
@@ -524,7 +598,7 @@ class CanBackend(Backend):
                     if m.missed:
                         m.missed = False
                         m.stats.late_replies += 1
-                    self._end_stale(m)
+                        m.late_in_run += 1  # its reading is used, but it is old: the stale run goes on
                 self._check_fresh(self._batches, late)
                 self._publish()
         return JointState(self._robot.configuration(self._positions), self._dq.copy(), self._tau.copy(),
@@ -542,17 +616,24 @@ class CanBackend(Backend):
                                " sent zero torque")
         if brake:
             self._brake_ticks += 1
+        self._last_brake = brake
         if not self._enabled:
             if self._enable_failed:
+                if self._pending_faults:
+                    raise self._pending_faults.popleft()
                 return  # enabling failed: the motors stay off
             self._enable()
         t_first = time.time()
-        self._send_commands(tau)
+        self._send_commands(tau, damp_all=brake)
         self._collect_batch(t_first)
         if self._pending_faults:
-            raise self._pending_faults.popleft()
+            fault = self._pending_faults.popleft()
+            fault.sent = True  # every command of the tick is on the bus: the monitor checks what was sent
+            raise fault
 
-    def _send_commands(self, tau: np.ndarray, *, torque_only: bool = False) -> None:
+    def _send_commands(self, tau: np.ndarray, *, torque_only: bool = False, damp_all: bool = False) -> None:
+        """One command per motor: torque (or impedance) mode; motor-side damping (kp = 0, kd = stop_kd,
+        the torque as feed-forward) for a faulted motor and, with ``damp_all``, for every motor."""
         ms = self._motors
         for m in ms:
             m.fresh = False
@@ -563,7 +644,9 @@ class CanBackend(Backend):
                 jm = m.jm
                 hp, hv, hkp, hkd, ht = m.half
                 t = float(tau[m.index]) * m.t_per_tau + ht  # + half a step: the firmware floors, so this rounds
-                if imp:
+                if damp_all or m.faulted:
+                    data = encode_command(jm.model, 0.0, 0.0, 0.0, m.stop_kd + hkd, t)
+                elif imp:
                     g, dirn = jm.gear_ratio, jm.direction
                     p = dirn * (m.q - jm.zero_offset) * g
                     data = encode_command(jm.model, _wrap(p, jm.model.p_max) + hp, dirn * m.dq * g + hv,
@@ -626,7 +709,13 @@ class CanBackend(Backend):
                 m.stale_since = batch
             m.stale += 1
             m.stats.max_stale_ticks = max(m.stats.max_stale_ticks, m.stale)
-            if m.stale > self.stale_ticks and not m.faulted:
+            if m.faulted:
+                continue
+            if m.late_in_run and m.stale > m.max_age_ticks:
+                self._fault(m, f"replies late: none within the deadline for {m.stale} consecutive ticks since tick "
+                               f"{m.stale_since - 1}, {m.late_in_run} came after it (reply age above max_reply_age "
+                               f"{m.max_age_ticks * self.control_dt * 1e3:g} ms) ({m.describe})")  # type: ignore[operator]
+            elif m.stale > self.stale_ticks:
                 self._fault(m, f"no reply for {m.stale} consecutive ticks (stale_ticks {self.stale_ticks}) since "
                                f"tick {m.stale_since - 1} ({m.describe})")
         if complete and self.sync is None and last > 0:
@@ -643,6 +732,7 @@ class CanBackend(Backend):
                 self._event("WARN", f"can: {m.jm.joint}: {n} repl{'y' if n == 1 else 'ies'} missed from tick "
                                     f"{m.stale_since - 1}, held its last reading")
             m.stale = 0
+            m.late_in_run = 0
 
     def _collect_until(self, deadline: float, motors: Sequence[_Motor]) -> None:
         """Receive on every bus until each of ``motors`` has answered or ``deadline`` (perf_counter s)."""
@@ -740,6 +830,12 @@ class CanBackend(Backend):
                 self._event("WARN", f"can: {m.jm.joint}: bad reply frame {data.hex(' ')}: {exc}")
             return None
         m.stats.frames_received += 1
+        m.reply = r
+        m.reply_stamp = msg.timestamp
+        m.fresh = True
+        if m.faulted:  # a faulted reading is never trusted again: q, dq and tau stay the last good ones
+            m.answered_since_fault = True
+            return m
         # the firmware floors: the middle of the step is the unbiased reading (at rest v reads 0, not -step/2)
         hp, hv, _, _, ht = m.half
         p = m.unwrapper.update(r.position + hp)
@@ -747,9 +843,6 @@ class CanBackend(Backend):
         m.q = jm.direction * p / jm.gear_ratio + jm.zero_offset
         m.dq = jm.direction * (r.velocity + hv) / jm.gear_ratio
         m.tau = jm.direction * jm.gear_ratio * (r.torque + ht)
-        m.reply = r
-        m.reply_stamp = msg.timestamp
-        m.fresh = True
         return m
 
     def _check_fresh(self, batch: int, motors: Sequence[_Motor]) -> None:
@@ -767,37 +860,56 @@ class CanBackend(Backend):
                 self._fault(m, f"reply outside the joint limits: {m.q:.4f} rad not in [{m.q_min:.4f}, {m.q_max:.4f}] "
                                f"(tolerance {self.position_tolerance:g} rad) ({m.describe})")
                 continue
+            warn, top = m.jm.temperature_limits
+            hot = max(r.temperature, r.rotor_temperature or -math.inf)
+            if hot >= top:
+                self._fault(m, f"over-temperature: {hot:.0f} degC >= temperature_max {top:g} degC ({m.describe})")
+                continue
+            if hot >= warn and not m.hot_warned:
+                m.hot_warned = True
+                self._event("WARN", f"can: {m.jm.joint}: temperature {hot:.0f} degC >= temperature_warn {warn:g} degC "
+                                    f"(a stop at {top:g} degC)")
             if abs(r.velocity) >= m.v_sat:
                 self._fault(m, f"velocity reading saturated at {r.velocity:+.2f} rad/s (motor range +-"
                                f"{m.jm.model.v_max:g} rad/s): the joint moves faster than it can report ({m.describe})")
                 continue
             if ew is not None:
                 self._encoder_check(m, batch, ew)
+            if not m.faulted:
+                m.q_good, m.dq_good, m.tau_good = m.q, m.dq, m.tau
 
     def _encoder_check(self, m: _Motor, batch: int, window: int) -> None:
         """Position change over ``window`` batches vs the trapezoid integral of the velocity readings
-        (a stuck or jumping encoder breaks it; quantisation and sensor noise stay far below)."""
+        (a stuck or jumping encoder breaks it; quantisation and the configured sensor noise stay below).
+        The integral runs over the backend's time, so periods skipped after an overrun count."""
         last = m.enc_last
         if batch == last:
             return  # a second reading within one batch: the first one is in the ring
+        t = self._reading_time(batch)
         if last < 0 or batch - last > window:
             m.enc_n += 1  # start over after a long gap: no integral across it
             integral = 0.0
         else:
             j = last % _RING
-            integral = m.enc_int[j] + 0.5 * (m.enc_dq + m.dq) * (batch - last) * self.control_dt  # type: ignore[operator]
+            integral = m.enc_int[j] + 0.5 * (m.enc_dq + m.dq) * (t - m.enc_t[j])
         i = batch % _RING
-        m.enc_batch[i], m.enc_epoch[i], m.enc_q[i], m.enc_int[i] = batch, m.enc_n, m.q, integral
+        m.enc_batch[i], m.enc_epoch[i], m.enc_q[i], m.enc_int[i], m.enc_t[i] = batch, m.enc_n, m.q, integral, t
         m.enc_last, m.enc_dq = batch, m.dq
         k = (batch - window) % _RING
         if m.enc_batch[k] != batch - window or m.enc_epoch[k] != m.enc_n:
             return
         moved = m.q - m.enc_q[k]
         expected = integral - m.enc_int[k]
-        if abs(moved - expected) > self.encoder_tolerance + 0.1 * abs(expected):
+        if abs(moved - expected) > self._encoder_allowance + 0.1 * abs(expected):
             self._fault(m, f"encoder inconsistent (stuck?): position moved {moved:+.4f} rad in "
-                           f"{window * self.control_dt * 1e3:.0f} ms while its velocity integrates to "  # type: ignore[operator]
-                           f"{expected:+.4f} rad ({m.describe})")
+                           f"{(t - m.enc_t[k]) * 1e3:.0f} ms while its velocity integrates to "
+                           f"{expected:+.4f} rad (tolerance {self._encoder_allowance:.4f} rad) ({m.describe})")
+
+    def _reading_time(self, batch: int) -> float:
+        """Backend time (s) of a reading of ``batch``: simulated, or wall time with the skipped periods."""
+        if self.sync is not None:
+            return batch * self.control_dt  # type: ignore[operator]
+        return time.perf_counter() - self._t0
 
     def _publish(self) -> None:
         for m in self._motors:
@@ -806,8 +918,13 @@ class CanBackend(Backend):
             self._tau[m.index] = m.tau
 
     # ------------------------------------------------------------------ faults and events
-    def _fault(self, m: _Motor, reason: str) -> None:
+    def _mark_faulted(self, m: _Motor) -> None:
+        """From now on the motor's reading is its last good one, at rest (never the faulted reply)."""
         m.faulted = True
+        m.q, m.dq, m.tau = m.q_good, 0.0, m.tau_good
+
+    def _fault(self, m: _Motor, reason: str) -> None:
+        self._mark_faulted(m)
         self._faults.append({"tick": self._current_tick, "motor": m.jm.joint, "reason": reason})
         self._queue_fault(reason, m.jm.joint)
 
@@ -819,7 +936,7 @@ class CanBackend(Backend):
         if not live:
             return
         for m in live:
-            m.faulted = True
+            self._mark_faulted(m)
         who = ", ".join(m.jm.joint for m in b.motors)
         text = f"bus {b.config.name!r} ({b.config.interface} {b.config.channel}): {reason}"
         self._faults.append({"tick": self._current_tick, "motor": who, "reason": text})
@@ -852,6 +969,9 @@ class CanBackend(Backend):
         if was != "started":
             self._close()
             return
+        with contextlib.suppress(Exception):
+            self._final_states = self.motor_states()  # what the run's stop left each motor in
+            self._event("INFO", "can: final state: " + "; ".join(f"{k} {v}" for k, v in self._final_states.items()))
         confirmed = 0
         with contextlib.suppress(Exception):
             if self._enabled:
@@ -916,6 +1036,7 @@ class CanBackend(Backend):
             "can_log": str(self.can_log_path) if self.can_log_path else None,
             "logged_frames": self._logged_frames,
             "shutdown": dict(self._shutdown),
+            "final_state": dict(self._final_states) or self.motor_states(),
             "deterministic": self.sync is not None,
         }
 

@@ -6,11 +6,16 @@ bit-rate switch is on whenever the bus has a data bitrate above the nominal one.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
 import can
+from can.util import channel2int
 
 from .mit import MIT_FRAME_BYTES, FrameError, FrameErrorReason
 
-__all__ = ["Payload", "make_message", "message_payload"]
+__all__ = ["AscWriter", "Payload", "make_message", "message_payload", "open_can_logger", "read_can_log"]
 
 
 class Payload(bytearray):
@@ -65,3 +70,46 @@ def message_payload(msg: can.Message, arbitration_id: int | None = None) -> byte
     if len(data) > MIT_FRAME_BYTES and msg.is_fd and not any(data[MIT_FRAME_BYTES:]):
         data = data[:MIT_FRAME_BYTES]
     return data
+
+
+class AscWriter(can.ASCWriter):
+    """python-can's .asc writer, keeping an error frame's id and data (its own writes ``ErrorFrame``
+    alone, which reads back as id 0): ``<t> <ch>  ErrorFrame <id>x d <n> <bytes>``."""
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if not msg.is_error_frame:
+            super().on_message_received(msg)
+            return
+        ch = channel2int(msg.channel)
+        channel = self.channel if ch is None else ch + 1  # as the writer numbers channels (from 1)
+        data = bytes(msg.data)
+        self.log_event(f"{channel}  ErrorFrame {msg.arbitration_id:X}x d {len(data)} {data.hex(' ').upper()}".rstrip(),
+                       msg.timestamp)
+
+
+class _AscReader(can.ASCReader):
+    """python-can's .asc reader, reading back the error frame id and data :class:`AscWriter` writes."""
+
+    def _process_classic_can_frame(self, line: str, msg_kwargs: dict[str, Any]) -> can.Message:
+        parts = line.split()
+        if parts and parts[0].lower() == "errorframe" and len(parts) >= 4 and parts[2] == "d":
+            ident = parts[1]
+            msg_kwargs.update(is_error_frame=True, is_extended_id=ident.lower().endswith("x"),
+                              arbitration_id=int(ident.rstrip("xX"), 16),
+                              data=bytearray(int(b, 16) for b in parts[4:4 + int(parts[3])]))
+            return can.Message(**msg_kwargs)
+        return super()._process_classic_can_frame(line, msg_kwargs)
+
+
+def open_can_logger(path: str | Path) -> can.Listener:
+    """``can.Logger(path)``, with :class:`AscWriter` for .asc (error frames keep their id)."""
+    if Path(path).suffix.lower() == ".asc":
+        return AscWriter(str(path))
+    return can.Logger(str(path))
+
+
+def read_can_log(path: str | Path) -> Iterator[can.Message]:
+    """The frames of a CAN log (``can.LogReader``; an .asc's error frames with their id and data)."""
+    if Path(path).suffix.lower() == ".asc":
+        return iter(_AscReader(str(path)))
+    return iter(can.LogReader(str(path)))

@@ -42,8 +42,10 @@ time 0 is active from the start, start-up queries included.
 - ``drop=P``: every frame, command or reply, is lost with probability P (a command lost is neither
   applied nor answered: the motor keeps its previous one).
 - ``delay_us=D``, ``jitter_us=J``: every reply leaves D + uniform(-J, J) us late (>= 0). In
-  lock-step a reply later than the controller's deadline is released at that deadline (after the
-  controller took the batch's replies, before its next tick: it arrives late, as in real time).
+  lock-step a reply later than the controller's deadline is released at the deadline of the batch
+  it would reach the controller in (this batch's, or that of the batch D later in simulated time):
+  it arrives late, as in real time, and a delay of several periods leaves the controller without
+  replies for those periods.
 - ``dead=JOINT@T``: from T the motor is silent and produces no torque (power lost).
 - ``error=JOINT@T``: from T the motor reports an error (Damiao status 0xA over-current, AK / MyActuator
   error code 2), applies no torque and answers every frame with that status; Damiao's clear-error
@@ -51,6 +53,8 @@ time 0 is active from the start, start-up queries included.
 - ``stuck=JOINT@T``: from T the position reading freezes while the reported velocity and torque keep
   following the motor (a stuck encoder count with the drive's velocity observer still running).
 - ``jump=JOINT@T``: from T the position reading is off by p_max / 2 motor-side (a slipped magnet).
+- ``overheat=JOINT@T``: from T the reported temperature rises at OVERHEAT_RATE_C_PER_S to the motor's
+  ``temperature_max`` plus OVERHEAT_PLATEAU_C: past the controller's stop, the drive still works.
 - ``noise=STD``: Gaussian noise (rad, joint side) on every position reading.
 - ``bus_error=BUS@T``: at T an error frame (bus-off) appears on that bus (virtual interface only).
 
@@ -103,7 +107,11 @@ TEMPERATURE_C = 35.0
 MAX_CATCH_UP_S = 0.5
 #: real time: a bus thread without frames advances the physics at least this often (s)
 IDLE_ADVANCE_S = 0.01
-_JOINT_FAULTS = ("dead", "error", "stuck", "jump")
+#: ``overheat=``: the reported temperature rises this fast (degC/s) from TEMPERATURE_C
+OVERHEAT_RATE_C_PER_S = 200.0
+#: ``overheat=``: the temperature settles this far (degC) above the motor's temperature_max
+OVERHEAT_PLATEAU_C = 5.0
+_JOINT_FAULTS = ("dead", "error", "stuck", "jump", "overheat")
 _SCALAR_FAULTS = ("drop", "delay_us", "jitter_us", "noise")
 FAULT_KEYS = (*_SCALAR_FAULTS, *_JOINT_FAULTS, "bus_error")
 #: error code a simulated motor reports for ``error=`` (by maker)
@@ -133,6 +141,7 @@ class Faults:
     error: tuple[tuple[str, float], ...] = ()
     stuck: tuple[tuple[str, float], ...] = ()
     jump: tuple[tuple[str, float], ...] = ()
+    overheat: tuple[tuple[str, float], ...] = ()
     bus_error: tuple[tuple[str, float], ...] = ()
 
     def __post_init__(self) -> None:
@@ -244,15 +253,25 @@ class _SimMotor:
     stuck_at: float | None = None
     stuck_p: float | None = None
     jump_at: float | None = None
+    overheat_at: float | None = None
     stats: _MotorStats = field(default_factory=_MotorStats)
 
     def dead(self, t: float) -> bool:
         return self.dead_at is not None and t >= self.dead_at
 
+    def temperature(self, t: float) -> float:
+        """degC now: TEMPERATURE_C, rising at OVERHEAT_RATE_C_PER_S from an ``overheat`` fault on to
+        its plateau."""
+        if self.overheat_at is None or t < self.overheat_at:
+            return TEMPERATURE_C
+        top = self.jm.temperature_limits[1] + OVERHEAT_PLATEAU_C
+        return min(TEMPERATURE_C + OVERHEAT_RATE_C_PER_S * (t - self.overheat_at), top)
+
     def update_faults(self, t: float) -> None:
         if self.error_at is not None and not self.error_fired and t >= self.error_at:
             self.error_fired = True
             self.error = _ERROR_CODE[self.jm.model.maker]
+
 
 
 @dataclass
@@ -334,6 +353,9 @@ class HilSimulator:
         for name, t in self.faults.jump:
             m = by_name[name]
             m.jump_at = t if m.jump_at is None else min(m.jump_at, t)
+        for name, t in self.faults.overheat:
+            m = by_name[name]
+            m.overheat_at = t if m.overheat_at is None else min(m.overheat_at, t)
         self._buses = [_SimBus(b, i, {m.jm.command_id: m for m in self._motors if m.bus == i})
                        for i, b in enumerate(buses)]
         for name, t in self.faults.bus_error:
@@ -348,13 +370,16 @@ class HilSimulator:
         self._threads: list[threading.Thread] = []
         self.serving_threads = 0  # threads receiving frames, once started (one for all virtual buses)
         self._pending: dict[int, bool] = {}  # lock-step: motor index -> answers this batch
-        self._late: list[tuple[_SimBus, can.Message]] = []
+        self._late: list[tuple[int, _SimBus, can.Message]] = []  # lock-step: (release batch, bus, reply)
         self._seq = 0
         self.batches = 0
         self.physics_steps = 0
         self.lag_events = 0  # real time: the physics was held up > MAX_CATCH_UP_S and resynchronised
         self.errors: list[str] = []
         self._wall0: float | None = None  # real time: perf_counter at simulated time 0 (the first enable)
+        tw = self.twin.twin
+        self._base_damping = tw.model.dof_damping[tw.dof_adr].copy()  # the joints' own (Nm s/rad)
+        self._damping = np.zeros(n)  # the motors' MIT damping, joint side (Nm s/rad)
         p = self.twin.perturbations
         self._fast_step = not (p.tau_noise_std or p.latency_ticks)
         self.cpu_latency = (CpuLatencyRequest(cpu_latency_us) if cpu_latency_us is not None and not self.lockstep
@@ -439,26 +464,33 @@ class HilSimulator:
         self._t = float(tw.data.time)
 
     def _torques(self) -> np.ndarray:
-        """Each motor's MIT law at the published state -> joint torques (Nm)."""
+        """Each motor's MIT law at the published state -> joint torques (Nm). The law's damping on the
+        measured velocity (``-kd v``) is the twin's joint damping instead (integrated implicitly, as a
+        motor's fast current loop keeps it stable where an explicit 1 ms step would not)."""
         t_now = self._t
         torques = []  # joint side, in motor order (= joint order); one numpy write at the end
+        damping = self._damping
         for m in self._motors:
             m.update_faults(t_now)
             if not m.enabled or m.error or m.dead(t_now):
                 m.t_applied = 0.0
                 torques.append(0.0)
+                damping[m.index] = 0.0
                 continue
             jm = m.jm
             p_cmd, v_cmd, kp, kd, t = m.cmd
+            g = jm.gear_ratio
             if kp or kd:
-                g, d = jm.gear_ratio, jm.direction
+                d = jm.direction
                 p_meas = _wrap(d * (self._q[m.index] - jm.zero_offset) * g - m.zero, jm.model.p_max)
-                v_meas = d * self._dq[m.index] * g
-                t += kp * (p_cmd - p_meas) + kd * (v_cmd - v_meas)
+                t += kp * (p_cmd - p_meas) + kd * v_cmd
+            damping[m.index] = kd * g * g
             t_max = jm.model.t_max
             t = min(max(t, -t_max), t_max)
             m.t_applied = t
-            torques.append(jm.direction * jm.gear_ratio * t)
+            torques.append(jm.direction * g * t)
+        tw = self.twin.twin
+        tw.model.dof_damping[tw.dof_adr] = self._base_damping + damping
         tau = self._tau
         tau[:] = torques
         return tau
@@ -655,8 +687,9 @@ class HilSimulator:
             status = m.error or int(DamiaoStatus.ENABLED if m.enabled else DamiaoStatus.DISABLED)
         else:
             status = m.error
-        data = encode_reply(model, m.jm.motor_id, _wrap(p, model.p_max), v, m.t_applied,
-                            temperature=TEMPERATURE_C, status=status)
+        hot = m.temperature(t_now)
+        data = encode_reply(model, m.jm.motor_id, _wrap(p, model.p_max), v, m.t_applied, temperature=hot,
+                            status=status, rotor_temperature=hot if model.maker == "damiao" else None)
         fd = self._buses[m.bus].config.fd
         return can.Message(arbitration_id=jm.reply_id, data=Payload(data), is_extended_id=False, is_fd=fd,
                            bitrate_switch=fd)
@@ -682,16 +715,18 @@ class HilSimulator:
             return None
         return msg
 
-    def _release_late(self, _batch: int = 0) -> None:
-        """Lock-step: the controller's deadline passed: send the replies delayed past it."""
+    def _release_late(self, batch: int) -> None:
+        """Lock-step: the controller's deadline of ``batch`` (1-based) passed: send the replies due by then."""
         with self._lock:
-            late, self._late = self._late, []
-            for b, msg in late:
-                self._send(b, msg)
+            due = [x for x in self._late if x[0] <= batch]
+            if due:
+                self._late = [x for x in self._late if x[0] > batch]
+                for _, b, msg in due:
+                    self._send(b, msg)
 
     def _complete_batch(self) -> None:
         """Lock-step: step one control period, then answer the batch (caller holds the lock)."""
-        self._release_late()  # a controller that never marks its deadline gets them now
+        self._release_late(self.batches)  # a controller that never marks its deadline gets them now
         self._steps(self.substeps)
         deadline = self.sync.reply_deadline_s if self.sync is not None else math.inf
         for i in sorted(self._pending):
@@ -704,9 +739,12 @@ class HilSimulator:
                 continue
             msg = self._reply(m)
             m.stats.replies += 1
-            if self._delay_s(m) >= deadline:
+            delay = self._delay_s(m)
+            if delay >= deadline:
+                # simulated latency in ticks: released after the controller's deadline of the batch the
+                # reply reaches it in (this batch's, or a later one's for a delay beyond a period)
                 m.stats.late_replies += 1
-                self._late.append((b, msg))
+                self._late.append((self.batches + 1 + int((delay - deadline) / self.control_dt), b, msg))
             else:
                 self._send(b, msg)
         self._pending.clear()

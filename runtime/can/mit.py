@@ -102,6 +102,8 @@ class MotorModel:
     kp_max: float = 500.0
     kd_max: float = 5.0
     maker: str = "cubemars"
+    temperature_warn: float = 70.0  # degC: a warning (the firmware cuts out near temperature_max)
+    temperature_max: float = 85.0  # degC: a stop before the firmware's own over-temperature cut-out
 
     def __post_init__(self) -> None:
         if self.maker not in MAKERS:

@@ -24,6 +24,11 @@ A map is a TOML file (shipped ones live in ``runtime/motors/``)::
     zero_offset = 0.0              # rad, joint position at motor position 0 (default 0)
     gear_ratio = 2.0               # motor turns per joint turn, > 0 (default 1)
     # motor_id = 1                 # optional: the id in reply byte 0 when it is not derivable
+    # stop_kd = 10.0               # optional: Nm s/rad joint side, the damping (MIT kp = 0) a stop or a
+    #                              # fault leaves the motor in (default: half the motor's kd range)
+    # max_reply_age = 0.005        # optional: s, a reading older than this is late (default: 5 periods)
+    # temperature_warn = 70.0      # optional: degC, a warning (default: the motor model's)
+    # temperature_max = 80.0       # optional: degC, a stop (default: the motor model's)
     # [joints.<name>.custom]       # only with model = "custom":
     # p_max = 12.5, v_max = 30.0, t_max = 10.0, kp_max = 500.0, kd_max = 5.0, maker = "damiao"
 
@@ -76,6 +81,8 @@ __all__ = [
 ]
 
 MAX_STD_ID = 0x7FF
+#: default stop damping: this fraction of the motor's kd range (motor side), through the gear
+STOP_KD_FRACTION = 0.5
 _TOP_KEYS = {"robot", "bus", "joints"}
 _ROBOT_KEYS = {"name"}
 _BUS_KEYS = {"name", "interface", "channel", "bitrate", "fd", "data_bitrate", "rate_hz", "options"}
@@ -89,6 +96,10 @@ _JOINT_KEYS = {
     "gear_ratio",
     "motor_id",
     "custom",
+    "stop_kd",
+    "max_reply_age",
+    "temperature_warn",
+    "temperature_max",
 }
 _CUSTOM_KEYS = {"p_max", "v_max", "t_max", "kp_max", "kd_max", "maker"}
 _MAX_BITRATE = 1_000_000  # classic CAN / FD nominal phase
@@ -155,6 +166,24 @@ class JointMotor:
     direction: int = 1
     zero_offset: float = 0.0
     gear_ratio: float = 1.0
+    stop_kd: float | None = None  # Nm s/rad joint side (None: STOP_KD_FRACTION of the motor's kd range)
+    max_reply_age: float | None = None  # s (None: the backend's default, a few periods)
+    temperature_warn: float | None = None  # degC (None: the motor model's)
+    temperature_max: float | None = None  # degC (None: the motor model's)
+
+    @property
+    def stop_kd_joint(self) -> float:
+        """The damping (Nm s/rad, joint side) a stop or a fault leaves this motor in (MIT kp = 0)."""
+        if self.stop_kd is not None:
+            return self.stop_kd
+        return STOP_KD_FRACTION * self.model.kd_max * self.gear_ratio**2
+
+    @property
+    def temperature_limits(self) -> tuple[float, float]:
+        """(warning, stop) temperatures in degC: the map's, else the motor model's."""
+        warn = self.temperature_warn if self.temperature_warn is not None else self.model.temperature_warn
+        top = self.temperature_max if self.temperature_max is not None else self.model.temperature_max
+        return warn, top
 
     # -- joint <-> motor
     def position_to_joint(self, p_motor: npt.ArrayLike) -> Any:
@@ -692,6 +721,16 @@ class _Parser:
             raise self.err(f"{prefix}.direction", f"must be +1 or -1, got {direction!r}")
         zero_offset = self.number(raw, "zero_offset", prefix, default=0.0)
         gear_ratio = self.number(raw, "gear_ratio", prefix, default=1.0, positive=True)
+        stop_kd = self.number(raw, "stop_kd", prefix, default=None, positive=True)
+        if stop_kd is not None and stop_kd / gear_ratio**2 > model.kd_max:
+            raise self.err(f"{prefix}.stop_kd", f"{stop_kd:g} Nm s/rad is above what the motor encodes "
+                           f"({model.kd_max:g} x gear_ratio^2 = {model.kd_max * gear_ratio**2:g})")
+        max_age = self.number(raw, "max_reply_age", prefix, default=None, positive=True)
+        t_warn = self.number(raw, "temperature_warn", prefix, default=None, positive=True)
+        t_max = self.number(raw, "temperature_max", prefix, default=None, positive=True)
+        w, top = (t_warn or model.temperature_warn), (t_max or model.temperature_max)
+        if not w < top:
+            raise self.err(f"{prefix}.temperature_warn", f"{w:g} degC must be below temperature_max {top:g} degC")
         return JointMotor(
             joint=jname,
             bus=bus_name,
@@ -702,6 +741,10 @@ class _Parser:
             direction=direction,
             zero_offset=zero_offset,
             gear_ratio=gear_ratio,
+            stop_kd=stop_kd,
+            max_reply_age=max_age,
+            temperature_warn=t_warn,
+            temperature_max=t_max,
         )
 
 
