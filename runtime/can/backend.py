@@ -180,8 +180,8 @@ class _Motor:
     answered_since_fault: bool = False  # a faulted motor that still answers (its drive takes damping)
     stop_kd: float = 0.0  # Nm s/rad motor side: the damping a stop or a fault leaves the motor in
     hot_warned: bool = False
-    late_in_run: int = 0  # replies that came after their deadline during the current stale run
     max_age_ticks: int = 1  # max_reply_age in periods (rounded up)
+    first_reply: int = -1  # the batch in which the first reply to a command came
     # encoder check: per batch (mod _RING) the reading q (rad) and the running integral of dq dt (rad)
     enc_batch: list[int] = field(default_factory=lambda: [-1] * _RING)
     enc_epoch: list[int] = field(default_factory=lambda: [-1] * _RING)
@@ -325,7 +325,7 @@ class CanBackend(Backend):
                 t_per_tau=jm.direction / jm.gear_ratio, v_sat=m.v_max - 1.5 * m.step("v"),
                 unwrapper=PositionUnwrapper(m.p_max),
                 half=tuple(0.5 * m.step(f) for f in ("p", "v", "kp", "kd", "t")),  # type: ignore[arg-type]
-                encode_torque=TorqueCommandEncoder(m), stop_kd=jm.stop_kd_joint / jm.gear_ratio**2,
+                encode_torque=TorqueCommandEncoder(m), stop_kd=self._stop_kd(jm, i) / jm.gear_ratio**2,
                 max_age_ticks=max(1, math.ceil((jm.max_reply_age if jm.max_reply_age is not None else
                                                 max_reply_age_s) * self.rate_hz - 1e-9))))
         self._buses: list[_Bus] = []
@@ -363,6 +363,15 @@ class CanBackend(Backend):
         self._dq = np.zeros(nv)
         self._tau = np.zeros(nv)
         self._shutdown: dict[str, Any] = {}
+
+    def _stop_kd(self, jm: JointMotor, i: int) -> float:
+        """Joint-side stop damping (Nm s/rad): the map's, else the motor's default capped at tau_max /
+        v_max, so that up to v_max the damping torque stays inside the torque limit the layer enforces."""
+        if jm.stop_kd is not None:
+            return jm.stop_kd
+        v_max = float(self._robot.limits.v_max[i])
+        cap = float(self.tau_max[i]) / v_max if v_max > 0 else math.inf
+        return min(jm.stop_kd_joint, cap)
 
     # ------------------------------------------------------------------ Backend
     @property
@@ -547,15 +556,31 @@ class CanBackend(Backend):
         for m in ms:
             m.reply, m.fresh = None, False
         self._enabled = True  # from here on stop() exits motor mode
-        sent = time.time()
-        self._send_special(ms, SpecialFrame.ENTER_MOTOR_MODE)
-        self._collect_until(time.perf_counter() + self.startup_timeout_s, ms)
+        # the round trip of the handshake is the reply latency (MIT replies carry no sequence number:
+        # a constant latency of a few periods is invisible once commands stream); a slow one is asked
+        # again, as a scheduling hiccup must not refuse a healthy bus
+        age = {m.index: math.inf for m in ms}
+        for _ in range(self.startup_attempts):
+            sent = time.time()
+            for m in ms:
+                m.reply, m.fresh = None, False
+            self._send_special(ms, SpecialFrame.ENTER_MOTOR_MODE)
+            self._collect_until(time.perf_counter() + self.startup_timeout_s, ms)
+            for m in ms:
+                if m.reply is not None:
+                    a = m.reply_stamp - sent
+                    age[m.index] = min(age[m.index], a if -10.0 < a < 10.0 else 0.0)  # another epoch: no age
+            if self.sync is not None or all(age[m.index] <= m.max_age_ticks * self.control_dt for m in ms):  # type: ignore[operator]
+                break
         problem: tuple[str, str] | None = None
         for m in ms:
             r = m.reply
-            age = m.reply_stamp - sent
             limit = m.max_age_ticks * self.control_dt  # type: ignore[operator]
-            if r is not None and self.sync is None and limit < age < 10.0:  # (a device clock on another epoch: no age)
+            if r is not None and self.sync is None and age[m.index] > limit:
+                problem = (m.jm.joint, f"answered enter motor mode after {age[m.index] * 1e3:.1f} ms at best of "
+                                       f"{self.startup_attempts}, above max_reply_age {limit * 1e3:g} ms: every "
+                                       f"reading would be that old ({m.describe})")
+            elif r is None:
                 problem = (m.jm.joint, f"answered enter motor mode after {age * 1e3:.1f} ms, above max_reply_age "
                                        f"{limit * 1e3:g} ms: every reading would be that old ({m.describe})")
             elif r is None:
@@ -598,7 +623,8 @@ class CanBackend(Backend):
                     if m.missed:
                         m.missed = False
                         m.stats.late_replies += 1
-                        m.late_in_run += 1  # its reading is used, but it is old: the stale run goes on
+                    self._end_stale(m)
+                    self._check_first_reply(m, late=True)
                 self._check_fresh(self._batches, late)
                 self._publish()
         return JointState(self._robot.configuration(self._positions), self._dq.copy(), self._tau.copy(),
@@ -701,6 +727,7 @@ class CanBackend(Backend):
                 if timed:
                     m.stats.reply_us.append((m.reply_stamp - t_first) * 1e6)
                 self._end_stale(m)
+                self._check_first_reply(m, late=False)
                 continue
             complete = False
             m.missed = True
@@ -709,13 +736,7 @@ class CanBackend(Backend):
                 m.stale_since = batch
             m.stale += 1
             m.stats.max_stale_ticks = max(m.stats.max_stale_ticks, m.stale)
-            if m.faulted:
-                continue
-            if m.late_in_run and m.stale > m.max_age_ticks:
-                self._fault(m, f"replies late: none within the deadline for {m.stale} consecutive ticks since tick "
-                               f"{m.stale_since - 1}, {m.late_in_run} came after it (reply age above max_reply_age "
-                               f"{m.max_age_ticks * self.control_dt * 1e3:g} ms) ({m.describe})")  # type: ignore[operator]
-            elif m.stale > self.stale_ticks:
+            if m.stale > self.stale_ticks and not m.faulted:
                 self._fault(m, f"no reply for {m.stale} consecutive ticks (stale_ticks {self.stale_ticks}) since "
                                f"tick {m.stale_since - 1} ({m.describe})")
         if complete and self.sync is None and last > 0:
@@ -725,6 +746,18 @@ class CanBackend(Backend):
         self._check_fresh(batch, ms)
         self._publish()
 
+    def _check_first_reply(self, m: _Motor, late: bool) -> None:
+        """The reply latency, from the first reply to a command: MIT replies carry no sequence number,
+        so once commands stream a constant latency reads as on-time replies; the first one shows it."""
+        if m.first_reply >= 0:
+            return
+        m.first_reply = self._batches
+        lag = self._batches - 1 + (1 if late else 0)  # periods from the first command (batch 1)
+        if lag > m.max_age_ticks and not m.faulted:
+            limit = m.max_age_ticks * self.control_dt * 1e3  # type: ignore[operator]
+            self._fault(m, f"replies late: the first reply to a command came {lag} periods after it, above "
+                           f"max_reply_age {limit:g} ms ({m.describe})")
+
     def _end_stale(self, m: _Motor) -> None:
         if m.stale:
             if not m.faulted:
@@ -732,7 +765,6 @@ class CanBackend(Backend):
                 self._event("WARN", f"can: {m.jm.joint}: {n} repl{'y' if n == 1 else 'ies'} missed from tick "
                                     f"{m.stale_since - 1}, held its last reading")
             m.stale = 0
-            m.late_in_run = 0
 
     def _collect_until(self, deadline: float, motors: Sequence[_Motor]) -> None:
         """Receive on every bus until each of ``motors`` has answered or ``deadline`` (perf_counter s)."""
