@@ -196,12 +196,12 @@ def test_reply_delay_is_simulated_time_in_lock_step(robot_factory) -> None:
     f = late.stats["faults"][0]
     assert "no reply for 21 consecutive ticks" in f["reason"] and f["tick"] == STALE_TICKS
     assert late.summary.stops[0]["tick"] == STALE_TICKS + 1
-    # a delay past the deadline: every reply comes late and is used a tick later, a delay of periods
-    # later still: the trajectory changes with the delay (it did not before); the layer, reading
-    # 3 periods old states, may stop (infeasible), but no limit is crossed
-    runs = [run_case(robot, spec, "sine", 1000.0, duration_s=0.2) for spec in (None, "delay_us=700",
+    # a delay past the deadline of more than a period: every reply comes late and its reading is a
+    # period older, 3 ms later still: the trajectory changes with the delay (it did not before); the
+    # layer, reading older states, may stop (infeasible), but no limit is crossed
+    runs = [run_case(robot, spec, "sine", 1000.0, duration_s=0.2) for spec in (None, "delay_us=1700",
                                                                                 "delay_us=3000")]
-    assert runs[0].summary.stops == [] and runs[1].summary.stops == []
+    assert runs[0].summary.stops == []
     assert all(r.stats["faults"] == [] and not any(r.summary.violations.values()) for r in runs)
     assert runs[0].stats["late_replies"]["joint1"] == 0 < runs[1].stats["late_replies"]["joint1"]
     q = [np.asarray(r.q) for r in runs]
