@@ -287,3 +287,49 @@ def test_an_error_frame_in_the_can_log_keeps_its_id(robot_factory, tmp_path, suf
     errors = [m for m in read_can_log(log) if m.is_error_frame]
     assert len(errors) == 1 and errors[0].arbitration_id == 0x040 and bytes(errors[0].data) == bytes(8)
     assert "error frame on the bus (id 0x40" in backend.faults[0]["reason"]
+
+
+# --------------------------------------------------------------------------- start-up map check
+
+
+def wrong_map(mm: MotorMap, joint: str, **change) -> MotorMap:
+    from dataclasses import replace
+
+    joints = dict(mm.joints)
+    joints[joint] = replace(joints[joint], **change)
+    return MotorMap(robot_name=mm.robot_name, buses=mm.buses, joints=joints, source=mm.source)
+
+
+def map_check(robot: Robot, controller_map, rate_hz: float, true_map: MotorMap) -> str | None:
+    """Start-up (with the map check) of a controller using ``controller_map`` on motors that are
+    ``true_map``: None if it starts, else the refusal."""
+    from tether.tools.cli import CommandError
+
+    sim = HilSimulator(robot, true_map, rate_hz, lockstep=True)
+    with sim:
+        try:
+            loop, backend, _ = build_can_loop(robot, controller_map, rate_hz, "hold", realtime=False, sim=sim,
+                                              map_check=True)
+        except CommandError as exc:
+            return str(exc)
+        backend.stop()
+    return None
+
+
+@pytest.mark.parametrize(("joint", "change", "named"), [
+    ("panda_joint2", {"direction": -1}, "ran"),
+    ("panda_joint4", {"zero_offset": 0.3}, "zero offset of"),
+    ("panda_joint2", {"zero_offset": -0.3}, "zero offset of"),
+])
+def test_a_wrong_map_is_refused_at_start_up_naming_the_joint(robot_factory, joint, change, named) -> None:
+    robot = robot_factory("panda")
+    true_map = unique_map("panda")
+    refused = map_check(robot, wrong_map(true_map, joint, **change), 1000.0, true_map)
+    assert refused is not None and refused.startswith(f"start-up refused: motor map check: {joint}: "), refused
+    assert named in refused
+
+
+def test_the_right_map_passes_the_map_check(robot_factory) -> None:
+    for name, rate in (("panda", 1000.0), ("so101", 500.0)):
+        mm = unique_map(name)
+        assert map_check(robot_factory(name), mm, rate, mm) is None

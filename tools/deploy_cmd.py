@@ -79,10 +79,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--can-log", metavar="PATH.blf", help="log every CAN frame (.blf or .asc, python-can's logger)")
     c.add_argument("--stale-ticks", default="20", metavar="N", help="a motor silent for more than N ticks stops the "
                                                                    "robot (default 20)")
+    c.add_argument("--map-check", action="store_true", help=hil_cmd_help())
     g = p.add_argument_group("perturbations (the twin differs from the model)")
     for flag, (unit, text) in PERTURBATION_FLAGS.items():
         g.add_argument("--" + flag.replace("_", "-"), metavar=unit.upper().replace("/", "_"), help=f"{text} ({unit})")
     p.set_defaults(func=run_deploy)
+
+
+def hil_cmd_help() -> str:
+    from tether.tools.hil_cmd import MAP_CHECK_HELP
+
+    return MAP_CHECK_HELP
 
 
 # ------------------------------------------------------------------------ argument checks
@@ -404,7 +411,7 @@ def run_deploy_can(args: argparse.Namespace) -> int:
     loop, backend, rec = hil_cmd.build_can_loop(
         robot, mm, rate, args.policy, realtime=True, log_path=log_path, can_log=can_log, safety_config=safety_config,
         seed=seed, stale_ticks=stale, policy_budget_s=budget, stop_timeout_s=stop_timeout, progress=progress,
-        cpu_latency_us=cpu_latency_arg(args.cpu_latency_us))
+        cpu_latency_us=cpu_latency_arg(args.cpu_latency_us), map_check=args.map_check)
     try:
         if not args.json:
             buses = ", ".join(f"{b.name} ({b.interface} {b.channel}, {backend.bus_loads[b.name] * 100:.0f} %)"

@@ -28,6 +28,8 @@ if TYPE_CHECKING:
     from tether.runtime.recorder import Recorder
 
 DEFAULT_DURATION_S = 5.0
+MAP_CHECK_HELP = ("before the run, hold the arm at rest for 0.3 s and refuse a motor map the model does not explain "
+                  "(a flipped direction, a zero offset), naming the joint")
 EXIT_INTERRUPTED = 130
 
 VCAN_HELP = """\
@@ -192,10 +194,13 @@ def build_can_loop(robot: Robot, mm: MotorMap, rate_hz: float, policy_spec: str,
                    policy_budget_s: float | None = None, stop_timeout_s: float = 5.0, stop_at_end: bool = True,
                    progress: Callable[[Any], None] | None = None, monitor: bool = True,
                    run_info: dict[str, Any] | None = None, cpu_latency_us: int | None = 0,
-                   sensor_noise: float = 0.0) -> tuple[ControlLoop, CanBackend, Recorder | None]:
+                   sensor_noise: float = 0.0,
+                   map_check: bool = False) -> tuple[ControlLoop, CanBackend, Recorder | None]:
     """Start a CanBackend (start-up refusal -> CommandError, nothing enabled or recorded), then the
     safety layer with the motors' torque limits, the monitor (on the simulator's twin when there is
-    one), the recorder and the loop. The caller runs the loop (which stops the backend at the end)."""
+    one), the recorder and the loop. The caller runs the loop (which stops the backend at the end).
+    ``map_check``: first hold the arm at rest and refuse a map the model does not explain
+    (:mod:`tether.tools.map_check`; CommandError naming the joint, the motors left off)."""
     from tether.policies.builtin import make_policy
     from tether.runtime.can.backend import CanBackend, CanBackendError, CanStartupError
     from tether.runtime.loop import ControlLoop, RealTimeClock, SimulatedClock, make_recorder_stages
@@ -219,6 +224,15 @@ def build_can_loop(robot: Robot, mm: MotorMap, rate_hz: float, policy_spec: str,
     try:
         layer = SafetyLayer(backend.safety_robot, safety_config, dt=1.0 / rate_hz)
         backend.check_layer(layer)
+        if map_check:
+            from tether.tools.map_check import MapCheckError, check_map_at_rest
+
+            check_clock = RealTimeClock(rate_hz, cpu_latency_us=cpu_latency_us) if realtime else SimulatedClock(rate_hz)
+            try:  # its own layer: the run's starts clean
+                check_map_at_rest(backend, SafetyLayer(backend.safety_robot, safety_config, dt=1.0 / rate_hz),
+                                  check_clock)
+            except MapCheckError as exc:
+                raise CommandError(f"start-up refused: {exc}") from None
         mon = ViolationMonitor.for_layer(layer) if monitor else None
         if mon is not None and sim is not None:
             sim.twin.on_substep = lambda tw: mon.check_state(tw, backend.tick)
@@ -317,6 +331,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--safety-config", metavar="TOML", help="SafetyConfig file ([safety] table)")
     p.add_argument("--stale-ticks", default="20", metavar="N", help="a motor silent for more than N ticks stops "
                                                                    "the robot (default 20)")
+    p.add_argument("--map-check", action="store_true", help=MAP_CHECK_HELP)
     p.add_argument("--policy-budget", metavar="S", help="a policy call longer than this is late; 3 late calls "
                                                         "in a row stop the robot (default: half the period)")
     p.add_argument("--stop-timeout", default="5", metavar="S", help="tick at most this long for a stop to reach "
@@ -396,6 +411,7 @@ def run_hil(args: argparse.Namespace) -> int:
             robot, mm, rate, args.policy, realtime=realtime, sim=sim, log_path=log_path, can_log=can_log,
             safety_config=safety_config, seed=seed, stale_ticks=stale, policy_budget_s=budget,
             stop_timeout_s=stop_timeout, progress=progress, cpu_latency_us=cpu_latency, sensor_noise=faults.noise,
+            map_check=args.map_check,
             run_info={"hil": True, "faults": faults.as_dict(), "lockstep": args.lockstep})
         if not args.json:
             buses = ", ".join(f"{b.name} ({b.interface} {b.channel}, {backend.bus_loads[b.name] * 100:.0f} %)"
