@@ -119,9 +119,11 @@ def test_fault_matrix(robot_factory, name, kind, policy, record_property) -> Non
     fault_tick = round(t_fault * rate) if "{t}" in spec else 0
     if kind == "stuck" and policy == "hold":
         cause = None  # a frozen encoder of an arm at rest reads the truth: nothing to detect, nothing happens
-    if cause is None:  # not a fault: no stop, no violation, every motor still commanded
-        assert s.stops == [] and st["faults"] == [], (s.stops, st["faults"])
-        assert not any(s.violations.values()), s.violations
+    if cause is None:  # not a fault: no fault (no false cause), no violation, every motor still commanded
+        assert st["faults"] == [], st["faults"]
+        # the layer may stop a sweep into the limits on noisy or held readings (infeasible), never for a fault
+        assert all(not x["reason"].startswith(("write:", "read:")) for x in s.stops), s.stops
+        assert not any(s.violations.values()), s.first_violations
         assert set(st["final_state"].values()) == {"torque"}
         return
     # detected within the stated ticks, for the right reason, naming the motor (or its bus)
@@ -131,7 +133,8 @@ def test_fault_matrix(robot_factory, name, kind, policy, record_property) -> Non
     assert joint in first["motor"] or kind == "delay", first
     if within is None:  # stuck: the encoder window; overheat: the time to heat from 35 to 85 degC
         within = {"stuck": round(0.1 * rate) + 5, "overheat": round(0.25 * rate) + 2}[kind]
-    assert 0 <= first["tick"] - fault_tick <= within, (first["tick"], fault_tick)
+    # -1: the reply to tick k's command carries the state at (k + 1) periods, past the fault's time
+    assert -1 <= first["tick"] - fault_tick <= within, (first["tick"], fault_tick)
     assert s.stops and s.stops[0]["category"] == 2 and s.stops[0]["tick"] <= first["tick"] + 1, s.stops
     stop_tick = s.stops[0]["tick"]
     # the final state of every motor: the failed one as its fault leaves it, the healthy ones commanded
