@@ -581,9 +581,6 @@ class CanBackend(Backend):
                                        f"{self.startup_attempts}, above max_reply_age {limit * 1e3:g} ms: every "
                                        f"reading would be that old ({m.describe})")
             elif r is None:
-                problem = (m.jm.joint, f"answered enter motor mode after {age * 1e3:.1f} ms, above max_reply_age "
-                                       f"{limit * 1e3:g} ms: every reading would be that old ({m.describe})")
-            elif r is None:
                 problem = (m.jm.joint, f"no reply to enter motor mode within {self.startup_timeout_s * 1e3:g} ms "
                                        f"({m.describe})")
             elif not r.ok:
