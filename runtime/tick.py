@@ -46,6 +46,8 @@ STAGES: tuple[str, ...] = (*CONTROL_STAGES, "record")
 #: distinct tuples of active constraint names the bookkeeping keeps a mask and a count for (then it
 #: folds the counts into the per-name ones and starts over)
 ACTIVE_SETS_MAX = 4096
+#: simulated runs: a policy call whose wall time is over this many budgets is late whatever its CPU time
+POLICY_WALL_FACTOR = 10.0
 _MODE_TO_STOP_STATE = {"pass": "running", "filtered": "running", "stopping": "stopping", "stopped": "stopped"}
 
 
@@ -61,7 +63,9 @@ class ControlTick:
         layer: the safety layer, or None for an unshielded env (the command is written as it is).
         policy_budget_s: a policy call longer than this is late (None: never); wall time with
             ``realtime``, else the policy's CPU time (other processes preempting a simulated run
-            do not stop it). ``policy_late_ticks`` late calls in a row stop the robot.
+            do not stop it) or, alongside it, a wall time over ``POLICY_WALL_FACTOR`` x the budget (a
+            policy that sleeps or waits uses no CPU time). ``policy_late_ticks`` late calls in a row
+            stop the robot.
 
     After :meth:`run`: ``state`` (None after a read
     fault), ``tau_cmd`` (what was filtered), ``tau_cmd_valid`` (the policy's vector, NaN if it gave
@@ -77,6 +81,7 @@ class ControlTick:
         self.robot: Robot = backend.robot
         self.policy_late_ticks = policy_late_ticks
         self._budget_ns = None if policy_budget_s is None else int(policy_budget_s * 1e9)
+        self._wall_budget_ns = None if policy_budget_s is None else int(POLICY_WALL_FACTOR * policy_budget_s * 1e9)
         self._realtime = realtime
         self._cpu = time.perf_counter_ns if realtime else time.thread_time_ns
         self.nan_vector = np.full(self.robot.nv, np.nan)  # recorded for a vector the tick does not have
@@ -193,14 +198,20 @@ class ControlTick:
         """A policy error or a run of late answers: the invalid_command stop, the last good command."""
         budget = self._budget_ns
         # CPU time <= wall time: the CPU clock (a system call) is read only when the wall time is over
+        wall_late = not self._realtime and took_ns > self._wall_budget_ns  # type: ignore[operator]
         if problem is None and state is not None and budget is not None and took_ns > budget and (
-                self._realtime or (used := self._cpu() - cpu0) > budget):
+                self._realtime or wall_late or (used := self._cpu() - cpu0) > budget):
             self.policy_late += 1
             self._late_run += 1
             if self._late_run >= self.policy_late_ticks:
-                took = (took_ns if self._realtime else used) / 1e3
-                problem = (f"policy overran its budget on {self._late_run} ticks in a row: {took:.0f} us > "
-                           f"{budget / 1e3:.0f} us" + ("" if self._realtime else " of CPU time"))
+                if self._realtime:
+                    what = f"{took_ns / 1e3:.0f} us > {budget / 1e3:.0f} us"
+                elif wall_late:
+                    what = (f"{took_ns / 1e3:.0f} us of wall time > {POLICY_WALL_FACTOR:g} x {budget / 1e3:.0f} us "
+                            "(waiting, not computing)")
+                else:
+                    what = f"{used / 1e3:.0f} us > {budget / 1e3:.0f} us of CPU time"
+                problem = f"policy overran its budget on {self._late_run} ticks in a row: {what}"
         else:
             self._late_run = 0
         if problem is None:

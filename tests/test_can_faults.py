@@ -336,3 +336,37 @@ def test_the_right_map_passes_the_map_check(robot_factory) -> None:
     for name, rate in (("panda", 1000.0), ("so101", 500.0)):
         mm = unique_map(name)
         assert map_check(robot_factory(name), mm, rate, mm) is None
+
+
+def test_a_sleeping_policy_is_late_in_lock_step(robot_factory) -> None:
+    import time
+
+    from tether.policies.builtin import make_policy
+    from tether.runtime.can.backend import CanBackend
+    from tether.runtime.loop import ControlLoop
+    from tether.safety import SafetyLayer
+
+    robot = robot_factory("double_pendulum")
+    rate = 500.0
+    hold = make_policy("hold", robot, rate)
+
+    class Sleepy:
+        name = "sleepy"
+
+        def reset(self) -> None:
+            pass
+
+        def act(self, obs):  # noqa: ANN001, ANN202
+            if obs.tick >= 50:
+                time.sleep(0.03)  # no CPU time: 15 budgets of wall time
+            return hold.act(obs)
+
+    mm = unique_map("double_pendulum")
+    sim = HilSimulator(robot, mm, rate, lockstep=True)
+    with sim:
+        backend = CanBackend(robot, mm, rate, sync=sim.sync)
+        layer = SafetyLayer(backend.safety_robot, dt=1.0 / rate)
+        summary = ControlLoop(backend, Sleepy(), layer, rate, policy_budget_s=0.002).run(duration_s=0.2)
+    assert summary.policy_late >= 3
+    stop = summary.stops[0]
+    assert stop["tick"] == 52 and "waiting, not computing" in stop["reason"], summary.stops
