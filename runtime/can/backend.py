@@ -13,10 +13,13 @@ What goes on the bus, and when::
                       reply. Up to ``startup_attempts`` tries of ``startup_timeout_s``. Refuses
                       (:class:`CanStartupError`, buses closed) if a motor is silent, reports an error,
                       or reads outside its joint limits. No command frame has been sent then.
-    first write()     enables: enter motor mode (0xFC) to every motor, the replies checked again
-                      (silent, error, not enabled, outside limits: exit motor mode to all and a
-                      BackendFault; no command is sent), then the first command follows within
-                      microseconds. Enabling happens here and not in start() because the control loop
+    enable() / first write()
+                      enables: enter motor mode (0xFC) to every motor, the replies checked again
+                      (silent, error, not enabled, outside limits, a round trip above
+                      max_reply_age: exit motor mode to all and a BackendFault; no command is sent),
+                      then the first command follows within microseconds. The control loop calls
+                      enable() after its warm-up, so the handshake's own timeout runs before the
+                      loop's watchdog. Enabling happens here and not in start() because the control loop
                       warms up for ~1 s (numba, policy) between start() and its first tick: an enabled
                       MIT motor would hold zero torque all that time (an unbraked arm falls) and a
                       motor with a CAN timeout configured would trip.
@@ -41,11 +44,18 @@ velocity reading, an encoder whose position stops agreeing with its velocity (st
 or a python-can error (bus-off, send failure) -- are raised as :class:`BackendFault` naming the joint
 (``motor``) from write(), after every command of the tick is on the bus; the control loop turns it
 into the safety layer's fault stop. read() never raises a fault: the layer keeps getting states for
-its controlled stop (a faulty motor's value is its last good reading), and each fault is raised once.
+its controlled stop, and each fault is raised once. A faulted motor's reading is never trusted
+again: from its fault on it reads its last good reading, at rest (:attr:`untrusted` says which; the
+control tick tells the layer, ``SafetyLayer.mark_unknown``). Reply latency: MIT replies carry no
+sequence number, so it is measured where it shows, the enable handshake's round trip and the first
+reply to a command (a reply ``max_reply_age`` or more after its command is a fault); a motor over its
+map's ``temperature_max`` (reply bytes 6/7) is a fault, one over ``temperature_warn`` a warning.
 
-MIT actuators have no holding brake: ``write(tau, brake=True)`` applies ``tau`` as given (the layer
-ramps it to zero when its brake engages; category 0 sends zero). Configure stop category 2 for an
-unbraked arm that must not sag after a stop.
+MIT actuators have no holding brake: a faulted motor, and every motor while ``write(tau,
+brake=True)`` (the layer's category 0/1 end), gets motor-side damping: kp = 0, kd = ``stop_kd``
+(joint side; default half the motor's kd range, at most tau_max / v_max so that up to v_max the
+damping torque stays inside the layer's torque limit) with ``tau`` as feed-forward. Stop category
+2 (the CAN default for faults) holds the healthy joints with gravity compensation.
 
 Reduced torque limits reach the safety layer through :attr:`CanBackend.safety_robot`: a copy of the
 robot (own Pinocchio data) whose ``limits.tau_max`` is the reduced one; build the layer with it
