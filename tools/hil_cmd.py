@@ -299,6 +299,9 @@ def print_can(can_stats: dict[str, Any]) -> None:
         print(f"can: {w}")
     for f in can_stats["faults"]:
         print(f"can fault at tick {f['tick']}: {f['motor']}: {f['reason']}")
+    final = can_stats.get("final_state") or {}
+    if any(v != "torque" for v in final.values()):
+        print("can: final state: " + "; ".join(f"{k} {v}" for k, v in final.items()))
 
 
 # ------------------------------------------------------------------------ tether hil
