@@ -267,13 +267,14 @@ def build_can_loop(robot: Robot, mm: MotorMap, rate_hz: float, policy_spec: str,
 
 
 def can_safety_config() -> Any:
-    """The SafetyConfig of a CAN run without ``--safety-config``: a motor fault is a category-2 stop
-    (the healthy joints brake, then hold with gravity compensation; the faulted motor is damped),
-    since MIT actuators have no brakes and a category 0/1 stop ends in motor-side damping alone."""
+    """The SafetyConfig of a CAN run without ``--safety-config``: a motor fault, a late controller or
+    a state outside the safe set is a category-2 stop (brake, then hold with gravity compensation; a
+    faulted motor is damped), since MIT actuators have no brakes and a category 0/1 stop ends in
+    motor-side damping alone. Without a valid state (``invalid_state``) nothing can be held: 1."""
     from tether.safety import SafetyConfig
 
     defaults = SafetyConfig().stop_category
-    return SafetyConfig(stop_category={**defaults, "fault": 2})
+    return SafetyConfig(stop_category={**defaults, "fault": 2, "watchdog": 2, "outside_safe_set": 2})
 
 
 def print_startup_notes(backend: CanBackend, layer: Any) -> None:
