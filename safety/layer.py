@@ -734,6 +734,8 @@ class SafetyLayer:
                     tau = tau_ls
         else:
             err = s.positions - st.hold_positions  # type: ignore[operator]
+            if self.unknown is not None:  # a reading known bad is no error to pull back from
+                err = np.where(self.unknown, 0.0, err)
             qdd_des = -self.config.hold_stiffness * err - self.config.hold_damping * s.dq
             weight = None
             # friction would hold a joint a little off its hold posture: push through it when off by > 1 mrad

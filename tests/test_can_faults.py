@@ -370,3 +370,31 @@ def test_a_sleeping_policy_is_late_in_lock_step(robot_factory) -> None:
     assert summary.policy_late >= 3
     stop = summary.stops[0]
     assert stop["tick"] == 52 and "waiting, not computing" in stop["reason"], summary.stops
+
+
+def test_the_stop_controller_computes_no_barrier_from_an_unknown_joint(robot_factory) -> None:
+    from tether.safety import SafetyLayer
+
+    robot = robot_factory("panda")
+    j = 3  # panda_joint4: its reading known bad, past its upper limit, frozen (at rest) as the backend gives it
+    q = robot.home.copy()
+    q[j] = robot.limits.q_max[j] + 0.3
+    dq = np.zeros(robot.nv)
+    taus = {}
+    for unknown in (False, True):
+        layer = SafetyLayer(robot, dt=0.001)
+        layer.start(robot.home)
+        layer.stop(2, "a faulted reading", "fault", now=0.0)
+        if unknown:
+            layer.mark_unknown([j])
+        for k in range(300):
+            cmd = layer.filter(q, dq, robot.gravity(q), now=0.001 * (k + 1))
+        assert cmd.report.mode == "stopped"
+        taus[unknown] = cmd.tau
+    g = robot.gravity(q)
+    # trusted, the reading has the hold pull joint 4 back inside its limit (the box on joint 2);
+    # unknown, nothing is computed from it: the hold is the gravity compensation where it reads
+    assert abs(taus[False][j] - g[j]) > 0.2 * layer.tau_max[j]
+    np.testing.assert_allclose(taus[True], g, atol=1e-6)
+    with pytest.raises(ValueError, match="outside"):
+        layer.mark_unknown([robot.nv])
