@@ -494,9 +494,6 @@ class ControlLoop:
         if not backend.started:
             backend.start()
         self._warm_up()
-        enable = getattr(backend, "enable", None)  # hardware enables after the warm-up, before the watchdog runs
-        if callable(enable):
-            enable()
         tick = ControlTick(backend, self.policy, layer, policy_budget_s=self.policy_budget_s,
                            policy_late_ticks=self.policy_late_ticks, realtime=clock.realtime)
         book.watch(tick)

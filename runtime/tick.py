@@ -177,6 +177,8 @@ class ControlTick:
         try:
             self.backend.write(cmd.tau, brake=cmd.report.brake)
             self.written = True
+            if layer is not None and getattr(self.backend, "enabled_now", False):
+                layer.restart_watchdog()  # the enable handshake had its own timeout
         except BackendFault as exc:
             self.written = exc.sent  # a backend that sent the command first: the monitor checks it
             self._fault(f"write: {exc}", exc)

@@ -269,6 +269,10 @@ class SafetyLayer:
             self.brake_engaged, self.power = True, False
         return self.stop_state
 
+    def restart_watchdog(self) -> None:
+        """The next filter call starts the watchdog anew (after a hardware handshake with its own timeout)."""
+        self.last_call = None
+
     def fault(self, reason: str, now: float | None = None) -> StopState:
         """A fault reported from outside (dead motor, bus error, ...): the configured 'fault' stop."""
         return self.stop(self.config.stop_category["fault"], reason, "fault", now)

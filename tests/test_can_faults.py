@@ -211,7 +211,7 @@ def test_reply_delay_is_simulated_time_in_lock_step(robot_factory) -> None:
     assert not np.array_equal(q[0], q[1]) and not np.array_equal(q[1], q[2])
 
 
-def test_a_slow_enable_handshake_is_refused_before_the_loop_in_real_time(robot_factory) -> None:
+def test_a_slow_enable_handshake_is_refused_in_real_time(robot_factory) -> None:
     robot = robot_factory("double_pendulum")
     mm = unique_map("double_pendulum")
     rate = 500.0  # max_reply_age: 5 periods = 10 ms
@@ -219,7 +219,7 @@ def test_a_slow_enable_handshake_is_refused_before_the_loop_in_real_time(robot_f
     with sim:
         loop, backend, _ = build_can_loop(robot, mm, rate, "hold", realtime=True, sim=sim, stop_at_end=False,
                                           cpu_latency_us=None)
-        summary = loop.run(duration_s=0.1)
+        summary = loop.run(duration_s=0.5)  # the first write's handshake takes 3 x 30 ms of it
     f = backend.faults[0]
     assert f["tick"] == 0 and "answered enter motor mode after" in f["reason"]
     assert "max_reply_age 10 ms" in f["reason"]

@@ -13,13 +13,13 @@ What goes on the bus, and when::
                       reply. Up to ``startup_attempts`` tries of ``startup_timeout_s``. Refuses
                       (:class:`CanStartupError`, buses closed) if a motor is silent, reports an error,
                       or reads outside its joint limits. No command frame has been sent then.
-    enable() / first write()
-                      enables: enter motor mode (0xFC) to every motor, the replies checked again
+    first write()     enables: enter motor mode (0xFC) to every motor, the replies checked again
                       (silent, error, not enabled, outside limits, a round trip above
                       max_reply_age: exit motor mode to all and a BackendFault; no command is sent),
-                      then the first command follows within microseconds. The control loop calls
-                      enable() after its warm-up, so the handshake's own timeout runs before the
-                      loop's watchdog. Enabling happens here and not in start() because the control loop
+                      then the first command follows within microseconds (an unbraked arm must not
+                      wait at zero torque). The handshake has its own timeout
+                      (``startup_timeout_s``): ``enabled_now`` tells the control tick, which starts
+                      the layer's watchdog after it. Enabling happens here and not in start() because the control loop
                       warms up for ~1 s (numba, policy) between start() and its first tick: an enabled
                       MIT motor would hold zero torque all that time (an unbraked arm falls) and a
                       motor with a CAN timeout configured would trip.
@@ -350,6 +350,8 @@ class CanBackend(Backend):
         self._bus_names = [b.config.name for b in self._buses]
 
         self._last_brake = False
+        #: True after the write() that enabled the motors (its handshake is no late tick)
+        self.enabled_now = False
         self._final_states: dict[str, str] = {}
         self._state = "created"
         self._enabled = False
@@ -440,19 +442,6 @@ class CanBackend(Backend):
                 state = "torque"
             out[m.jm.joint] = state
         return out
-
-    def enable(self) -> None:
-        """Enter motor mode now (the first write() does it otherwise): the control loop calls it after
-        its warm-up, so the handshake has its own timeout (``startup_timeout_s``) before the loop's
-        watchdog starts. A refusal (nothing commanded, motor mode exited) is the BackendFault the first
-        write() raises, so that the loop's first tick stops with it."""
-        if self._state != "started":
-            raise BackendStateError(f"CanBackend.enable: backend is {self._state}, call start() first")
-        if not self._enabled and not self._enable_failed:
-            try:
-                self._enable()
-            except BackendFault as exc:
-                self._pending_faults.append(exc)
 
     def set_control_period(self, dt: float) -> None:
         """The loop's period (s) must be the one the backend was built for (deadline, bus load)."""
@@ -650,12 +639,12 @@ class CanBackend(Backend):
         if brake:
             self._brake_ticks += 1
         self._last_brake = brake
+        self.enabled_now = False
         if not self._enabled:
             if self._enable_failed:
-                if self._pending_faults:
-                    raise self._pending_faults.popleft()
                 return  # enabling failed: the motors stay off
             self._enable()
+            self.enabled_now = True
         t_first = time.time()
         self._send_commands(tau, damp_all=brake)
         self._collect_batch(t_first)
