@@ -200,7 +200,7 @@ class ControlTick:
         """A policy error or a run of late answers: the invalid_command stop, the last good command."""
         budget = self._budget_ns
         # CPU time <= wall time: the CPU clock (a system call) is read only when the wall time is over
-        wall_late = not self._realtime and took_ns > self._wall_budget_ns  # type: ignore[operator]
+        wall_late = budget is not None and not self._realtime and took_ns > self._wall_budget_ns  # type: ignore[operator]
         if problem is None and state is not None and budget is not None and took_ns > budget and (
                 self._realtime or wall_late or (used := self._cpu() - cpu0) > budget):
             self.policy_late += 1
