@@ -25,8 +25,9 @@ A map is a TOML file (shipped ones live in ``runtime/motors/``)::
     gear_ratio = 2.0               # motor turns per joint turn, > 0 (default 1)
     # motor_id = 1                 # optional: the id in reply byte 0 when it is not derivable
     # stop_kd = 10.0               # optional: Nm s/rad joint side, the damping (MIT kp = 0) a stop or a
-    #                              # fault leaves the motor in (default: half the motor's kd range)
-    # max_reply_age = 0.005        # optional: s, a reading older than this is late (default: 5 periods)
+    #                              # fault leaves the motor in (default: half the motor's kd range,
+    #                              # at most tau_max / v_max)
+    # max_reply_age = 0.005        # optional: s, a reply this long after its command is a fault (default: 5 periods)
     # temperature_warn = 70.0      # optional: degC, a warning (default: the motor model's)
     # temperature_max = 80.0       # optional: degC, a stop (default: the motor model's)
     # [joints.<name>.custom]       # only with model = "custom":
