@@ -20,7 +20,8 @@ from typing import Any
 from tether.robots.errors import ConfigError
 
 #: Causes of a stop, each with a configurable IEC 60204-1 category.
-STOP_CAUSES = ("invalid_command", "invalid_state", "watchdog", "infeasible", "outside_safe_set", "fault", "user")
+STOP_CAUSES = ("invalid_command", "invalid_state", "watchdog", "infeasible", "outside_safe_set", "model_mismatch",
+               "fault", "user", "overrun")
 
 
 @dataclass(frozen=True)
@@ -116,10 +117,50 @@ class SafetyConfig:
     tcp_speed_max: float | None = None
     #: the frame whose speed ``tcp_speed_max`` limits (None = the robot's end-effector frame).
     tcp_frame: str | None = None
+    # The declared robustness envelope: the barriers hold for every arm (or twin) that differs from
+    # the model by no more than this (see SafetyLayer.set_disturbance for how it enters them).
+    #: Fraction: the arm's link masses and inertias may differ from the model's by up to this (+-).
+    model_mass_error: float = 0.25
+    #: kg: a payload at the end-effector frame the model does not carry (None: the robot's rated
+    #: payload, its config's ``payload_kg``; 0 where that is unknown).
+    payload_max_kg: float | None = None
+    #: Control periods between computing a torque and the arm applying it (a CAN or network hop);
+    #: the barriers hold the torque for this many periods plus one (sample-and-hold).
+    latency_ticks: int = 1
+    #: The barriers hold each torque for the latency and a whole period (the damping acting over it,
+    #: the position moving by up to the period at the end speed). False: as if it acted only at the
+    #: instant it is computed (continuous time; for comparisons: the guarantee needs True).
+    sample_and_hold: bool = True
+    #: rad (m): bound on a position reading's noise; and the reading's quantisation step.
+    q_noise: float = 3e-4
+    q_quantum: float = 4e-4
+    #: rad/s (m/s): bound on a velocity reading's noise; and its quantisation step.
+    dq_noise: float = 1.5e-2
+    dq_quantum: float = 5e-3
+    #: Fraction: the joints' viscous damping and dry friction may differ from the model's by up to
+    #: this (+-); plus up to ``friction_error_nm`` Nm (N) of friction the model does not have.
+    friction_error: float = 1.0
+    friction_error_nm: float = 0.05
+    #: kg: the payload the arm carries, declared (as arm makers let users set the load): the layer's
+    #: Pinocchio model carries it at ``payload_com`` (a 3 cm solid sphere). At most the robot's
+    #: rated payload (robot.payload_kg). The twin's actual payload is the twin's own (deploy
+    #: --twin-payload, fuzz --mismatch payload_kg): a wrong declaration is a model mismatch.
+    payload_kg: float = 0.0
+    #: m: the declared payload's centre of mass in the end-effector frame.
+    payload_com: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: Hz: bandwidth of the momentum observer (safety/observer.py) that estimates the generalized
+    #: torque the model does not explain; the barriers plan with the estimate (0: no observer).
+    observer_bandwidth_hz: float = 30.0
+    #: Fraction: an estimate more than (1 + this) x the declared envelope (model_mass_error of the
+    #: model's torques, friction_error of its damping and friction, an actual payload between
+    #: model_mass_error less than the declared one and payload_max_kg, 2 % of the torque limit) on a joint ...
+    mismatch_margin: float = 0.2
+    #: ... for this many ticks in a row stops the robot (cause ``model_mismatch``).
+    mismatch_ticks: int = 20
     #: IEC 60204-1 stop category per cause (0 torque off + brakes, 1 brake then off, 2 brake then hold).
     stop_category: dict[str, int] = field(default_factory=lambda: {
         "invalid_command": 2, "invalid_state": 1, "watchdog": 1, "infeasible": 2,
-        "outside_safe_set": 1, "fault": 1, "user": 2,
+        "outside_safe_set": 1, "model_mismatch": 1, "fault": 1, "user": 2, "overrun": 2,
     })
 
     def __post_init__(self) -> None:
@@ -141,6 +182,17 @@ class SafetyConfig:
                   "brake_settle_time",
                   "hold_stiffness", "hold_damping"):
             nonneg(k, getattr(self, k))
+        for k in ("model_mass_error", "q_noise", "q_quantum", "dq_noise", "dq_quantum", "friction_error",
+                  "friction_error_nm"):
+            nonneg(k, getattr(self, k))
+        if self.model_mass_error >= 1.0:
+            raise ConfigError("safety.model_mass_error", f"{self.model_mass_error!r} must be below 1 (a fraction)")
+        nonneg("payload_max_kg", self.payload_max_kg, allow_none=True)
+        if not isinstance(self.sample_and_hold, bool):
+            raise ConfigError("safety.sample_and_hold", f"{self.sample_and_hold!r} must be true or false")
+        if (not isinstance(self.latency_ticks, int) or isinstance(self.latency_ticks, bool)
+                or not 0 <= self.latency_ticks <= 100):
+            raise ConfigError("safety.latency_ticks", f"{self.latency_ticks!r} must be an integer in 0..100")
         for k in ("collision_influence_distance", "rest_velocity"):
             nonneg(k, getattr(self, k), positive=True)
         nonneg("collision_min_distance", self.collision_min_distance)
@@ -163,6 +215,16 @@ class SafetyConfig:
         plane_names = [p.name for p in self.planes]
         if len(set(plane_names)) != len(plane_names):
             raise ConfigError("safety.planes.name", f"plane names must differ, got {plane_names}")
+        nonneg("payload_kg", self.payload_kg)
+        com = self.payload_com
+        if (not isinstance(com, tuple | list) or len(com) != 3
+                or not all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in com)):
+            raise ConfigError("safety.payload_com", f"{com!r} must be 3 finite numbers (m, end-effector frame)")
+        object.__setattr__(self, "payload_com", tuple(float(x) for x in com))
+        nonneg("observer_bandwidth_hz", self.observer_bandwidth_hz)
+        nonneg("mismatch_margin", self.mismatch_margin)
+        if not isinstance(self.mismatch_ticks, int) or isinstance(self.mismatch_ticks, bool) or self.mismatch_ticks < 1:
+            raise ConfigError("safety.mismatch_ticks", f"{self.mismatch_ticks!r} must be an integer >= 1")
         rate = self.torque_rate_max
         if rate is not None:
             vals = rate if isinstance(rate, tuple | list) else (rate,)
@@ -185,6 +247,8 @@ class SafetyConfig:
         for k in data:
             if k not in names:
                 raise ConfigError(f"safety.{k}", f"unknown key (allowed: {', '.join(sorted(names))})", source)
+        if isinstance(data.get("payload_com"), list):
+            data["payload_com"] = tuple(data["payload_com"])
         if isinstance(data.get("torque_rate_max"), list):
             data["torque_rate_max"] = tuple(data["torque_rate_max"])
         if "planes" in data:
