@@ -262,6 +262,8 @@ class SafetyLayer:
         self.last_call: float | None = None
         self.brake_engaged = False
         self.power = True
+        #: joints whose reading is known to be bad (see mark_unknown); None: every reading is trusted
+        self.unknown: np.ndarray | None = None
         # the generalized disturbance (see set_disturbance): the observer's estimate and its bound
         self.disturbance_hat = np.zeros(nv)  # Nm
         self.disturbance_bound = np.zeros(nv)  # Nm, >= 0
@@ -308,6 +310,20 @@ class SafetyLayer:
         self.disturbance_bound[:] = bound
 
     # ------------------------------------------------------------------ lifecycle
+    def mark_unknown(self, joints: Sequence[int] | np.ndarray) -> None:
+        """Joints (indices) whose reading the caller knows is bad (a faulted sensor, a frozen reading):
+        from now on the stop controller computes no position or velocity barrier from them (their
+        rows are unbounded) and the brake/hold law sees them at rest where they were last trusted.
+        It stays for the layer's life: a reading once known bad is never trusted again."""
+        idx = np.asarray(joints, dtype=np.int64).ravel()
+        if idx.size and (idx.min() < 0 or idx.max() >= self.nv):
+            raise ValueError(f"unknown joints {idx.tolist()} outside 0..{self.nv - 1}")
+        if not idx.size:
+            return
+        u = np.zeros(self.nv, dtype=bool) if self.unknown is None else self.unknown.copy()
+        u[idx] = True
+        self.unknown = u
+
     def start(self, q: np.ndarray, tau: np.ndarray | None = None, now: float | None = None) -> None:
         """Take over a robot at configuration q currently applying ``tau`` (default: g(q), holding)."""
         self.robot.check_state(q)
@@ -329,6 +345,10 @@ class SafetyLayer:
             self.stop_state.phase = "off"
             self.brake_engaged, self.power = True, False
         return self.stop_state
+
+    def restart_watchdog(self) -> None:
+        """The next filter call starts the watchdog anew (after a hardware handshake with its own timeout)."""
+        self.last_call = None
 
     def fault(self, reason: str, now: float | None = None) -> StopState:
         """A fault reported from outside (dead motor, bus error, ...): the configured 'fault' stop."""
@@ -845,6 +865,8 @@ class SafetyLayer:
                     tau = tau_ls
         else:
             err = s.positions - st.hold_positions  # type: ignore[operator]
+            if self.unknown is not None:  # a reading known bad is no error to pull back from
+                err = np.where(self.unknown, 0.0, err)
             qdd_des = -self.config.hold_stiffness * err - self.config.hold_damping * s.dq
             weight = None
             # friction would hold a joint a little off its hold posture: push through it when off by > 1 mrad
@@ -858,6 +880,8 @@ class SafetyLayer:
         # The rows are taken only with every barrier held (at least to its full bound): where they
         # cannot all be, a least miss would trade the joint limits for the rows' margins, so the
         # stop keeps the joint barriers alone, as without the rows.
+        if self.unknown is not None:  # no barrier from a reading known to be bad
+            qlo, qhi = np.where(self.unknown, -np.inf, qlo), np.where(self.unknown, np.inf, qhi)
         rows = self._rows
         if st.phase == "braking":
             # braking slows every moving joint or holds its speed: no joint is sped up to meet another's

@@ -28,6 +28,8 @@ if TYPE_CHECKING:
     from tether.runtime.recorder import Recorder
 
 DEFAULT_DURATION_S = 5.0
+MAP_CHECK_HELP = ("before the run, hold the arm at rest for 0.3 s and refuse a motor map the model does not explain "
+                  "(a flipped direction, a zero offset), naming the joint")
 EXIT_INTERRUPTED = 130
 
 VCAN_HELP = """\
@@ -191,12 +193,14 @@ def build_can_loop(robot: Robot, mm: MotorMap, rate_hz: float, policy_spec: str,
                    safety_config: Any = None, seed: int = 0, stale_ticks: int = 20,
                    policy_budget_s: float | None = None, stop_timeout_s: float = 5.0, stop_at_end: bool = True,
                    progress: Callable[[Any], None] | None = None, monitor: bool = True,
-                   run_info: dict[str, Any] | None = None,
-                   cpu_latency_us: int | None = 0,
+                   run_info: dict[str, Any] | None = None, cpu_latency_us: int | None = 0,
+                   sensor_noise: float = 0.0, map_check: bool = False,
                    overrun_guard: Any = "default") -> tuple[ControlLoop, CanBackend, Recorder | None]:
     """Start a CanBackend (start-up refusal -> CommandError, nothing enabled or recorded), then the
     safety layer with the motors' torque limits, the monitor (on the simulator's twin when there is
-    one), the recorder and the loop. The caller runs the loop (which stops the backend at the end)."""
+    one), the recorder and the loop. The caller runs the loop (which stops the backend at the end).
+    ``map_check``: first hold the arm at rest and refuse a map the model does not explain
+    (:mod:`tether.tools.map_check`; CommandError naming the joint, the motors left off)."""
     from tether.policies.builtin import make_policy
     from tether.runtime.can.backend import CanBackend, CanBackendError, CanStartupError
     from tether.runtime.loop import ControlLoop, RealTimeClock, SimulatedClock, make_recorder_stages
@@ -204,10 +208,12 @@ def build_can_loop(robot: Robot, mm: MotorMap, rate_hz: float, policy_spec: str,
     from tether.safety import SafetyLayer
 
     policy = make_policy(policy_spec, robot, rate_hz, seed)
+    if safety_config is None:
+        safety_config = can_safety_config()
     try:
         backend = CanBackend(robot, mm, rate_hz, stale_ticks=stale_ticks, can_log=can_log,
                              sync=sim.sync if sim is not None else None,
-                             startup_timeout_s=0.2 if sim is not None else 0.05)
+                             startup_timeout_s=0.2 if sim is not None else 0.05, sensor_noise=sensor_noise)
     except CanBackendError as exc:
         raise CommandError(str(exc)) from None
     try:
@@ -218,6 +224,15 @@ def build_can_loop(robot: Robot, mm: MotorMap, rate_hz: float, policy_spec: str,
     try:
         layer = SafetyLayer(backend.safety_robot, safety_config, dt=1.0 / rate_hz)
         backend.check_layer(layer)
+        if map_check:
+            from tether.tools.map_check import MapCheckError, check_map_at_rest
+
+            check_clock = RealTimeClock(rate_hz, cpu_latency_us=cpu_latency_us) if realtime else SimulatedClock(rate_hz)
+            try:  # its own layer: the run's starts clean
+                check_map_at_rest(backend, SafetyLayer(backend.safety_robot, safety_config, dt=1.0 / rate_hz),
+                                  check_clock)
+            except MapCheckError as exc:
+                raise CommandError(f"start-up refused: {exc}") from None
         mon = ViolationMonitor.for_layer(layer) if monitor else None
         if mon is not None and sim is not None:
             sim.twin.on_substep = lambda tw: mon.check_state(tw, backend.tick)
@@ -251,14 +266,26 @@ def build_can_loop(robot: Robot, mm: MotorMap, rate_hz: float, policy_spec: str,
     return loop, backend, rec
 
 
+def can_safety_config() -> Any:
+    """The SafetyConfig of a CAN run without ``--safety-config``: a motor fault, a late controller or
+    a state outside the safe set is a category-2 stop (brake, then hold with gravity compensation; a
+    faulted motor is damped), since MIT actuators have no brakes and a category 0/1 stop ends in
+    motor-side damping alone. Without a valid state (``invalid_state``) nothing can be held: 1."""
+    from tether.safety import SafetyConfig
+
+    defaults = SafetyConfig().stop_category
+    return SafetyConfig(stop_category={**defaults, "fault": 2, "watchdog": 2, "outside_safe_set": 2})
+
+
 def print_startup_notes(backend: CanBackend, layer: Any) -> None:
     """Reduced torque limits, and what a category 0/1 stop means without brakes (stderr)."""
     for w in backend.warnings:
         info(f"  {w}")
     off = sorted(c for c, cat in layer.config.stop_category.items() if cat in (0, 1))
     if off:
-        info(f"  note: MIT actuators have no holding brakes; stops of category 0/1 ({', '.join(off)}) end with torque "
-             "off and an unbraked arm falls (stop_category = 2 holds it with gravity compensation)")
+        info(f"  note: MIT actuators have no holding brakes; stops of category 0/1 ({', '.join(off)}) end in "
+             "motor-side damping (kp = 0, kd = stop_kd): an arm under gravity sinks slowly (stop_category = 2 "
+             "holds it with gravity compensation)")
 
 
 def print_can(can_stats: dict[str, Any]) -> None:
@@ -273,6 +300,9 @@ def print_can(can_stats: dict[str, Any]) -> None:
         print(f"can: {w}")
     for f in can_stats["faults"]:
         print(f"can fault at tick {f['tick']}: {f['motor']}: {f['reason']}")
+    final = can_stats.get("final_state") or {}
+    if any(v != "torque" for v in final.values()):
+        print("can: final state: " + "; ".join(f"{k} {v}" for k, v in final.items()))
 
 
 # ------------------------------------------------------------------------ tether hil
@@ -287,8 +317,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "optional faults. Exit 0 done, 1 a guarantee violation was seen, 2 bad input or "
                                    "start-up refused, 130 interrupted.",
                        epilog="faults: drop=P, delay_us=US, jitter_us=US, noise=RAD, dead=JOINT@S, error=JOINT@S, "
-                              "stuck=JOINT@S, jump=JOINT@S, bus_error=BUS@S (comma-separated; times in s of "
-                              "simulated time, 0 = from the start)")
+                              "stuck=JOINT@S, jump=JOINT@S, overheat=JOINT@S, bus_error=BUS@S (comma-separated; "
+                              "times in s of simulated time, 0 = from the start)")
     p.add_argument("--robot", required=True, help="robot name (see `tether robots`), URDF path or robot TOML")
     p.add_argument("--policy", required=True, help="zero | hold | pd:<target> | sine | random | ARTIFACT_DIR")
     p.add_argument("--rate", metavar="HZ", help="control rate, 100-1000 (default: a policy artifact's own rate, "
@@ -308,6 +338,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--safety-config", metavar="TOML", help="SafetyConfig file ([safety] table)")
     p.add_argument("--stale-ticks", default="20", metavar="N", help="a motor silent for more than N ticks stops "
                                                                    "the robot (default 20)")
+    p.add_argument("--map-check", action="store_true", help=MAP_CHECK_HELP)
     p.add_argument("--policy-budget", metavar="S", help="a policy call longer than this is late; 3 late calls "
                                                         "in a row stop the robot (default: half the period)")
     p.add_argument("--stop-timeout", default="5", metavar="S", help="tick at most this long for a stop to reach "
@@ -395,7 +426,8 @@ def run_hil(args: argparse.Namespace) -> int:
         loop, backend, rec = build_can_loop(
             robot, mm, rate, args.policy, realtime=realtime, sim=sim, log_path=log_path, can_log=can_log,
             safety_config=safety_config, seed=seed, stale_ticks=stale, policy_budget_s=budget,
-            stop_timeout_s=stop_timeout, progress=progress, cpu_latency_us=cpu_latency,
+            stop_timeout_s=stop_timeout, progress=progress, cpu_latency_us=cpu_latency, sensor_noise=faults.noise,
+            map_check=args.map_check,
             run_info={"hil": True, "faults": faults.as_dict(), "lockstep": args.lockstep, "preflight": checked},
             overrun_guard=guard)
         preflight_note(rec, checked)
