@@ -121,6 +121,18 @@ def override_bus_arguments(mm: MotorMap, interface: str | None, channel: str | N
     return out
 
 
+def loopback_buses(mm: MotorMap) -> MotorMap:
+    """Every bus of ``mm`` on udp_multicast, each on a multicast group of its own picked for this run
+    (IPv4 local scope 239.255.0.0/16; :func:`~tether.runtime.can.udp.open_bus` keeps it on this host)."""
+    import secrets
+
+    from tether.runtime.can.hil import override_buses
+
+    n = len(mm.buses)
+    a, b = secrets.randbelow(256), secrets.randbelow(256 - n)
+    return override_buses(mm, "udp_multicast", {name: f"239.255.{a}.{b + i}" for i, name in enumerate(mm.buses)})
+
+
 def check_map(mm: MotorMap, robot: Robot, rate_hz: float) -> None:
     """Map vs robot and bus load at the rate, as CommandErrors (what CanBackend checks first)."""
     from tether.runtime.can import BusLoadError, MotorMapError
@@ -191,8 +203,8 @@ def build_can_loop(robot: Robot, mm: MotorMap, rate_hz: float, policy_spec: str,
                    safety_config: Any = None, seed: int = 0, stale_ticks: int = 20,
                    policy_budget_s: float | None = None, stop_timeout_s: float = 5.0, stop_at_end: bool = True,
                    progress: Callable[[Any], None] | None = None, monitor: bool = True,
-                   run_info: dict[str, Any] | None = None,
-                   cpu_latency_us: int | None = 0) -> tuple[ControlLoop, CanBackend, Recorder | None]:
+                   run_info: dict[str, Any] | None = None, cpu_latency_us: int | None = 0,
+                   startup_timeout_s: float | None = None) -> tuple[ControlLoop, CanBackend, Recorder | None]:
     """Start a CanBackend (start-up refusal -> CommandError, nothing enabled or recorded), then the
     safety layer with the motors' torque limits, the monitor (on the simulator's twin when there is
     one), the recorder and the loop. The caller runs the loop (which stops the backend at the end)."""
@@ -206,7 +218,7 @@ def build_can_loop(robot: Robot, mm: MotorMap, rate_hz: float, policy_spec: str,
     try:
         backend = CanBackend(robot, mm, rate_hz, stale_ticks=stale_ticks, can_log=can_log,
                              sync=sim.sync if sim is not None else None,
-                             startup_timeout_s=0.2 if sim is not None else 0.05)
+                             startup_timeout_s=startup_timeout_s or (0.2 if sim is not None else 0.05))
     except CanBackendError as exc:
         raise CommandError(str(exc)) from None
     try:
@@ -283,8 +295,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("hil", help="rehearse a CAN deploy: the controller and simulated MIT actuators on one bus",
                        description="Hardware in the loop: the CAN backend, control loop and safety layer drive "
                                    "simulated MIT actuators that answer on the bus from the MuJoCo twin, with "
-                                   "optional faults. Exit 0 done, 1 a guarantee violation was seen, 2 bad input or "
-                                   "start-up refused, 130 interrupted.",
+                                   "optional faults. In real time the actuators run in a process of their own "
+                                   "(`tether can-sim`, started and stopped by this command) on python-can's "
+                                   "udp_multicast kept on this machine, or on --interface/--channel (e.g. socketcan "
+                                   "vcan0); --in-process and --lockstep run them as threads of this process on the "
+                                   "virtual bus. Exit 0 done, 1 a guarantee violation was seen or the actuators' "
+                                   "process ended during the run, 2 bad input or start-up refused, 130 interrupted.",
                        epilog="faults: drop=P, delay_us=US, jitter_us=US, noise=RAD, dead=JOINT@S, error=JOINT@S, "
                               "stuck=JOINT@S, jump=JOINT@S, bus_error=BUS@S (comma-separated; times in s of "
                               "simulated time, 0 = from the start)")
@@ -296,7 +312,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_bus_arguments(p)
     p.add_argument("--faults", metavar="SPEC", help="faults to inject, e.g. drop=0.02,delay_us=300,dead=joint4@2.0")
     p.add_argument("--lockstep", action="store_true", help="deterministic: simulated time, the actuators step "
-                                                           "one control period per command batch (default: real time)")
+                                                           "one control period per command batch (default: real time; "
+                                                           "in this process)")
+    p.add_argument("--in-process", action="store_true", help="real time with the actuators as threads of this "
+                                                             "process on the virtual bus (default: a `tether can-sim` "
+                                                             "process)")
     p.add_argument("--log", metavar="PATH.rrd", help="record the run")
     p.add_argument("--can-log", metavar="PATH.blf", help="log every CAN frame (.blf or .asc, python-can's logger)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -313,19 +333,32 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     q = sub.add_parser("can-sim", help="simulated MIT actuators alone, answering on a CAN bus (until Ctrl-C)",
                        description="Run the simulated actuators of a motor map from the MuJoCo twin in real time, "
-                                   "so that a separate `tether deploy --backend can` can drive them.",
+                                   "so that a separate `tether deploy --backend can` (or `tether hil`, which starts "
+                                   "one itself) can drive them. Exit 0 done, 1 the simulator failed or (with "
+                                   "--monitor) a guarantee violation was seen, 2 bad input or a bus that cannot be "
+                                   "opened.",
                        epilog=VCAN_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
     q.add_argument("--robot", required=True, help="robot name (see `tether robots`), URDF path or robot TOML")
+    q.add_argument("--rate", metavar="HZ", help="the controller's rate, for the bus-load check and the monitor "
+                                                "(default: the motor map's bus rate)")
     add_bus_arguments(q)
     q.add_argument("--faults", metavar="SPEC", help="faults to inject (as for `tether hil`)")
     q.add_argument("--seed", default="0", help="seed of the faults (default 0)")
     q.add_argument("--duration", metavar="S", help="stop after S seconds (default: until Ctrl-C)")
     q.add_argument("--json", action="store_true", help="print one JSON object at the end")
     q.add_argument("--cpu-latency-us", default="0", metavar="US|off", help=CPU_LATENCY_HELP)
+    q.add_argument("--monitor", action="store_true", help="check the twin after every physics step against the "
+                                                          "safety layer's limits (position, velocity, contacts, "
+                                                          "planes) and report the violations")
+    q.add_argument("--safety-config", metavar="TOML", help="SafetyConfig file whose limits --monitor checks")
+    q.add_argument("--parent", action="store_true", help="run as the child of another process (`tether hil` "
+                                                         "does this): one JSON line {\"ready\": ...} on stdout once "
+                                                         "the buses are open, stop when standard input closes")
     q.set_defaults(func=run_can_sim)
 
 
-def _common(args: argparse.Namespace, *, unique_virtual: bool) -> tuple[Robot, MotorMap, float]:
+def _common(args: argparse.Namespace, *, unique_virtual: bool,
+            cross_process: bool = False) -> tuple[Robot, MotorMap, float]:
     from tether.robots import load
     from tether.tools.deploy_cmd import checked_rate, number
 
@@ -340,7 +373,13 @@ def _common(args: argparse.Namespace, *, unique_virtual: bool) -> tuple[Robot, M
     if rate is None:
         rate = mm.default_rate_hz
     rate = checked_rate(rate)
-    mm = override_bus_arguments(mm, args.interface, args.channel, unique_virtual=unique_virtual)
+    if cross_process and args.interface is None:
+        if args.channel is not None:
+            raise CommandError("--channel needs --interface (the simulated actuators' process is reached over "
+                               "udp_multicast groups of this run by default)")
+        mm = loopback_buses(mm)
+    else:
+        mm = override_bus_arguments(mm, args.interface, args.channel, unique_virtual=unique_virtual)
     check_map(mm, robot, rate)
     return robot, mm, rate
 
@@ -365,30 +404,56 @@ def run_hil(args: argparse.Namespace) -> int:
     can_log = check_can_log(args.can_log)
     if args.safety_config and not Path(args.safety_config).is_file():
         raise CommandError(f"--safety-config {args.safety_config!r}: no such file")
-    robot, mm, rate = _common(args, unique_virtual=True)
+    two_process = not (args.in_process or args.lockstep)
+    if two_process and args.interface == "virtual":
+        raise CommandError("--interface virtual works within one process only: add --in-process, or drive "
+                           "`tether can-sim` over udp_multicast (the default) or socketcan")
+    robot, mm, rate = _common(args, unique_virtual=not two_process, cross_process=two_process)
     check_run_length_args(duration, stop_timeout, rate)
     faults = parse_faults(args.faults, mm)
     from tether.policies.builtin import make_policy
-    from tether.runtime.can.hil import HilSimulator
     from tether.safety import SafetyConfig
 
     safety_config = SafetyConfig.from_toml(args.safety_config) if args.safety_config else None
     make_policy(args.policy, robot, rate, seed)  # checks the spec before anything is built
-    sim = HilSimulator(robot, mm, rate, lockstep=args.lockstep, faults=faults, seed=seed, cpu_latency_us=cpu_latency)
+    if two_process:
+        from tether.tools.sim_process import SimProcess
+
+        child: Any = SimProcess(_can_sim_args(args, mm, rate))
+        sim = None
+    else:
+        from tether.runtime.can.hil import HilSimulator
+
+        sim = HilSimulator(robot, mm, rate, lockstep=args.lockstep, faults=faults, seed=seed,
+                           cpu_latency_us=cpu_latency)
+        child = None
     realtime = not args.lockstep
-    sim.start()
+    ended: list[str] = []
+    (child or sim).start()
     try:
         progress = None if args.json else _progress_printer(duration)
         loop, backend, rec = build_can_loop(
             robot, mm, rate, args.policy, realtime=realtime, sim=sim, log_path=log_path, can_log=can_log,
             safety_config=safety_config, seed=seed, stale_ticks=stale, policy_budget_s=budget,
             stop_timeout_s=stop_timeout, progress=progress, cpu_latency_us=cpu_latency,
-            run_info={"hil": True, "faults": faults.as_dict(), "lockstep": args.lockstep})
+            startup_timeout_s=0.2 if child is not None else None,
+            run_info={"hil": True, "faults": faults.as_dict(), "lockstep": args.lockstep,
+                      "simulated_motors": "process" if child is not None else "threads"})
+        if child is not None:
+            def on_child_exit(how: str) -> None:
+                ended.append(how)
+                backend.report_fault(f"the simulated actuators' process (tether can-sim, pid {child.pid}) ended "
+                                     f"during the run: {how}", ", ".join(robot.joint_names))
+
+            child.on_exit(on_child_exit)
+            if not child.running:
+                on_child_exit("it ended before the run started")
         if not args.json:
             buses = ", ".join(f"{b.name} ({b.interface} {b.channel}, {backend.bus_loads[b.name] * 100:.0f} %)"
                               for b in mm.buses.values())
+            where = (f"actuators in process {child.pid}" if child is not None else "actuators in this process")
             info(f"hil: {robot.name}, policy {args.policy}, {rate:g} Hz, {duration:g} s, "
-                 f"{'lock-step simulated time' if args.lockstep else 'real time'}; buses {buses}"
+                 f"{'lock-step simulated time' if args.lockstep else 'real time'}, {where}; buses {buses}"
                  + (f"; faults {args.faults}" if faults.any else "") + (f" -> {log_path}" if log_path else ""))
             print_startup_notes(backend, loop.layer)
             info("  running (Ctrl-C: controlled stop)")
@@ -398,48 +463,97 @@ def run_hil(args: argparse.Namespace) -> int:
             if rec is not None:
                 rec.close()
     finally:
-        sim.stop()
+        (child or sim).stop()
     out = summary.as_dict()
-    out["can"] = {**backend.stats(), "simulator": sim.stats()}
+    if child is not None:
+        final = child.final or {}
+        simulator = {k: v for k, v in final.items() if k not in ("robot", "buses", "violations", "first_violation")}
+        simulator["process"] = {"pid": child.pid, "returncode": child.returncode, "ended_during_run": ended[0]
+                                if ended else None}
+        twin_violations = final.get("violations") or {}
+        out["violations"] = {k: out["violations"].get(k, 0) + twin_violations.get(k, 0)
+                             for k in {**out["violations"], **twin_violations}}
+        if final.get("first_violation"):
+            simulator["first_violation"] = final["first_violation"]
+    else:
+        simulator = sim.stats()  # type: ignore[union-attr]
+    out["can"] = {**backend.stats(), "simulator": simulator}
     out["log_bytes_per_tick"] = rec.log_bytes_per_tick if rec is not None else None
     if args.json:
         emit_json(out)
     else:
         print_summary(summary, realtime, out["log_bytes_per_tick"])
         print_can(out["can"])
+        if child is not None:
+            for k, where in simulator.get("first_violation", {}).items():
+                print(f"twin (in the actuators' process): {k}: {where}")
+    if ended:
+        info(f"hil: the simulated actuators' process (pid {child.pid}) ended during the run: {ended[0]}")
+        return EXIT_FAILED
     if summary.interrupted:
         return EXIT_INTERRUPTED
-    if summary.violations and any(summary.violations.values()):
+    if any(out["violations"].values()):
         return EXIT_FAILED
     return EXIT_OK
+
+
+def _can_sim_args(args: argparse.Namespace, mm: MotorMap, rate_hz: float) -> list[str]:
+    """The `tether can-sim` arguments that simulate ``mm``'s motors for this `tether hil` run."""
+    interfaces = {b.interface for b in mm.buses.values()}
+    out = ["--robot", args.robot, "--rate", f"{rate_hz:g}", "--interface", interfaces.pop(),
+           "--channel", ",".join(f"{n}={b.channel}" for n, b in mm.buses.items()),
+           "--seed", str(args.seed), "--cpu-latency-us", str(args.cpu_latency_us), "--monitor"]
+    if args.motors:
+        out += ["--motors", args.motors]
+    if args.faults:
+        out += ["--faults", args.faults]
+    if args.safety_config:
+        out += ["--safety-config", args.safety_config]
+    return out
 
 
 # ------------------------------------------------------------------------ tether can-sim
 
 
 def run_can_sim(args: argparse.Namespace) -> int:
-    from tether.runtime.can.hil import HilSimulator
+    import os
+    import sys
+
+    from tether.runtime.can.hil import HilError, HilSimulator
     from tether.tools.deploy_cmd import cpu_latency_arg, number
 
     seed = number(args.seed, "--seed", nonneg=True, integer=True)
     duration = number(args.duration, "--duration", positive=True)
     cpu_latency = cpu_latency_arg(args.cpu_latency_us)
+    if args.safety_config and not Path(args.safety_config).is_file():
+        raise CommandError(f"--safety-config {args.safety_config!r}: no such file")
     robot, mm, rate = _common(args, unique_virtual=False)
     faults = parse_faults(args.faults, mm)
     sim = HilSimulator(robot, mm, rate, faults=faults, seed=seed, cpu_latency_us=cpu_latency)
+    mon = _twin_monitor(robot, rate, args.safety_config, sim) if args.monitor else None
     done = threading.Event()
     previous: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():
         for s in (signal.SIGINT, signal.SIGTERM):
             previous[s] = signal.signal(s, lambda *_: done.set())
     try:
-        sim.start()
+        try:
+            sim.start()
+        except HilError as exc:
+            raise CommandError(str(exc)) from None
         buses = ", ".join(f"{b.name} = {b.interface} {b.channel}" for b in mm.buses.values())
-        info(f"can-sim: {len(mm.joints)} simulated {robot.name} motors on {buses}"
-             + (f"; faults {args.faults}" if faults.any else "")
-             + (f"; for {duration:g} s" if duration else "; Ctrl-C stops"))
-        if sim.cpu_latency is not None:
-            info(f"  CPU wake-up latency request: {sim.cpu_latency.status}")
+        if args.parent:
+            # the handshake: the buses are open and every frame from now on is answered
+            emit_json({"ready": True, "pid": os.getpid(), "buses": {n: {"interface": b.interface, "channel": b.channel}
+                                                                     for n, b in mm.buses.items()}})
+            sys.stdout.flush()
+            threading.Thread(target=_until_eof, args=(done,), name="can-sim-stdin", daemon=True).start()
+        else:
+            info(f"can-sim: {len(mm.joints)} simulated {robot.name} motors on {buses}"
+                 + (f"; faults {args.faults}" if faults.any else "")
+                 + (f"; for {duration:g} s" if duration else "; Ctrl-C stops"))
+            if sim.cpu_latency is not None:
+                info(f"  CPU wake-up latency request: {sim.cpu_latency.status}")
         end = None if duration is None else time.monotonic() + duration
         while not done.is_set() and (end is None or time.monotonic() < end):
             done.wait(0.2 if end is None else max(0.0, min(0.2, end - time.monotonic())))
@@ -447,8 +561,11 @@ def run_can_sim(args: argparse.Namespace) -> int:
         sim.stop()
         for s, h in previous.items():
             signal.signal(s, h)
-    stats = sim.stats()
-    if args.json:
+    stats = {"pid": os.getpid(), **sim.stats()}
+    if mon is not None:
+        stats["violations"] = mon.as_dict()
+        stats["first_violation"] = dict(mon.first)
+    if args.json or args.parent:
         emit_json({"robot": robot.name, "buses": {n: {"interface": b.interface, "channel": b.channel}
                                                    for n, b in mm.buses.items()}, **stats})
     else:
@@ -457,4 +574,31 @@ def run_can_sim(args: argparse.Namespace) -> int:
     if stats["errors"]:
         info("can-sim: " + "; ".join(stats["errors"][:3]))
         return EXIT_FAILED
+    if mon is not None and mon.total:
+        info("can-sim: guarantee violations: " + "; ".join(f"{k}: {v}" for k, v in mon.first.items()))
+        return EXIT_FAILED
     return EXIT_OK
+
+
+def _until_eof(done: threading.Event) -> None:
+    """Set ``done`` when standard input closes (the parent ended, whichever way)."""
+    import sys
+
+    try:
+        while sys.stdin.buffer.read(4096):
+            pass
+    except (OSError, ValueError):
+        pass
+    done.set()
+
+
+def _twin_monitor(robot: Robot, rate_hz: float, safety_config: str | None, sim: HilSimulator) -> Any:
+    """A ViolationMonitor on the simulator's twin, with the limits the controller's layer enforces; the
+    tick it names is the command frames the first motor has received."""
+    from tether.runtime.monitor import ViolationMonitor
+    from tether.safety import SafetyConfig, SafetyLayer
+
+    config = SafetyConfig.from_toml(safety_config) if safety_config else None
+    mon = ViolationMonitor.for_layer(SafetyLayer(robot, config, dt=1.0 / rate_hz))
+    sim.twin.on_substep = lambda tw: mon.check_state(tw, sim.commands_received)
+    return mon

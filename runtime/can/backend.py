@@ -89,6 +89,7 @@ from .mit import (
 )
 from .motor_map import BusConfig, JointMotor, MapValidation, MotorMap
 from .sync import LockStep
+from .udp import UDP_MULTICAST, open_bus
 
 if TYPE_CHECKING:
     from tether.robots import Robot
@@ -125,8 +126,8 @@ class CanStartupError(CanBackendError):
 
 
 def default_bus_factory(bus: BusConfig) -> can.BusABC:
-    """``can.Bus(**bus.bus_kwargs())``."""
-    return can.Bus(**bus.bus_kwargs())
+    """``can.Bus(**bus.bus_kwargs())`` (``udp_multicast`` kept on this host: :func:`.udp.open_bus`)."""
+    return open_bus(bus)
 
 
 @dataclass
@@ -191,6 +192,7 @@ class _Bus:
     fd: bool = False
     error_frames: int = 0
     unknown_frames: int = 0
+    own_ids: frozenset[int] = frozenset()  # udp_multicast echoes our own commands back: skipped by id
 
 
 class CanBackend(Backend):
@@ -311,7 +313,9 @@ class CanBackend(Backend):
                 damiao = m.jm.model.maker == "damiao"
                 key = m.jm.reply_key[1]
                 route.setdefault(m.jm.reply_id, (damiao, {}))[1][key] = m
-            self._buses.append(_Bus(config=b, index=i, motors=ms, route=route, fd=b.fd))
+            own = (frozenset(m.jm.command_id for m in ms) - set(route) if b.interface == UDP_MULTICAST
+                   else frozenset())
+            self._buses.append(_Bus(config=b, index=i, motors=ms, route=route, fd=b.fd, own_ids=own))
         self._bus_names = [b.config.name for b in self._buses]
 
         self._state = "created"
@@ -709,6 +713,8 @@ class CanBackend(Backend):
 
     def _on_frame(self, b: _Bus, msg: can.Message) -> _Motor | None:
         """Route and decode one received frame; returns the motor it updated."""
+        if msg.arbitration_id in b.own_ids and not msg.is_error_frame:
+            return None
         if self._logger is not None:
             msg.channel = b.index
             self._logger.on_message_received(msg)
@@ -836,6 +842,12 @@ class CanBackend(Backend):
         out = list(self._events)
         self._events.clear()
         return out
+
+    def report_fault(self, reason: str, motor: str | None = None) -> None:
+        """A fault seen off the bus (a HIL harness: the simulated motors' process ended), raised from the
+        next write() as the bus's own faults are. Safe from another thread (deque and list appends)."""
+        self._faults.append({"tick": self._current_tick, "motor": motor, "reason": reason})
+        self._queue_fault(reason, motor)
 
     @property
     def faults(self) -> list[dict[str, Any]]:

@@ -90,6 +90,7 @@ from .mit import (
 )
 from .motor_map import BusConfig, JointMotor, MotorMap
 from .sync import LockStep
+from .udp import open_bus
 
 if TYPE_CHECKING:
     from tether.robots import Robot
@@ -284,7 +285,7 @@ class HilSimulator:
         cpu_latency_us: real time: from start to stop, hold a PM QoS request keeping CPU wake-up latency
             within this (us; None: no request), as the real-time control loop does (every frame wakes
             a thread: :mod:`tether.runtime.cpu_latency`); ``cpu_latency.status`` says if it is held.
-        bus_factory: BusConfig -> can.BusABC (default ``can.Bus(**bus.bus_kwargs())``).
+        bus_factory: BusConfig -> can.BusABC (default :func:`.udp.open_bus`).
     """
 
     def __init__(self, robot: Robot, motor_map: MotorMap, rate_hz: float, *, lockstep: bool = False,
@@ -314,7 +315,7 @@ class HilSimulator:
         # perturbation's latency_ticks counts physics steps here
         self.twin: MujocoTwin = MujocoTwin(robot, physics_dt=physics_dt, control_dt=physics_dt,
                                            perturbations=perturbations, seed=seed, q0=q0, dq0=dq0)
-        self.bus_factory: BusFactory = bus_factory or (lambda b: can.Bus(**b.bus_kwargs()))
+        self.bus_factory: BusFactory = bus_factory or open_bus
         self.seed = int(seed)
         buses = list(motor_map.buses.values())
         index = {b.name: i for i, b in enumerate(buses)}
@@ -370,6 +371,11 @@ class HilSimulator:
     @property
     def started(self) -> bool:
         return self._state == "started"
+
+    @property
+    def commands_received(self) -> int:
+        """Command frames the first motor has received (the controller's tick, seen from the motors)."""
+        return self._motors[0].stats.commands
 
     def start(self) -> None:
         if self._state != "created":

@@ -1,0 +1,56 @@
+"""Opening a motor map's bus, with python-can's ``udp_multicast`` kept on this machine.
+
+``udp_multicast`` carries CAN frames between processes as UDP datagrams to a multicast group (the
+bus's channel, e.g. ``239.255.1.2``); it is what lets the simulated actuators run in a process of
+their own where no kernel CAN bus (vcan) exists. Two settings keep it to one machine and one bus:
+
+- ``hop_limit`` defaults to 0 (IPv4 TTL 0 / IPv6 hop limit 0): the kernel loops the datagrams back
+  to this host's sockets and never transmits them (a bus option in the map overrides it).
+- On Linux the socket receives only the groups it joined itself (``IP_MULTICAST_ALL`` off): by
+  default a socket bound to the port gets every group any socket on the host joined there, so two
+  buses (or two runs) on one port would hear each other's frames.
+
+Every sender also receives its own frames on ``udp_multicast`` (the kernel's multicast loop-back
+delivers to every member on the host); the backend and the simulated motors skip them by id.
+"""
+
+from __future__ import annotations
+
+import socket
+import sys
+from typing import Any
+
+import can
+
+from .motor_map import BusConfig
+
+__all__ = ["LOOPBACK_HOP_LIMIT", "UDP_MULTICAST", "open_bus"]
+
+UDP_MULTICAST = "udp_multicast"
+#: multicast datagrams with this TTL / hop limit never leave the host
+LOOPBACK_HOP_LIMIT = 0
+#: Linux ``IP_MULTICAST_ALL`` (socket.h; the socket module of Python 3.11 does not name it)
+_IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)
+_IPV6_MULTICAST_ALL = getattr(socket, "IPV6_MULTICAST_ALL", 29)
+
+
+def open_bus(config: BusConfig) -> can.BusABC:
+    """``can.Bus(**config.bus_kwargs())``; on ``udp_multicast`` host-local (TTL 0) and deaf to other groups."""
+    kwargs: dict[str, Any] = config.bus_kwargs()
+    if config.interface != UDP_MULTICAST:
+        return can.Bus(**kwargs)
+    kwargs.setdefault("hop_limit", LOOPBACK_HOP_LIMIT)
+    kwargs.pop("bitrate", None)  # a UDP group has no bit rate (the bus-load check still uses the map's)
+    kwargs.pop("data_bitrate", None)
+    bus = can.Bus(**kwargs)
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    if sys.platform.startswith("linux") and isinstance(sock, socket.socket):
+        try:
+            if sock.family == socket.AF_INET6:
+                sock.setsockopt(socket.IPPROTO_IPV6, _IPV6_MULTICAST_ALL, 0)
+            else:
+                sock.setsockopt(socket.IPPROTO_IP, _IP_MULTICAST_ALL, 0)
+        except OSError as exc:
+            bus.shutdown()
+            raise can.CanInitializationError(f"cannot restrict the socket to its group: {exc}") from None
+    return bus
