@@ -14,9 +14,10 @@ physics owner steps the twin. On python-can's ``virtual`` interface every bus's 
 one receive queue (:func:`_share_virtual_queue`), so one thread serves all the buses: a tick then
 waits for one thread's wake-up instead of one per bus, and no two bus threads contend for the GIL
 (Panda's two buses at 500 Hz, 4 alternating 15 s pairs: CAN cycle p50 242 against 331 us, lower in
-every pair; missed replies 0.013 against 0.041 %). Other interfaces have one thread per bus (a bus
-is one wire: per-motor threads would each receive a copy of every frame and only add GIL
-contention).
+every pair; missed replies 0.013 against 0.041 %). Buses with file descriptors (udp_multicast,
+socketcan) are likewise served by one thread waiting on all of them with ``select``. Any other bus
+class has a thread of its own (a bus is one wire: per-motor threads would each receive a copy of
+every frame and only add GIL contention).
 
 - real time (default): the twin follows the wall clock in ``physics_dt`` steps, each motor
   applying its latest command (the MIT law evaluated at every physics step, as the motor's own
@@ -64,6 +65,8 @@ import contextlib
 import heapq
 import math
 import queue
+import select
+import sys
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -400,8 +403,11 @@ class HilSimulator:
         shared = [b for b in self._buses if isinstance(b.handle, can_virtual.VirtualBus)]
         if len(shared) < 2 or not _share_virtual_queue([b.handle for b in shared]):  # type: ignore[misc]
             shared = []
-        groups = [shared] if shared else []
-        groups += [[b] for b in self._buses if b not in shared]
+        polled = [b for b in self._buses if b not in shared and _fileno(b.handle) >= 0]
+        if len(polled) < 2:
+            polled = []
+        groups = [g for g in (shared, polled) if g]
+        groups += [[b] for b in self._buses if b not in shared and b not in polled]
         self.serving_threads = len(groups)
         for g in groups:
             name = "hil-" + "+".join(b.config.name for b in g)
@@ -517,13 +523,47 @@ class HilSimulator:
         self._publish()
 
     # ------------------------------------------------------------------ frames
+    def _receiver(self, buses: list[_SimBus]) -> Callable[[float], tuple[_SimBus | None, can.Message | None]]:
+        """``receive(timeout_s) -> (bus, frame)`` over ``buses``: one bus; virtual buses sharing one
+        queue (a frame's ``channel`` says its bus); or buses with file descriptors (udp_multicast,
+        socketcan), waited for together with one ``select``."""
+        if len(buses) == 1:
+            b0, h0 = buses[0], buses[0].handle
+            return lambda t: (b0, h0.recv(t))  # type: ignore[union-attr]
+        if isinstance(buses[0].handle, can_virtual.VirtualBus):
+            h0 = buses[0].handle
+            route = {b.handle.channel_id: b for b in buses}  # type: ignore[union-attr]
+
+            def shared(t: float) -> tuple[_SimBus | None, can.Message | None]:
+                msg = h0.recv(t)
+                return (route.get(msg.channel) if msg is not None else None), msg
+
+            return shared
+        by_fd = {_fileno(b.handle): b for b in buses}
+        fds = list(by_fd)
+        ready: list[_SimBus] = []
+
+        def polled(t: float) -> tuple[_SimBus | None, can.Message | None]:
+            while True:
+                while ready:
+                    b = ready[-1]
+                    msg = b.handle.recv(0.0)  # type: ignore[union-attr]
+                    if msg is not None:
+                        return b, msg
+                    ready.pop()
+                r = select.select(fds, [], [], t)[0]
+                if not r:
+                    return None, None
+                ready.extend(by_fd[fd] for fd in r)
+                t = 0.0
+
+        return polled
+
     def _serve(self, buses: list[_SimBus]) -> None:
-        """Receive and answer the frames of ``buses`` (several: they share one receive queue, see
-        :meth:`start`; a frame's ``channel`` says which bus it came on)."""
+        """Receive and answer the frames of ``buses`` (several: one thread waits for all of them, see
+        :meth:`_receiver`)."""
         pc = time.perf_counter
-        handle = buses[0].handle
-        assert handle is not None
-        route = {b.handle.channel_id: b for b in buses} if len(buses) > 1 else None  # type: ignore[union-attr]
+        receive = self._receiver(buses)
         try:
             while not self._stop.is_set():
                 timeout = IDLE_ADVANCE_S
@@ -531,28 +571,27 @@ class HilSimulator:
                     if b.delayed:
                         timeout = max(0.0, min(timeout, b.delayed[0][0] - pc()))
                 try:
-                    msg = handle.recv(timeout)
-                except can.CanError:
+                    b, msg = receive(timeout)
+                except (can.CanError, OSError, ValueError):
                     if self._stop.is_set():
                         return
                     raise
-                for b in buses:
-                    if b.delayed:
+                for d in buses:
+                    if d.delayed:
                         now = pc()
-                        while b.delayed and b.delayed[0][0] <= now:
-                            self._send(b, heapq.heappop(b.delayed)[2])
+                        while d.delayed and d.delayed[0][0] <= now:
+                            self._send(d, heapq.heappop(d.delayed)[2])
                 if msg is not None:
                     # every frame already on the wire, under one hold of the lock; the replies after it
                     replies = []
                     with self._lock:
                         while msg is not None:
-                            b = buses[0] if route is None else route.get(msg.channel)
                             reply = self._on_frame(b, msg) if b is not None else None
                             if reply is not None:
                                 replies.append((b, reply))
-                            msg = handle.recv(0)
-                    for b, reply in replies:
-                        self._send(b, reply)
+                            b, msg = receive(0.0)
+                    for rb, reply in replies:
+                        self._send(rb, reply)
                 elif not self.lockstep:
                     with self._lock:
                         self._advance()
@@ -741,6 +780,16 @@ class HilSimulator:
         """The twin's joint positions now (rad), ``joint_names`` order."""
         with self._lock:
             return self._q.copy()
+
+
+def _fileno(handle: can.BusABC | None) -> int:
+    """The bus's file descriptor for ``select`` (-1: none; only where select takes sockets: POSIX)."""
+    if handle is None or sys.platform == "win32":
+        return -1
+    try:
+        return int(handle.fileno())
+    except (NotImplementedError, AttributeError, OSError, ValueError, TypeError):
+        return -1
 
 
 def _wrap(p: float, p_max: float) -> float:
