@@ -141,4 +141,7 @@ def _stdout_closed(code: int) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # `python -m tether.tools.cli`: run the package's module, whose CommandError the commands raise
+    from tether.tools.cli import main as package_main
+
+    sys.exit(package_main())

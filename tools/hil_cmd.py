@@ -393,6 +393,7 @@ def run_hil(args: argparse.Namespace) -> int:
         number,
         print_summary,
     )
+    from tether.tools.sim_process import SimProcess, describe_exit
 
     duration = number(args.duration, "--duration", positive=True)
     seed = number(args.seed, "--seed", nonneg=True, integer=True)
@@ -417,8 +418,6 @@ def run_hil(args: argparse.Namespace) -> int:
     safety_config = SafetyConfig.from_toml(args.safety_config) if args.safety_config else None
     make_policy(args.policy, robot, rate, seed)  # checks the spec before anything is built
     if two_process:
-        from tether.tools.sim_process import SimProcess
-
         child: Any = SimProcess(_can_sim_args(args, mm, rate))
         sim = None
     else:
@@ -467,7 +466,7 @@ def run_hil(args: argparse.Namespace) -> int:
     out = summary.as_dict()
     if child is not None:
         final = child.final or {}
-        simulator = {k: v for k, v in final.items() if k not in ("robot", "buses", "violations", "first_violation")}
+        simulator = {k: v for k, v in final.items() if k not in ("robot", "violations", "first_violation")}
         simulator["process"] = {"pid": child.pid, "returncode": child.returncode, "ended_during_run": ended[0]
                                 if ended else None}
         twin_violations = final.get("violations") or {}
@@ -485,6 +484,11 @@ def run_hil(args: argparse.Namespace) -> int:
         print_summary(summary, realtime, out["log_bytes_per_tick"])
         print_can(out["can"])
         if child is not None:
+            proc, sd = simulator["process"], out["can"]["shutdown"]
+            sent = sum(m["replies"] for m in simulator.get("motors", {}).values())
+            print(f"simulated actuators: process {proc['pid']}, {sent} replies sent, "
+                  f"{describe_exit(proc['returncode']) if proc['returncode'] is not None else 'not ended'}; "
+                  f"shutdown confirmed by {sd.get('confirmed', 0)} of {len(mm.joints)} motors")
             for k, where in simulator.get("first_violation", {}).items():
                 print(f"twin (in the actuators' process): {k}: {where}")
     if ended:

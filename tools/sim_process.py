@@ -106,7 +106,9 @@ class SimProcess:
 
     def error_line(self) -> str:
         """The child's last line on stderr (its one-line error), without the ``tether can-sim:`` prefix."""
-        for line in reversed(self._stderr):
+        lines = list(self._stderr)
+        errors = [x for x in lines if x.startswith("tether can-sim: error: ")]
+        for line in reversed(errors or lines):
             if line.strip():
                 text = line.strip()
                 for prefix in ("tether can-sim: error: ", "tether can-sim: "):

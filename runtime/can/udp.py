@@ -16,6 +16,7 @@ delivers to every member on the host); the backend and the simulated motors skip
 
 from __future__ import annotations
 
+import ipaddress
 import socket
 import sys
 from typing import Any
@@ -39,6 +40,13 @@ def open_bus(config: BusConfig) -> can.BusABC:
     kwargs: dict[str, Any] = config.bus_kwargs()
     if config.interface != UDP_MULTICAST:
         return can.Bus(**kwargs)
+    try:
+        group = ipaddress.ip_address(str(config.channel))
+    except ValueError:
+        group = None
+    if group is None or not group.is_multicast:
+        raise can.CanInitializationError(f"{config.channel!r} is not a multicast group address (IPv4 in "
+                                         "224.0.0.0/4, e.g. 239.255.0.1; IPv6 in ff00::/8)")
     kwargs.setdefault("hop_limit", LOOPBACK_HOP_LIMIT)
     kwargs.pop("bitrate", None)  # a UDP group has no bit rate (the bus-load check still uses the map's)
     kwargs.pop("data_bitrate", None)
