@@ -147,7 +147,8 @@ def test_the_child_stops_when_the_controller_dies(tmp_path) -> None:
      "the simulated actuators (tether can-sim) did not start (exited with code 2): cannot open bus 'can0' "
      "(socketcan channel 'tether-no-such-vcan')"),
     (["--interface", "udp_multicast", "--channel", "not-a-group"],
-     "cannot open bus 'can0' (udp_multicast channel 'not-a-group'): 'not-a-group' is not a multicast group address"),
+     "cannot open bus 'can0' (udp_multicast channel 'not-a-group') for the simulated motors: 'not-a-group' is not a "
+     "multicast group address"),
 ])
 def test_a_bus_that_cannot_work_is_one_line_and_exit_2(argv, message, tmp_path) -> None:
     out = subprocess.run([*CLI, "hil", "--robot", "double_pendulum", "--policy", "hold", "--duration", "1",
