@@ -45,6 +45,15 @@ Driving the simulated actuators from another process needs a bus both can reach.
 --channel lists one channel per [[bus]] of the motor map, in its order (or NAME=CHANNEL items).
 The same deploy command drives real actuators on can0/can1 (`--channel can0,can1`, bitrate set with
 `ip link set can0 type can bitrate 1000000 dbitrate 5000000 fd on`).
+
+Without vcan, python-can's udp_multicast crosses processes on this machine (TTL 0: the datagrams
+never leave it); give one multicast group per bus, the same on both sides:
+
+  tether can-sim --robot panda --interface udp_multicast --channel 239.255.0.1,239.255.0.2
+  tether deploy --robot panda --policy hold --backend can --motors panda \
+      --interface udp_multicast --channel 239.255.0.1,239.255.0.2
+
+`tether hil` does this by itself: it starts can-sim as its child (--parent) on groups of its own.
 """
 
 
