@@ -50,7 +50,7 @@ Without vcan, python-can's udp_multicast crosses processes on this machine (TTL 
 never leave it); give one multicast group per bus, the same on both sides:
 
   tether can-sim --robot panda --interface udp_multicast --channel 239.255.0.1,239.255.0.2
-  tether deploy --robot panda --policy hold --backend can --motors panda \
+  tether deploy --robot panda --policy hold --backend can --motors panda \\
       --interface udp_multicast --channel 239.255.0.1,239.255.0.2
 
 `tether hil` does this by itself: it starts can-sim as its child (--parent) on groups of its own.
