@@ -92,7 +92,7 @@ def test_two_process_hil_starts_moves_and_stops_with_replies_from_the_child(tmp_
     replies = {j: m["replies"] for j, m in sim["motors"].items()}
     assert set(replies) == set(c["frames_received"]) == {"joint1", "joint2"}
     assert all(0 < c["frames_received"][j] <= replies[j] for j in replies)
-    assert all(v == 0 for v in c["unknown_frames"].values())  # our own commands echoed by udp are skipped
+    assert all(v == 0 for v in c["unknown_frames"].values())  # no frame of our own comes back (a port per direction)
     assert c["shutdown"]["confirmed"] == 2  # both motors answered the exit motor mode at the end
     assert {b["interface"] for b in sim["buses"].values()} == {"udp_multicast"}
     assert not any(run["violations"].values()) and run["stops"][-1]["reason"] == "end of run"

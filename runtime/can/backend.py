@@ -89,7 +89,7 @@ from .mit import (
 )
 from .motor_map import BusConfig, JointMotor, MapValidation, MotorMap
 from .sync import LockStep
-from .udp import UDP_MULTICAST, open_bus
+from .udp import open_bus
 
 if TYPE_CHECKING:
     from tether.robots import Robot
@@ -192,7 +192,6 @@ class _Bus:
     fd: bool = False
     error_frames: int = 0
     unknown_frames: int = 0
-    own_ids: frozenset[int] = frozenset()  # udp_multicast echoes our own commands back: skipped by id
 
 
 class CanBackend(Backend):
@@ -313,9 +312,7 @@ class CanBackend(Backend):
                 damiao = m.jm.model.maker == "damiao"
                 key = m.jm.reply_key[1]
                 route.setdefault(m.jm.reply_id, (damiao, {}))[1][key] = m
-            own = (frozenset(m.jm.command_id for m in ms) - set(route) if b.interface == UDP_MULTICAST
-                   else frozenset())
-            self._buses.append(_Bus(config=b, index=i, motors=ms, route=route, fd=b.fd, own_ids=own))
+            self._buses.append(_Bus(config=b, index=i, motors=ms, route=route, fd=b.fd))
         self._bus_names = [b.config.name for b in self._buses]
 
         self._state = "created"
@@ -713,8 +710,6 @@ class CanBackend(Backend):
 
     def _on_frame(self, b: _Bus, msg: can.Message) -> _Motor | None:
         """Route and decode one received frame; returns the motor it updated."""
-        if msg.arbitration_id in b.own_ids and not msg.is_error_frame:
-            return None
         if self._logger is not None:
             msg.channel = b.index
             self._logger.on_message_received(msg)

@@ -93,7 +93,7 @@ from .mit import (
 )
 from .motor_map import BusConfig, JointMotor, MotorMap
 from .sync import LockStep
-from .udp import open_bus
+from .udp import MOTORS, open_bus
 
 if TYPE_CHECKING:
     from tether.robots import Robot
@@ -288,7 +288,7 @@ class HilSimulator:
         cpu_latency_us: real time: from start to stop, hold a PM QoS request keeping CPU wake-up latency
             within this (us; None: no request), as the real-time control loop does (every frame wakes
             a thread: :mod:`tether.runtime.cpu_latency`); ``cpu_latency.status`` says if it is held.
-        bus_factory: BusConfig -> can.BusABC (default :func:`.udp.open_bus`).
+        bus_factory: BusConfig -> can.BusABC (default :func:`.udp.open_bus` on the motors' side).
     """
 
     def __init__(self, robot: Robot, motor_map: MotorMap, rate_hz: float, *, lockstep: bool = False,
@@ -318,7 +318,7 @@ class HilSimulator:
         # perturbation's latency_ticks counts physics steps here
         self.twin: MujocoTwin = MujocoTwin(robot, physics_dt=physics_dt, control_dt=physics_dt,
                                            perturbations=perturbations, seed=seed, q0=q0, dq0=dq0)
-        self.bus_factory: BusFactory = bus_factory or open_bus
+        self.bus_factory: BusFactory = bus_factory or (lambda b: open_bus(b, MOTORS))
         self.seed = int(seed)
         buses = list(motor_map.buses.values())
         index = {b.name: i for i, b in enumerate(buses)}
