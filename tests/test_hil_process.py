@@ -53,7 +53,7 @@ def hil_argv(tmp_path: Path, *extra: str, duration: str = "2") -> list[str]:
     cfg.write_text(CAT2)
     return [*CLI, "hil", "--robot", "double_pendulum", "--rate", "100", "--duration", duration,
             "--stale-ticks", "1000", "--policy-budget", "0.01", "--stop-timeout", "1", "--safety-config", str(cfg),
-            *extra]
+            "--no-preflight", "--overrun-stop", "off", *extra]  # the process's lifecycle is tested, not the timing
 
 
 def start_hil(argv: list[str]) -> tuple[subprocess.Popen[str], int]:
@@ -152,7 +152,8 @@ def test_the_child_stops_when_the_controller_dies(tmp_path) -> None:
 ])
 def test_a_bus_that_cannot_work_is_one_line_and_exit_2(argv, message, tmp_path) -> None:
     out = subprocess.run([*CLI, "hil", "--robot", "double_pendulum", "--policy", "hold", "--duration", "1",
-                          "--log", str(tmp_path / "x.rrd"), *argv], capture_output=True, text=True, timeout=300)
+                          "--no-preflight", "--log", str(tmp_path / "x.rrd"), *argv], capture_output=True, text=True,
+                         timeout=300)
     err = out.stderr.strip()
     assert out.returncode == 2 and out.stdout == "", err
     assert len(err.splitlines()) == 1 and err.startswith("tether hil: error: ") and message in err, err

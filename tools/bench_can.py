@@ -65,7 +65,7 @@ def _can_run(robot: Any, rate: float, seconds: float, policy: str, two_process: 
         backend = CanBackend(robot, mm, rate, startup_timeout_s=0.2)
         layer = SafetyLayer(backend.safety_robot, dt=1.0 / rate)
         loop = ControlLoop(backend, make_policy(policy, robot, rate), layer, rate, clock=RealTimeClock(rate),
-                           policy_budget_s=1.0 / rate, handle_signals=False)
+                           policy_budget_s=1.0 / rate, handle_signals=False, overrun_guard=None)
         s = loop.run(duration_s=seconds)
     finally:
         final = sim.stop()
@@ -110,7 +110,7 @@ def _twin_run(robot: Any, rate: float, seconds: float, policy: str) -> dict[str,
     from tether.safety import SafetyLayer
 
     loop = ControlLoop(MujocoTwin(robot), make_policy(policy, robot, rate), SafetyLayer(robot, dt=1.0 / rate), rate,
-                       clock=RealTimeClock(rate), policy_budget_s=1.0 / rate, handle_signals=False)
+                       clock=RealTimeClock(rate), policy_budget_s=1.0 / rate, handle_signals=False, overrun_guard=None)
     s = loop.run(duration_s=seconds)
     return {"overrun_fraction": s.overruns / s.ticks if s.ticks else None, "tick_us": s.tick_us, "stops": s.stops,
             "load_avg_1m": os.getloadavg()[0] if hasattr(os, "getloadavg") else None}
@@ -123,15 +123,25 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     rates = [check_rate(float(r)) for r in str(args.rates).split(",") if r.strip()]
     robot = load("panda")
     out: dict[str, Any] = {"benchmark": "can", "robot": "panda", "policy": args.policy, "seconds": args.seconds}
+    from tether.runtime.preflight import preflight
+
     for rate in rates:
+        checked = preflight(robot, args.policy, rate)  # what `tether hil` checks before it starts
         r = _can_run(robot, rate, args.seconds, args.policy, two_process=True)
+        r["preflight"] = checked.as_dict()
         if not args.no_baseline:
             r["in_process"] = _can_run(robot, rate, args.seconds, args.policy, two_process=False)
             r["baseline"] = _twin_run(robot, rate, args.seconds, args.policy)
+        if not checked.ok and checked.max_rate_hz:
+            r["at_held_rate"] = _can_run(robot, checked.max_rate_hz, args.seconds, args.policy, two_process=True)
+            r["at_held_rate"]["rate_hz"] = checked.max_rate_hz
         out[f"{rate:g}"] = r
     if "500" in out:
         x = out["500"]
-        out["goals"] = {k: {"goal": f"<= {g:g} at 500 Hz", "value": x[k], "met": x[k] is not None and x[k] <= g}
+        # where the pre-flight refuses 500 Hz the goals apply at the rate it holds
+        y, where = (x["at_held_rate"], f"at {x['at_held_rate']['rate_hz']:g} Hz (the pre-flight refused 500)"
+                    ) if "at_held_rate" in x else (x, "at 500 Hz")
+        out["goals"] = {k: {"goal": f"<= {g:g} {where}", "value": y[k], "met": y[k] is not None and y[k] <= g}
                         for k, g in GOALS.items()}
     return out
 
@@ -150,6 +160,14 @@ def print_human(r: dict[str, Any]) -> None:
             print(f"{key:>5} Hz {mode} ({y['interface']}, load {y['load_avg_1m']:.2f}): {cyc}; missed replies "
                   f"{y['missed_reply_fraction'] * 100:.3f} % (late {y['late_reply_fraction'] * 100:.3f} %); "
                   f"overruns {y['overrun_fraction'] * 100:.2f} %")
+        pf = x.get("preflight")
+        if pf:
+            print(f"{key:>5} Hz pre-flight: control p99 {pf['control_p99_us']:.0f} us of {pf['period_us']:.0f}; "
+                  f"{'held' if pf['ok'] else 'refused, holds ' + str(pf['max_rate_hz']) + ' Hz'}")
+        held = x.get("at_held_rate")
+        if held:
+            print(f"  at {held['rate_hz']:g} Hz two processes: missed replies "
+                  f"{held['missed_reply_fraction'] * 100:.3f} %; overruns {held['overrun_fraction'] * 100:.2f} %")
         base = x.get("baseline")
         if base:
             print(f"{key:>5} Hz twin alone: overruns {base['overrun_fraction'] * 100:.2f} %")
