@@ -104,6 +104,18 @@ def test_two_process_hil_starts_moves_and_stops_with_replies_from_the_child(tmp_
     assert np.abs(q[-1] - target).max() < np.abs(q[0] - target).max()
 
 
+def test_the_twin_is_monitored_in_the_child(tmp_path) -> None:
+    """A motor that dies lets its link fall past its limit: the child's monitor sees every physics step
+    of its twin and the controller reports (and exits 1 on) what it saw."""
+    out = subprocess.run(hil_argv(tmp_path, "--policy", "hold", "--faults", "dead=joint1@0.05", "--json",
+                                  duration="4"), capture_output=True, text=True, timeout=300)
+    assert out.returncode == 1, out.stderr[-3000:]
+    run = json.loads(out.stdout)
+    seen = run["can"]["simulator"]["first_violation"]
+    assert seen and all(run["violations"][k] > 0 for k in seen), (seen, run["violations"])
+    assert run["can"]["simulator"]["process"]["returncode"] == 1  # the child's own verdict: violations
+
+
 def test_a_killed_child_stops_the_controller_with_its_cause(tmp_path) -> None:
     p, child = start_hil(hil_argv(tmp_path, "--policy", "hold", duration="60"))
     os.kill(child, signal.SIGKILL)

@@ -557,7 +557,7 @@ def run_can_sim(args: argparse.Namespace) -> int:
     robot, mm, rate = _common(args, unique_virtual=False)
     faults = parse_faults(args.faults, mm)
     sim = HilSimulator(robot, mm, rate, faults=faults, seed=seed, cpu_latency_us=cpu_latency)
-    mon = _twin_monitor(robot, rate, args.safety_config, sim) if args.monitor else None
+    mon, check_pending = _twin_monitor(robot, rate, args.safety_config, sim) if args.monitor else (None, None)
     done = threading.Event()
     previous: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():
@@ -590,6 +590,7 @@ def run_can_sim(args: argparse.Namespace) -> int:
             signal.signal(s, h)
     stats = {"pid": os.getpid(), **sim.stats()}
     if mon is not None:
+        check_pending()  # type: ignore[misc]  # the steps since the last replies
         stats["violations"] = mon.as_dict()
         stats["first_violation"] = dict(mon.first)
     if args.json or args.parent:
@@ -619,13 +620,23 @@ def _until_eof(done: threading.Event) -> None:
     done.set()
 
 
-def _twin_monitor(robot: Robot, rate_hz: float, safety_config: str | None, sim: HilSimulator) -> Any:
-    """A ViolationMonitor on the simulator's twin, with the limits the controller's layer enforces; the
-    tick it names is the command frames the first motor has received."""
+def _twin_monitor(robot: Robot, rate_hz: float, safety_config: str | None,
+                  sim: HilSimulator) -> tuple[Any, Callable[[], None]]:
+    """A ViolationMonitor on the simulator's twin, with the limits the controller's layer enforces. Each
+    physics step's state is copied as it is stepped and checked once the replies at hand are sent (off
+    the reply path); the tick it names is the command frames the first motor has received."""
     from tether.runtime.monitor import ViolationMonitor
+    from tether.runtime.mujoco_backend import SubstepStates
     from tether.safety import SafetyConfig, SafetyLayer
 
     config = SafetyConfig.from_toml(safety_config) if safety_config else None
     mon = ViolationMonitor.for_layer(SafetyLayer(robot, config, dt=1.0 / rate_hz))
-    sim.twin.on_substep = lambda tw: mon.check_state(tw, sim.commands_received)
-    return mon
+    states = SubstepStates(sim.twin.twin)
+    sim.twin.on_substep = lambda _tw: states.keep()
+
+    def check() -> None:
+        mon.check_states(states, sim.commands_received)
+        states.clear()
+
+    sim.after_replies = check
+    return mon, check

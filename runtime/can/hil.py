@@ -358,6 +358,9 @@ class HilSimulator:
         self.physics_steps = 0
         self.lag_events = 0  # real time: the physics was held up > MAX_CATCH_UP_S and resynchronised
         self.errors: list[str] = []
+        #: called under the lock once the replies of the frames at hand are sent (and after an idle
+        #: advance): work on the physics steps that need not delay a reply (a monitor's checks)
+        self.after_replies: Callable[[], None] | None = None
         self._wall0: float | None = None  # real time: perf_counter at simulated time 0 (the first enable)
         p = self.twin.perturbations
         self._fast_step = not (p.tau_noise_std or p.latency_ticks)
@@ -595,6 +598,10 @@ class HilSimulator:
                 elif not self.lockstep:
                     with self._lock:
                         self._advance()
+                hook = self.after_replies
+                if hook is not None:
+                    with self._lock:
+                        hook()
         except Exception as exc:  # noqa: BLE001
             if not self._stop.is_set():
                 self.errors.append(f"bus {'+'.join(b.config.name for b in buses)}: {exc!r}")
