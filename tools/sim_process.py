@@ -28,8 +28,8 @@ from tether.tools.cli import CommandError
 
 __all__ = ["SimProcess", "describe_exit"]
 
-#: how long the child may take to import, build its twin and open its buses (s)
-READY_TIMEOUT_S = 120.0
+#: how long the child may take to import, build its twin and layer (a first run compiles) and open its buses (s)
+READY_TIMEOUT_S = 300.0
 
 
 def describe_exit(returncode: int) -> str:

@@ -106,6 +106,11 @@ def measure(rounds: int = 5, iters: int = 3, budget_s: float = 1.0) -> dict[str,
     """Microseconds per forward + backward pass of one ``MEASURE_WIDTH``-wide layer on a batch of
     ``MEASURE_BATCH`` rows, on each GEMM, interleaved round by round (a load change hits both); the
     median round of each. Rounds after ``budget_s`` are left out (a loaded machine)."""
+    with torch.inference_mode(False), torch.enable_grad():  # first use may be inside an agent's act()
+        return _measure(rounds, iters, budget_s)
+
+
+def _measure(rounds: int, iters: int, budget_s: float) -> dict[str, float]:
     g = torch.Generator().manual_seed(0)
     x = torch.randn(MEASURE_BATCH, MEASURE_WIDTH, generator=g, requires_grad=True)
     w = (torch.randn(MEASURE_WIDTH, MEASURE_WIDTH, generator=g) * 0.05).requires_grad_()
