@@ -99,6 +99,7 @@ from .mit import (
 )
 from .motor_map import BusConfig, JointMotor, MapValidation, MotorMap
 from .sync import LockStep
+from .udp import open_bus
 
 if TYPE_CHECKING:
     from tether.robots import Robot
@@ -139,8 +140,8 @@ class CanStartupError(CanBackendError):
 
 
 def default_bus_factory(bus: BusConfig) -> can.BusABC:
-    """``can.Bus(**bus.bus_kwargs())``."""
-    return can.Bus(**bus.bus_kwargs())
+    """``can.Bus(**bus.bus_kwargs())`` (``udp_multicast`` kept on this host: :func:`.udp.open_bus`)."""
+    return open_bus(bus)
 
 
 @dataclass
@@ -981,6 +982,12 @@ class CanBackend(Backend):
         out = list(self._events)
         self._events.clear()
         return out
+
+    def report_fault(self, reason: str, motor: str | None = None) -> None:
+        """A fault seen off the bus (a HIL harness: the simulated motors' process ended), raised from the
+        next write() as the bus's own faults are. Safe from another thread (deque and list appends)."""
+        self._faults.append({"tick": self._current_tick, "motor": motor, "reason": reason})
+        self._queue_fault(reason, motor)
 
     @property
     def faults(self) -> list[dict[str, Any]]:
