@@ -146,26 +146,24 @@ def assess(summary: RunSummary, rate_hz: float, *, share: float = DEFAULT_SHARE,
                      costliest_stage=costliest, max_rate_hz=best, wall_s=summary.wall_s)
 
 
-def preflight(robot: Robot, policy: str | Policy, rate_hz: float, *, safety_config: Any = None, seed: int = 0,
+def preflight(robot: Robot, policy: Policy, rate_hz: float, *, safety_config: Any = None, seed: int = 0,
               physics_dt: float = 0.001, monitor: bool = True, share: float = DEFAULT_SHARE,
               seconds: float = DEFAULT_SECONDS) -> Preflight:
-    """Run ``policy`` (a spec or a Policy) on ``robot``'s twin behind its safety layer at ``rate_hz``
+    """Run ``policy`` on ``robot``'s twin behind its safety layer at ``rate_hz``
     for ``seconds`` of simulated time, nothing recorded, and :func:`assess` it. Nothing outside
     this process moves; call ``.check()`` on the result to refuse a rate the machine cannot hold."""
-    from tether.policies.builtin import make_policy
     from tether.safety import SafetyLayer
 
     from .loop import ControlLoop
     from .monitor import ViolationMonitor
     from .mujoco_backend import MujocoTwin
 
-    pol = make_policy(policy, robot, rate_hz, seed) if isinstance(policy, str) else policy
     period = 1.0 / rate_hz
     backend = MujocoTwin(robot, physics_dt=physics_dt, control_dt=period, seed=seed)
     layer = SafetyLayer(robot, safety_config, dt=period)
     mon = ViolationMonitor.for_layer(layer) if monitor else None
     # a policy's own budget is the real run's business: here every tick's time is measured
-    loop = ControlLoop(backend, pol, layer, rate_hz, monitor=mon, policy_budget_s=1e9, handle_signals=False)
+    loop = ControlLoop(backend, policy, layer, rate_hz, monitor=mon, policy_budget_s=1e9, handle_signals=False)
     summary = loop.run(duration_s=seconds)
     return assess(summary, rate_hz, share=share, candidates=candidate_rates(physics_dt),
                   write_scales_with_period=True)

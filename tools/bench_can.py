@@ -123,10 +123,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     rates = [check_rate(float(r)) for r in str(args.rates).split(",") if r.strip()]
     robot = load("panda")
     out: dict[str, Any] = {"benchmark": "can", "robot": "panda", "policy": args.policy, "seconds": args.seconds}
+    from tether.policies.builtin import make_policy
     from tether.runtime.preflight import preflight
 
     for rate in rates:
-        checked = preflight(robot, args.policy, rate)  # what `tether hil` checks before it starts
+        checked = preflight(robot, make_policy(args.policy, robot, rate, 0), rate)  # what `tether hil` checks before it starts
         r = _can_run(robot, rate, args.seconds, args.policy, two_process=True)
         r["preflight"] = checked.as_dict()
         if not args.no_baseline:

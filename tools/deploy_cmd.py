@@ -146,6 +146,10 @@ def preflight_or_refuse(robot: Robot, policy: Any, rate_hz: float, *, no_preflig
 
     if not quiet:
         info(f"pre-flight: 1 s of this run in simulated time at {rate_hz:g} Hz ...")
+    if isinstance(policy, str):
+        from tether.policies.builtin import make_policy
+
+        policy = make_policy(policy, robot, rate_hz, seed)
     result = preflight(robot, policy, rate_hz, safety_config=safety_config, seed=seed, physics_dt=physics_dt,
                        monitor=monitor, share=share)
     try:
