@@ -11,6 +11,10 @@ Built-ins (``make_policy(spec, robot, rate_hz, seed)``):
 - ``sine``: every joint sweeps a sine around home whose amplitude goes 25 % past the farther joint
   limit, at its own frequency, asking for 1.5 x v_max: velocity, position, collision, torque limits bind.
 - ``random``: seeded uniform torques within +-tau_max, a new draw every 50 ms.
+- ``excite``: identification sweeps (``tether identify``): every joint follows a seeded Fourier series
+  around home (the ``EXCITE_HARMONICS`` of ``EXCITE_BASE_HZ``) kept inside its position range
+  and below half its v_max, faded in over ``EXCITE_RAMP_S``, tracked by the M(q)-scaled PD; the
+  safety layer filters it like any policy's torque.
 
 PD gains are set as a closed-loop natural frequency, scaled by the mass matrix:
 ``tau = g(q) + M(q) (wn^2 (q_ref - q) + 2 zeta wn (dq_ref - dq))``, so the same gains give the same
@@ -45,7 +49,18 @@ SINE_OVERSHOOT = 0.25
 #: exercise the torque-rate limit
 RANDOM_HOLD_S = 0.05
 
-BUILTIN_SPECS = ("zero", "hold", "pd:<target>", "sine", "random")
+#: excite: fundamental frequency (Hz), harmonics, fade-in (s), share of the range to home's nearer
+#: limit and of v_max the sweep may use, and the largest amplitude (rad) of any joint
+EXCITE_BASE_HZ = 0.25
+#: octaves apart, each with an equal share of the speed: accelerations up to 4 Hz tell latency
+#: (a delay) from viscous friction (a velocity term), which a narrow band leaves collinear
+EXCITE_HARMONICS = (1, 2, 4, 8, 16)
+EXCITE_RAMP_S = 1.0
+EXCITE_RANGE_FRACTION = 0.5
+EXCITE_SPEED_FRACTION = 0.5
+EXCITE_MAX_AMPLITUDE_RAD = 0.6
+
+BUILTIN_SPECS = ("zero", "hold", "pd:<target>", "sine", "random", "excite")
 
 
 class PolicySpecError(TetherError, ValueError):
@@ -165,6 +180,57 @@ def _sine_pd(t, center, amplitude, omega, positions, dq, kp, kd, continuous, q_r
         out[i] = kp * e + kd * (dq_ref[i] - dq[i])
 
 
+class ExcitePolicy(Policy):
+    """Fourier-series joint sweeps for system identification; see the module doc.
+
+    Joint i follows ``home_i + e(t) sum_k a_ik sin(k w t + phi_ik)``: ``e`` a smooth fade-in from 0
+    (the arm starts at rest at home), ``a_ik`` and ``phi_ik`` seeded, scaled so that the sweep stays
+    within ``EXCITE_RANGE_FRACTION`` of the distance to home's nearer limit and its peak speed below
+    ``EXCITE_SPEED_FRACTION`` x v_max. Several harmonics per joint excite inertia, friction and
+    viscous terms at many speeds (a single sine would leave them collinear).
+    """
+
+    name = "excite"
+
+    def __init__(self, robot: Robot, seed: int = 0, natural_frequency: float = PD_NATURAL_FREQUENCY) -> None:
+        self.robot = robot
+        rng = np.random.default_rng(seed)
+        home = robot.joint_positions(robot.home)
+        lo, hi = robot.limits.q_min, robot.limits.q_max
+        room = np.where(np.isfinite(lo) & np.isfinite(hi), np.minimum(hi - home, home - lo), math.pi)
+        k = np.array(EXCITE_HARMONICS, dtype=float)
+        self.omega = 2 * math.pi * EXCITE_BASE_HZ * k  # rad/s per harmonic
+        a = rng.uniform(0.5, 1.0, (robot.nv, len(k))) / k
+        self.phase = rng.uniform(0, 2 * math.pi, a.shape)
+        reach = np.minimum(EXCITE_RANGE_FRACTION * np.maximum(room, 0.0), EXCITE_MAX_AMPLITUDE_RAD)
+        speed = EXCITE_SPEED_FRACTION * np.asarray(robot.limits.v_max, dtype=float)
+        scale = np.minimum(reach / a.sum(axis=1), speed / (a * self.omega).sum(axis=1))
+        self.amplitude = a * scale[:, None]
+        self.center = home
+        self.kp = natural_frequency**2
+        self.kd = 2.0 * natural_frequency
+        self._err = _angle_error(robot)
+        self._zero = np.zeros(robot.nv)
+
+    def reference(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(positions, velocities, accelerations) of the sweep at time t (s)."""
+        x = min(max(t / EXCITE_RAMP_S, 0.0), 1.0)
+        e, de = x * x * (3 - 2 * x), (6 * x * (1 - x) / EXCITE_RAMP_S if x < 1 else 0.0)  # smoothstep fade-in
+        dde = (6 - 12 * x) / EXCITE_RAMP_S**2 if x < 1 else 0.0
+        ph = self.omega * t + self.phase
+        s = (self.amplitude * np.sin(ph)).sum(axis=1)
+        ds = (self.amplitude * self.omega * np.cos(ph)).sum(axis=1)
+        dds = -(self.amplitude * self.omega**2 * np.sin(ph)).sum(axis=1)
+        return self.center + e * s, de * s + e * ds, dde * s + 2 * de * ds + e * dds
+
+    def act(self, obs: Observation) -> np.ndarray:
+        r = self.robot
+        q_ref, dq_ref, ddq_ref = self.reference(float(obs.time))
+        qdd = ddq_ref + self.kp * self._err(q_ref, r.joint_positions(obs.q)) + self.kd * (dq_ref - obs.dq)
+        # M(q) qdd_des + C(q, dq) dq + g(q) of the nominal model (the sweep's own feed-forward)
+        return r.inverse_dynamics(obs.q, obs.dq, qdd)
+
+
 class RandomPolicy(Policy):
     """Seeded uniform torques in [-tau_max, tau_max], a new draw every ``hold_s`` seconds."""
 
@@ -230,6 +296,8 @@ def make_policy(spec: str, robot: Robot, rate_hz: float, seed: int = 0) -> Polic
         return SinePolicy(robot)
     if spec == "random":
         return RandomPolicy(robot, rate_hz, seed)
+    if spec == "excite":
+        return ExcitePolicy(robot, seed)
     if spec and Path(spec).is_dir():
         return _artifact_policy(Path(spec), robot, rate_hz, seed)
     hint = " (pd needs a target: pd:home, pd:neutral or joint positions)" if spec == "pd" else ""

@@ -186,6 +186,74 @@ class DomainRandomization:
                        dq_noise_std=(0.0, 0.02), tau_noise_std=(0.0, 0.1), latency_ticks=(0, 1))
         raise TaskError(f"unknown randomization preset {name!r}; choose off, light or full")
 
+    @classmethod
+    def parse(cls, spec: str) -> DomainRandomization | None:
+        """A preset name, a TOML file (``[randomize]`` table, or top-level keys) or ``key=lo:hi,...``.
+
+        Values are ``lo:hi`` ranges or one number (a fixed value); keys are this class's fields.
+        TaskError names an unknown key, a range with min > max or a non-finite bound.
+        """
+        text = str(spec).strip()
+        if text in ("off", "light", "full"):
+            return cls.preset(text)
+        if text.endswith(".toml"):
+            return cls.from_toml(text)
+        if "=" not in text:
+            raise TaskError(f"unknown randomization {text!r}: a preset (off, light, full), a TOML file or "
+                            "key=lo:hi,... (keys: " + ", ".join(cls.keys()) + ")")
+        ranges: dict[str, tuple[float, float]] = {}
+        for item in filter(None, (part.strip() for part in text.split(","))):
+            key, sep, value = item.partition("=")
+            key = key.strip()
+            if not sep:
+                raise TaskError(f"randomization {item!r}: expected key=lo:hi")
+            lo_s, _, hi_s = value.partition(":")
+            try:
+                lo = float(lo_s)
+                hi = float(hi_s) if hi_s else lo
+            except ValueError:
+                raise TaskError(f"randomization {key}: {value!r} is not a number or a range lo:hi") from None
+            ranges[key] = (lo, hi)
+        return cls.from_ranges(ranges)
+
+    @classmethod
+    def from_toml(cls, path: str) -> DomainRandomization:
+        """The ``[randomize]`` table (or the file's top-level keys): ``key = [lo, hi]`` or ``key = value``."""
+        import tomllib
+        from pathlib import Path
+
+        file = Path(path)
+        if not file.is_file():
+            raise TaskError(f"randomization file {path!r}: no such file")
+        try:
+            doc = tomllib.loads(file.read_text())
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+            raise TaskError(f"randomization file {path!r}: not TOML ({exc})") from None
+        table = doc.get("randomize", doc)
+        if not isinstance(table, Mapping):
+            raise TaskError(f"randomization file {path!r}: [randomize] must be a table")
+        ranges: dict[str, Any] = {}
+        for key, value in table.items():
+            ok = isinstance(value, int | float) and not isinstance(value, bool)
+            ranges[key] = (value, value) if ok else tuple(value) if isinstance(value, list) else value
+        return cls.from_ranges(ranges)
+
+    @classmethod
+    def from_ranges(cls, ranges: Mapping[str, Any]) -> DomainRandomization:
+        """From ``{key: (lo, hi)}``; TaskError on an unknown key (naming the known ones)."""
+        unknown = sorted(set(ranges) - set(cls.keys()))
+        if unknown:
+            raise TaskError(f"unknown randomization key {unknown[0]!r}; known: {', '.join(cls.keys())}")
+        for key, rng in ranges.items():
+            if isinstance(rng, tuple) and len(rng) == 2 and all(isinstance(x, int | float) for x in rng):
+                if math.isfinite(rng[0]) and math.isfinite(rng[1]) and rng[0] > rng[1]:
+                    raise TaskError(f"randomization {key}: min {rng[0]:g} > max {rng[1]:g}")
+        return cls(**dict(ranges))
+
+    @classmethod
+    def keys(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(cls))
+
     @property
     def nominal(self) -> bool:
         """True when every draw is the nominal twin."""

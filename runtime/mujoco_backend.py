@@ -90,6 +90,13 @@ class Perturbations:
             ctrlrange (its physical torque limit).
         latency_ticks: the torque applied at tick k is the one written at tick k - latency_ticks (a
             FIFO; the first command fills it). Brakes are not delayed.
+    Sim-to-real additions (all nominal by default):
+        payload_com_m: the payload's centre of mass in the end-effector frame (m), from the EE site.
+        armature_scale: every joint's reflected rotor inertia (MuJoCo armature) x this (> 0).
+        torque_offset_nm: a constant actuator torque bias (Nm) added on every joint after the
+            safety layer (a miscalibrated torque sensor or current offset); may be negative.
+        period_jitter: each control period lasts (1 + u) periods, u uniform in +-period_jitter,
+            rounded to whole physics steps (a controller whose period is not exact).
     """
 
     mass_scale: float = 1.0
@@ -101,13 +108,28 @@ class Perturbations:
     dq_noise_std: float = 0.0
     tau_noise_std: float = 0.0
     latency_ticks: int = 0
+    payload_com_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    armature_scale: float = 1.0
+    torque_offset_nm: float = 0.0
+    period_jitter: float = 0.0
 
     def __post_init__(self) -> None:
+        com = self.payload_com_m
+        if not (isinstance(com, list | tuple | np.ndarray) and len(com) == 3
+                and all(isinstance(c, int | float) and not isinstance(c, bool) and math.isfinite(c) for c in com)):
+            raise BackendConfigError(f"perturbation payload_com_m must be 3 finite numbers (m), got {com!r}")
+        object.__setattr__(self, "payload_com_m", tuple(float(c) for c in com))
         for name, value in asdict(self).items():
+            if name == "payload_com_m":
+                continue
             if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
                 raise BackendConfigError(f"perturbation {name} must be a finite number, got {value!r}")
-            if value < 0:
+            if value < 0 and name != "torque_offset_nm":
                 raise BackendConfigError(f"perturbation {name} must be >= 0, got {value!r}")
+        if self.armature_scale <= 0:
+            raise BackendConfigError(f"perturbation armature_scale must be > 0, got {self.armature_scale!r}")
+        if self.period_jitter >= 1:
+            raise BackendConfigError(f"perturbation period_jitter must be < 1 (a fraction), got {self.period_jitter!r}")
         if self.mass_scale <= 0:
             raise BackendConfigError(f"perturbation mass_scale must be > 0, got {self.mass_scale!r}")
         if not isinstance(self.latency_ticks, int):
@@ -120,10 +142,10 @@ class Perturbations:
     def any(self) -> bool:
         return self != Perturbations()
 
-    def as_dict(self) -> dict[str, float]:
+    def as_dict(self) -> dict[str, Any]:
         """Only the fields that differ from nominal."""
         nominal = asdict(Perturbations())
-        return {k: v for k, v in asdict(self).items() if v != nominal[k]}
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items() if v != nominal[k]}
 
 
 def _as_slice(index: np.ndarray) -> slice | np.ndarray:
@@ -249,19 +271,23 @@ class MujocoTwin(Backend):
                 self._fifo.extend(tau.copy() for _ in range(p.latency_ticks))
             self._fifo.append(tau.copy())
             applied = self._fifo.popleft()
-        if p.tau_noise_std:
-            applied = np.clip(applied + self._rng.normal(0.0, p.tau_noise_std, applied.shape),
-                              self._ctrl_lo, self._ctrl_hi)
+        if p.tau_noise_std or p.torque_offset_nm:
+            noise = self._rng.normal(0.0, p.tau_noise_std, applied.shape) if p.tau_noise_std else 0.0
+            applied = np.clip(applied + noise + p.torque_offset_nm, self._ctrl_lo, self._ctrl_hi)
         if bool(brake) != self.brake_engaged:
             self._set_brake(bool(brake))
         self.applied_torque = np.array(applied)
         m, d = self.model, self.data
         self._ctrl_view[:] = applied
         cb = self.on_substep
+        substeps = self.substeps
+        if p.period_jitter:
+            j = p.period_jitter * substeps
+            substeps = max(1, round(substeps + self._rng.uniform(-j, j)))
         if cb is None:
-            mujoco.mj_step(m, d, nstep=self.substeps)
+            mujoco.mj_step(m, d, nstep=substeps)
         else:
-            for _ in range(self.substeps):
+            for _ in range(substeps):
                 mujoco.mj_step(m, d)
                 cb(self.twin)
 
@@ -324,18 +350,25 @@ class MujocoTwin(Backend):
             m.body_mass[1:] *= p.mass_scale  # body 0 is the world
             m.body_inertia[1:] *= p.mass_scale
         if p.payload_kg > 0:
-            self._add_payload(p.payload_kg)
+            self._add_payload(p.payload_kg, np.array(p.payload_com_m))
+        m.dof_armature[self._dof] *= p.armature_scale
         m.dof_damping[self._dof] *= p.damping_scale
         m.dof_frictionloss[self._dof] = m.dof_frictionloss[self._dof] * p.friction_scale + p.extra_friction_nm
-        if p.mass_scale != 1.0 or p.payload_kg > 0:
+        if p.mass_scale != 1.0 or p.payload_kg > 0 or p.armature_scale != 1.0:
             mujoco.mj_setConst(m, self.data)  # derived quantities (subtree masses, ...) from the new masses
         mujoco.mj_forward(m, self.data)
 
-    def _add_payload(self, mass: float) -> None:
-        """Merge a solid sphere of ``mass`` at the EE site into the site's body (mass, COM, inertia)."""
+    def _add_payload(self, mass: float, com_in_ee: np.ndarray | None = None) -> None:
+        """Merge a solid sphere of ``mass`` at the EE site (offset by ``com_in_ee``, m, EE frame) into
+        the site's body (mass, COM, inertia)."""
         m = self.model
-        b = int(m.site_bodyid[self.twin.ee_site])
-        r = m.site_pos[self.twin.ee_site].copy()  # site position in the body frame
+        site = self.twin.ee_site
+        b = int(m.site_bodyid[site])
+        r = m.site_pos[site].copy()  # site position in the body frame
+        if com_in_ee is not None and com_in_ee.any():
+            Rs = np.zeros(9)
+            mujoco.mju_quat2Mat(Rs, m.site_quat[site])
+            r = r + Rs.reshape(3, 3) @ com_in_ee
         mb, cb = float(m.body_mass[b]), m.body_ipos[b].copy()
         R = np.zeros(9)
         mujoco.mju_quat2Mat(R, m.body_iquat[b])

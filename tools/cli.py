@@ -28,6 +28,7 @@ COMMAND_MODULES = (
     "tether.tools.train_cmd",
     "tether.tools.sweep_cmd",
     "tether.tools.hil_cmd",
+    "tether.tools.identify_cmd",
     "tether.tools.safety_cmd",
     "tether.tools.export_cmd",
     "tether.tools.warmup_cmd",

@@ -72,6 +72,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                                         "in a row stop the robot (default: half the period)")
     p.add_argument("--stop-timeout", default="5", metavar="S", help="after Ctrl-C, tick at most this long for "
                                                                     "the stop to reach rest (default 5)")
+    p.add_argument("--twin-config", metavar="TOML", help="the twin's joint dynamics, payload and latency "
+                                                        "(a file `tether identify` writes)")
     c = p.add_argument_group("CAN backend (--backend can)")
     from tether.tools.hil_cmd import add_bus_arguments
 
@@ -199,6 +201,17 @@ def default_log_path(robot: str, policy_spec: str, root: Path = Path("runs")) ->
     return path
 
 
+def twin_config_arg(path: str | None, robot: Robot) -> Any:
+    """--twin-config as a TwinConfig checked against ``robot`` (None: the robot's own twin)."""
+    if path is None:
+        return None
+    from tether.runtime.twin_config import TwinConfig
+
+    cfg = TwinConfig.load(path)  # TwinConfigError (a TetherError): one line, exit 2
+    cfg.check_robot(robot)
+    return cfg
+
+
 def perturbations_from_args(args: argparse.Namespace) -> Perturbations:
     from tether.runtime.mujoco_backend import MAX_LATENCY_TICKS, Perturbations
 
@@ -222,7 +235,7 @@ def make_loop(robot: Robot, policy_spec: str, rate_hz: float, *, realtime: bool 
               perturbations: Perturbations | None = None, monitor: bool = True, spawn: bool = False,
               connect_url: str | None = None, policy_budget_s: float | None = None, stop_timeout_s: float = 5.0,
               progress: Any = None, run_info: dict[str, Any] | None = None, cpu_latency_us: int | None = 0,
-              log_robot: bool = True) -> tuple[ControlLoop, Recorder | None]:
+              log_robot: bool = True, twin_config: Any = None) -> tuple[ControlLoop, Recorder | None]:
     """The loop of one deploy on the MuJoCo twin (also used by `tether bench loop`)."""
     from tether.policies.builtin import make_policy
     from tether.runtime.loop import ControlLoop, RealTimeClock, SimulatedClock, make_recorder_stages
@@ -233,7 +246,12 @@ def make_loop(robot: Robot, policy_spec: str, rate_hz: float, *, realtime: bool 
 
     policy = make_policy(policy_spec, robot, rate_hz, seed)
     period = 1.0 / rate_hz
-    backend = MujocoTwin(robot, physics_dt=physics_dt, control_dt=period, perturbations=perturbations, seed=seed)
+    twin_kwargs: dict[str, Any] = {}
+    if twin_config is not None:  # the identified twin: its joints, payload and latency
+        perturbations = twin_config.perturbations(rate_hz, perturbations)
+        twin_kwargs = twin_config.twin_kwargs(robot)
+    backend = MujocoTwin(robot, physics_dt=physics_dt, control_dt=period, perturbations=perturbations, seed=seed,
+                         **twin_kwargs)
     layer = SafetyLayer(robot, safety_config, dt=period)
     mon = ViolationMonitor.for_layer(layer) if monitor else None
     rec = None
@@ -241,6 +259,7 @@ def make_loop(robot: Robot, policy_spec: str, rate_hz: float, *, realtime: bool 
         info_dict = {"policy": policy_spec, "backend": backend.name, "clock": "realtime" if realtime else "simulated",
                      "seed": seed, "physics_dt_s": physics_dt,
                      "perturbations": backend.perturbations.as_dict(), "kind": "deploy",
+                     "twin_config": twin_config.to_dict() if twin_config is not None else None,
                      **collision_distances(layer), **(run_info or {})}
         try:
             rec = Recorder(robot, rate_hz=rate_hz, constraint_names=layer.constraint_names, path=log_path,
@@ -310,6 +329,7 @@ def run_deploy(args: argparse.Namespace) -> int:
         raise CommandError(f"--payload {perturbations.payload_kg:g} kg exceeds {robot.name}'s rated payload "
                            f"{rated_kg:g} kg (robot.payload_kg)")
     safety_config = SafetyConfig.from_toml(args.safety_config) if args.safety_config else None
+    twin_config = twin_config_arg(args.twin_config, robot)
     make_policy(args.policy, robot, rate, seed)  # checks the spec before anything is built
     if log_path is None and not args.no_log:
         log_path = check_log_path(default_log_path(robot.name, args.policy))
@@ -321,7 +341,7 @@ def run_deploy(args: argparse.Namespace) -> int:
                               safety_config=safety_config, seed=seed, physics_dt=physics_dt,
                               perturbations=perturbations, spawn=args.spawn, connect_url=args.connect,
                               policy_budget_s=budget, stop_timeout_s=stop_timeout, progress=progress,
-                              cpu_latency_us=cpu_latency)
+                              cpu_latency_us=cpu_latency, twin_config=twin_config)
         if not args.json:
             where = f" -> {log_path}" if log_path else ""
             info(f"deploy: {robot.name}, policy {args.policy}, {rate:g} Hz, {duration:g} s on the MuJoCo twin "
@@ -377,6 +397,8 @@ def run_deploy_can(args: argparse.Namespace) -> int:
     if args.motors is None:
         raise CommandError("--backend can needs --motors MAP.toml (or the name of a shipped map, e.g. --motors panda)")
     used = [f"--{f.replace('_', '-')}" for f in PERTURBATION_FLAGS if getattr(args, f) is not None]
+    if args.twin_config is not None:
+        used.append("--twin-config")
     if used:
         raise CommandError(f"{', '.join(used)}: perturbations change the MuJoCo twin; --backend can drives real motors")
     rate = checked_rate(number(args.rate, "--rate") if args.rate is not None else _default_rate(args.policy))

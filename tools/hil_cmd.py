@@ -298,6 +298,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lockstep", action="store_true", help="deterministic: simulated time, the actuators step "
                                                            "one control period per command batch (default: real time)")
     p.add_argument("--log", metavar="PATH.rrd", help="record the run")
+    p.add_argument("--twin-config", metavar="TOML", help="the simulated arm's joint dynamics, payload and latency "
+                                                        "(a file `tether identify` writes)")
     p.add_argument("--can-log", metavar="PATH.blf", help="log every CAN frame (.blf or .asc, python-can's logger)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--seed", default="0", help="seed of the policy and the faults (default 0)")
@@ -374,7 +376,16 @@ def run_hil(args: argparse.Namespace) -> int:
 
     safety_config = SafetyConfig.from_toml(args.safety_config) if args.safety_config else None
     make_policy(args.policy, robot, rate, seed)  # checks the spec before anything is built
-    sim = HilSimulator(robot, mm, rate, lockstep=args.lockstep, faults=faults, seed=seed, cpu_latency_us=cpu_latency)
+    from tether.tools.deploy_cmd import twin_config_arg
+
+    twin_config = twin_config_arg(args.twin_config, robot)
+    physics_dt = 0.001
+    twin: dict[str, Any] = {}
+    if twin_config is not None:  # the simulated motors step the twin every physics step: latency counts those
+        twin = {"perturbations": twin_config.perturbations(1.0 / physics_dt),
+                "twin_kwargs": twin_config.twin_kwargs(robot)}
+    sim = HilSimulator(robot, mm, rate, lockstep=args.lockstep, faults=faults, seed=seed, cpu_latency_us=cpu_latency,
+                       physics_dt=physics_dt, **twin)
     realtime = not args.lockstep
     sim.start()
     try:
@@ -383,7 +394,7 @@ def run_hil(args: argparse.Namespace) -> int:
             robot, mm, rate, args.policy, realtime=realtime, sim=sim, log_path=log_path, can_log=can_log,
             safety_config=safety_config, seed=seed, stale_ticks=stale, policy_budget_s=budget,
             stop_timeout_s=stop_timeout, progress=progress, cpu_latency_us=cpu_latency,
-            run_info={"hil": True, "faults": faults.as_dict(), "lockstep": args.lockstep})
+            run_info={"hil": True, "faults": faults.as_dict(), "lockstep": args.lockstep, "physics_dt_s": physics_dt})
         if not args.json:
             buses = ", ".join(f"{b.name} ({b.interface} {b.channel}, {backend.bus_loads[b.name] * 100:.0f} %)"
                               for b in mm.buses.values())

@@ -56,7 +56,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--updates-per-step", default="1", metavar="K", help="gradient steps per env step (default 1)")
     p.add_argument("--intervention-penalty", default="0", metavar="W",
                    help="reward weight on |tau_safe - tau_cmd| / tau_max when shielded (default 0)")
-    p.add_argument("--randomize", default="off", help=f"domain randomisation: {' | '.join(RANDOMIZE)} (default off)")
+    p.add_argument("--randomize", default="off", metavar="SPEC",
+                   help=f"domain randomisation: {' | '.join(RANDOMIZE)}, key=lo:hi,... or a TOML file (default off)")
     p.add_argument("--safety-config", metavar="TOML", help="SafetyConfig file ([safety] table) for --shielded")
     p.add_argument("--keep-best", action="store_true",
                    help="the artifact in --out is the best evaluation's policy (also kept in --out/best), "
@@ -79,7 +80,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--robot", help="refuse unless the artifact is for this robot: a name, URDF path or robot TOML "
                                    "(default: the artifact's, by name)")
     e.add_argument("--rate", metavar="HZ", help="refuse unless the artifact runs at this rate (default: its own)")
-    e.add_argument("--randomize", default="off", help=f"evaluate under domain randomisation: {' | '.join(RANDOMIZE)}")
+    e.add_argument("--randomize", default="off", metavar="SPEC",
+                   help=f"evaluate under domain randomisation: {' | '.join(RANDOMIZE)}, key=lo:hi,... or a TOML file")
     e.add_argument("--json", action="store_true", help="print one JSON object")
     e.set_defaults(func=run_eval)
 
@@ -99,6 +101,16 @@ def _number(value: str | None, flag: str, *, integer: bool = False, positive: bo
 
     return number(value, flag, integer=integer, positive=positive, nonneg=nonneg, fraction=fraction,
                   maximum=maximum)
+
+
+def randomization_arg(value: str) -> Any:
+    """--randomize SPEC as a DomainRandomization (None: off), or CommandError in one line."""
+    from tether.policies.tasks import DomainRandomization, TaskError
+
+    try:
+        return DomainRandomization.parse(value)
+    except TaskError as exc:
+        raise CommandError(f"--randomize: {exc}") from None
 
 
 def _choice(value: str, flag: str, choices: tuple[str, ...]) -> str:
@@ -166,7 +178,7 @@ def build_run_config(args: argparse.Namespace) -> Any:
     ups = _number(args.updates_per_step, "--updates-per-step", positive=True)
     penalty = _number(args.intervention_penalty, "--intervention-penalty", nonneg=True)
     threads = _number(args.threads, "--threads", integer=True, positive=True, maximum=MAX_THREADS)
-    randomize = _choice(args.randomize, "--randomize", RANDOMIZE)
+    randomization = randomization_arg(args.randomize)
     if (stop_success is not None or stop_return is not None or args.keep_best) and not eval_every:
         raise CommandError("--stop-success / --stop-return / --keep-best need evaluations (--eval-every > 0)")
     if penalty and not args.shielded:
@@ -178,7 +190,7 @@ def build_run_config(args: argparse.Namespace) -> Any:
     try:
         tc = TaskConfig(task=task, action_mode=mode, control_hz=rate, episode_s=episode_s, shielded=args.shielded,
                         rewards=RewardWeights(intervention=penalty), safety=safety,
-                        randomization=DomainRandomization.preset(randomize))
+                        randomization=randomization)
     except TaskError as exc:
         raise CommandError(str(exc).replace("task control_hz", "--rate").replace("task episode_s", "--episode-s")
                            ) from None

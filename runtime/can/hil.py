@@ -285,13 +285,14 @@ class HilSimulator:
             within this (us; None: no request), as the real-time control loop does (every frame wakes
             a thread: :mod:`tether.runtime.cpu_latency`); ``cpu_latency.status`` says if it is held.
         bus_factory: BusConfig -> can.BusABC (default ``can.Bus(**bus.bus_kwargs())``).
+        twin_kwargs: ``robot.twin`` arguments of the simulated arm (armature, damping, frictionloss).
     """
 
     def __init__(self, robot: Robot, motor_map: MotorMap, rate_hz: float, *, lockstep: bool = False,
                  physics_dt: float = 0.001, faults: Faults | str | None = None, q0: np.ndarray | None = None,
                  dq0: np.ndarray | None = None, perturbations: Perturbations | None = None, seed: int = 0,
                  reply_deadline_fraction: float = 0.6, bus_factory: BusFactory | None = None,
-                 cpu_latency_us: int | None = 0) -> None:
+                 cpu_latency_us: int | None = 0, twin_kwargs: Mapping[str, Any] | None = None) -> None:
         from tether.runtime.mujoco_backend import MujocoTwin, check_physics_dt
 
         if not (isinstance(rate_hz, int | float) and math.isfinite(rate_hz) and rate_hz > 0):
@@ -313,7 +314,8 @@ class HilSimulator:
         # one MujocoTwin write per physics step (the MIT law is evaluated at every step), so a twin
         # perturbation's latency_ticks counts physics steps here
         self.twin: MujocoTwin = MujocoTwin(robot, physics_dt=physics_dt, control_dt=physics_dt,
-                                           perturbations=perturbations, seed=seed, q0=q0, dq0=dq0)
+                                           perturbations=perturbations, seed=seed, q0=q0, dq0=dq0,
+                                           **dict(twin_kwargs or {}))
         self.bus_factory: BusFactory = bus_factory or (lambda b: can.Bus(**b.bus_kwargs()))
         self.seed = int(seed)
         buses = list(motor_map.buses.values())
@@ -356,7 +358,7 @@ class HilSimulator:
         self.errors: list[str] = []
         self._wall0: float | None = None  # real time: perf_counter at simulated time 0 (the first enable)
         p = self.twin.perturbations
-        self._fast_step = not (p.tau_noise_std or p.latency_ticks)
+        self._fast_step = not (p.tau_noise_std or p.latency_ticks or p.torque_offset_nm)
         self.cpu_latency = (CpuLatencyRequest(cpu_latency_us) if cpu_latency_us is not None and not self.lockstep
                             else None)
         self._state = "created"
