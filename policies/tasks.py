@@ -161,10 +161,22 @@ class DomainRandomization:
     dq_noise_std: tuple[float, float] = (0.0, 0.0)
     tau_noise_std: tuple[float, float] = (0.0, 0.0)
     latency_ticks: tuple[int, int] = (0, 0)
+    armature_scale: tuple[float, float] = (1.0, 1.0)
+    #: each coordinate of the payload's centre of mass (m, EE frame) drawn in [lo, hi]
+    payload_com_m: tuple[float, float] = (0.0, 0.0)
+    torque_offset_nm: tuple[float, float] = (0.0, 0.0)
+    period_jitter: tuple[float, float] = (0.0, 0.0)
+    #: start-state spread (rad) added to the task's init_noise_rad
+    init_spread_rad: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
+        signed = ("payload_com_m", "torque_offset_nm")
         for f in dataclasses.fields(self):
-            setattr(self, f.name, _check_range(f.name, getattr(self, f.name)))
+            setattr(self, f.name, _check_range(f.name, getattr(self, f.name), -math.inf if f.name in signed else 0.0))
+        if self.armature_scale[0] <= 0:
+            raise TaskError("randomization armature_scale must stay > 0")
+        if self.period_jitter[1] >= 1:
+            raise TaskError("randomization period_jitter must stay < 1 (a fraction of the period)")
         if self.mass_scale[0] <= 0:
             raise TaskError("randomization mass_scale must stay > 0")
         lat = self.latency_ticks
@@ -200,7 +212,7 @@ class DomainRandomization:
             return cls.from_toml(text)
         if "=" not in text:
             raise TaskError(f"unknown randomization {text!r}: a preset (off, light, full), a TOML file or "
-                            "key=lo:hi,... (keys: " + ", ".join(cls.keys()) + ")")
+                            "key=lo:hi,... (keys: " + ", ".join(cls.field_names()) + ")")
         ranges: dict[str, tuple[float, float]] = {}
         for item in filter(None, (part.strip() for part in text.split(","))):
             key, sep, value = item.partition("=")
@@ -241,17 +253,17 @@ class DomainRandomization:
     @classmethod
     def from_ranges(cls, ranges: Mapping[str, Any]) -> DomainRandomization:
         """From ``{key: (lo, hi)}``; TaskError on an unknown key (naming the known ones)."""
-        unknown = sorted(set(ranges) - set(cls.keys()))
+        unknown = sorted(set(ranges) - set(cls.field_names()))
         if unknown:
-            raise TaskError(f"unknown randomization key {unknown[0]!r}; known: {', '.join(cls.keys())}")
+            raise TaskError(f"unknown randomization key {unknown[0]!r}; known: {', '.join(cls.field_names())}")
         for key, rng in ranges.items():
-            if isinstance(rng, tuple) and len(rng) == 2 and all(isinstance(x, int | float) for x in rng):
-                if math.isfinite(rng[0]) and math.isfinite(rng[1]) and rng[0] > rng[1]:
-                    raise TaskError(f"randomization {key}: min {rng[0]:g} > max {rng[1]:g}")
+            pair = isinstance(rng, tuple) and len(rng) == 2 and all(isinstance(x, int | float) for x in rng)
+            if pair and math.isfinite(rng[0]) and math.isfinite(rng[1]) and rng[0] > rng[1]:
+                raise TaskError(f"randomization {key}: min {rng[0]:g} > max {rng[1]:g}")
         return cls(**dict(ranges))
 
     @classmethod
-    def keys(cls) -> tuple[str, ...]:
+    def field_names(cls) -> tuple[str, ...]:
         return tuple(f.name for f in dataclasses.fields(cls))
 
     @property
@@ -261,14 +273,31 @@ class DomainRandomization:
         return fixed and not self.sample(np.random.default_rng(0)).any
 
     def sample(self, rng: np.random.Generator) -> Perturbations:
-        values: dict[str, float | int] = {}
+        values: dict[str, Any] = {}
         for f in dataclasses.fields(self):
             lo, hi = getattr(self, f.name)
+            if f.name == "init_spread_rad":
+                continue  # the episode's start, not the twin (TetherEnv.reset)
             if f.name == "latency_ticks":
                 values[f.name] = int(rng.integers(lo, hi + 1))
+            elif f.name == "payload_com_m":
+                values[f.name] = tuple(float(lo if lo == hi else rng.uniform(lo, hi)) for _ in range(3))
             else:
                 values[f.name] = float(lo if lo == hi else rng.uniform(lo, hi))
         return _perturbations()(**values)
+
+    def covers(self, p: Perturbations) -> list[str]:
+        """The keys of ``p`` outside these ranges (empty: a twin this randomisation could draw)."""
+        out = []
+        for f in dataclasses.fields(self):
+            if f.name == "init_spread_rad":
+                continue
+            lo, hi = getattr(self, f.name)
+            v = getattr(p, f.name)
+            vals = v if isinstance(v, tuple) else (v,)
+            if any(x < lo - 1e-12 or x > hi + 1e-12 for x in vals):
+                out.append(f.name)
+        return out
 
     def to_dict(self) -> dict[str, list[float]]:
         return {f.name: list(getattr(self, f.name)) for f in dataclasses.fields(self)}
@@ -317,6 +346,9 @@ class TaskConfig:
     rewards: RewardWeights = field(default_factory=RewardWeights)
     safety: dict[str, Any] = field(default_factory=dict)
     randomization: DomainRandomization | None = None
+    #: an identified twin (:class:`tether.runtime.twin_config.TwinConfig` as a dict): its joints, and its
+    #: payload and latency added to every episode's draw; None: the robot's own twin
+    twin: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.rewards, Mapping):
@@ -354,6 +386,10 @@ class TaskConfig:
             # success counts only the steps after the acquisition time: none would be left
             raise TaskError(f"task track: the episode ({self.episode_length_s:g} s) must be longer than "
                             f"track_acquire_s ({self.track_acquire_s:g} s), or no step can count toward success")
+        if self.twin is not None:
+            from tether.runtime.twin_config import TwinConfig
+
+            self.twin = TwinConfig.from_dict(self.twin, source="task twin").to_dict()
         if not isinstance(self.safety, Mapping):
             raise TaskError("task safety must be a table of SafetyConfig fields")
         self.safety = dict(self.safety)
@@ -583,8 +619,11 @@ class TetherEnv(gym.Env):
 
     def __init__(self, robot: str | Robot = "panda", task: str | None = None,
                  config: TaskConfig | Mapping[str, Any] | None = None, *, monitor_safety: bool = False,
-                 render_mode: str | None = None, **overrides: Any) -> None:
+                 render_mode: str | None = None, backend_factory: Any = None, **overrides: Any) -> None:
         super().__init__()
+        #: (q0, perturbations, seed) -> a started-able Backend with a ``.twin`` (the true state), built
+        #: per episode (e.g. simulated CAN actuators); None: the MuJoCo twin
+        self._backend_factory = backend_factory
         from .render import available_render_modes, check_render_mode
 
         self.render_mode = check_render_mode(render_mode)
@@ -607,6 +646,13 @@ class TetherEnv(gym.Env):
             robot = load(robot)
         self.robot: Robot = robot
         self.model = TaskModel(robot, cfg)
+        self._twin = None
+        self._twin_kwargs: dict[str, Any] = {}
+        if cfg.twin is not None:
+            from tether.runtime.twin_config import TwinConfig
+
+            self._twin = TwinConfig.from_dict(cfg.twin)
+            self._twin_kwargs = self._twin.twin_kwargs(robot)
         self.monitor_safety = bool(monitor_safety) and not cfg.shielded
         from tether.safety import SafetyConfig
 
@@ -644,6 +690,17 @@ class TetherEnv(gym.Env):
             self.episode = dataclasses.replace(self.episode, center=target)
         randomization = self.config.randomization
         perturbations = randomization.sample(rng) if randomization is not None else _perturbations()()
+        if self._twin is not None:  # the draw is around the identified twin
+            perturbations = dataclasses.replace(
+                perturbations, payload_kg=perturbations.payload_kg + self._twin.payload_kg,
+                payload_com_m=self._twin.payload_com_m if self._twin.payload_kg else perturbations.payload_com_m,
+                latency_ticks=perturbations.latency_ticks + self._twin.latency_at(self.config.control_hz))
+        if randomization is not None and randomization.init_spread_rad[1] > 0 and q0 is None:
+            lo, hi = randomization.init_spread_rad
+            spread = float(rng.uniform(lo, hi))
+            start = self.model._random_near(rng, self.robot.joint_positions(self.episode.q0), spread, 0.05)
+            if self.model._clear(start):
+                self.episode = dataclasses.replace(self.episode, q0=start)
         twin_seed = int(rng.integers(2**31))
         self._start_backend(self.episode.q0, perturbations, twin_seed)
         if self.config.shielded or self.monitor_safety:
@@ -770,11 +827,16 @@ class TetherEnv(gym.Env):
         from tether.runtime.mujoco_backend import MujocoTwin
 
         cfg = self.config
-        if self.backend is None or perturbations != self.perturbations:
+        if self._backend_factory is not None:
+            if self.backend is not None and self.backend.started:
+                self.backend.stop()
+            self.backend = self._backend_factory(q0, perturbations, seed)
+            self.perturbations = perturbations
+        elif self.backend is None or perturbations != self.perturbations:
             if self.backend is not None and self.backend.started:
                 self.backend.stop()
             self.backend = MujocoTwin(self.robot, physics_dt=cfg.physics_dt, control_dt=cfg.control_dt,
-                                      perturbations=perturbations, seed=seed, q0=q0)
+                                      perturbations=perturbations, seed=seed, q0=q0, **self._twin_kwargs)
             self.perturbations = perturbations
         else:
             if self.backend.started:

@@ -59,6 +59,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--randomize", default="off", metavar="SPEC",
                    help=f"domain randomisation: {' | '.join(RANDOMIZE)}, key=lo:hi,... or a TOML file (default off)")
     p.add_argument("--safety-config", metavar="TOML", help="SafetyConfig file ([safety] table) for --shielded")
+    p.add_argument("--twin-config", metavar="TOML", help="train on this twin (a file `tether identify` writes); "
+                                                        "--randomize draws around it")
     p.add_argument("--keep-best", action="store_true",
                    help="the artifact in --out is the best evaluation's policy (also kept in --out/best), "
                         "not the last one")
@@ -82,6 +84,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--rate", metavar="HZ", help="refuse unless the artifact runs at this rate (default: its own)")
     e.add_argument("--randomize", default="off", metavar="SPEC",
                    help=f"evaluate under domain randomisation: {' | '.join(RANDOMIZE)}, key=lo:hi,... or a TOML file")
+    e.add_argument("--matrix", nargs="?", const="default", metavar="SPEC",
+                   help="a transfer matrix: the episodes on the nominal twin and on each cell of a grid (default: "
+                        "mass, payload, friction, latency, q noise and the CAN path; SPEC: cells separated by ';', "
+                        "each can, nominal or key=value,...)")
+    e.add_argument("--png", metavar="PATH.png", help="--matrix: also write its heat map")
+    e.add_argument("--rrd", metavar="PATH.rrd", help="--matrix: also write it as a Rerun recording")
+    e.add_argument("--twin-config", metavar="TOML", help="evaluate on this twin (a file `tether identify` writes)")
     e.add_argument("--json", action="store_true", help="print one JSON object")
     e.set_defaults(func=run_eval)
 
@@ -111,6 +120,16 @@ def randomization_arg(value: str) -> Any:
         return DomainRandomization.parse(value)
     except TaskError as exc:
         raise CommandError(f"--randomize: {exc}") from None
+
+
+def _twin_dict(path: str | None, robot_spec_: str) -> dict[str, Any] | None:
+    """--twin-config as the TaskConfig's ``twin`` (checked against the robot), or None."""
+    if path is None:
+        return None
+    from tether.robots import load
+    from tether.tools.deploy_cmd import twin_config_arg
+
+    return twin_config_arg(path, load(robot_spec_)).to_dict()
 
 
 def _choice(value: str, flag: str, choices: tuple[str, ...]) -> str:
@@ -156,7 +175,7 @@ def _safety_fields(path: str) -> dict[str, Any]:
 
 def build_run_config(args: argparse.Namespace) -> Any:
     """The RunConfig of ``tether train``'s arguments, or CommandError naming the first bad one."""
-    from tether.policies.tasks import DomainRandomization, RewardWeights, TaskConfig, TaskError
+    from tether.policies.tasks import RewardWeights, TaskConfig, TaskError
     from tether.policies.training import RunConfig
 
     task = _choice(args.task, "--task", TASKS)
@@ -190,7 +209,7 @@ def build_run_config(args: argparse.Namespace) -> Any:
     try:
         tc = TaskConfig(task=task, action_mode=mode, control_hz=rate, episode_s=episode_s, shielded=args.shielded,
                         rewards=RewardWeights(intervention=penalty), safety=safety,
-                        randomization=randomization)
+                        randomization=randomization, twin=_twin_dict(args.twin_config, args.robot))
     except TaskError as exc:
         raise CommandError(str(exc).replace("task control_hz", "--rate").replace("task episode_s", "--episode-s")
                            ) from None
@@ -316,18 +335,77 @@ def run_train(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _outside_training(trained: Any, evaluated: Any) -> list[str]:
+    """The randomisation keys whose evaluated range leaves the trained one (``key lo:hi not in lo:hi``)."""
+    if evaluated is None:
+        return []
+    from tether.policies.tasks import DomainRandomization
+
+    base = trained if trained is not None else DomainRandomization()
+    out = []
+    for key in DomainRandomization.field_names():
+        lo, hi = getattr(evaluated, key)
+        tlo, thi = getattr(base, key)
+        if lo < tlo - 1e-12 or hi > thi + 1e-12:
+            out.append(f"{key} {lo:g}:{hi:g} (trained {tlo:g}:{thi:g})")
+    return out
+
+
+def _run_matrix(args: argparse.Namespace, art: Any, robot: Any, cfg: Any, cells: Any, episodes: int, seed: int,
+                policy_dir: Path) -> int:
+    from tether.tools.matrix import heatmap_png, matrix_recording, print_table, run_matrix
+
+    if not args.json:
+        info(f"eval --matrix: {len(cells)} cells x {episodes} episodes of {robot.name} {cfg.task} "
+             f"({art.algorithm}, {art.rate_hz:g} Hz{', shielded' if args.shielded else ''})")
+    results = run_matrix(art, robot, cfg, cells, episodes, seed, monitor_safety=not args.shielded)
+    trained = cfg.randomization
+    title = (f"{policy_dir.name}: {robot.name} {cfg.task}, {episodes} episodes per cell, seed {seed}"
+             f"{', shielded' if args.shielded else ''}")
+    if args.png:
+        heatmap_png(results, Path(args.png), title)
+    if args.rrd:
+        matrix_recording(results, Path(args.rrd), title)
+    nominal = next((c["success_rate"] for c in results if not c["perturbation"]), None)
+    worst = min(results, key=lambda c: c["success_rate"])
+    out = {"policy": str(policy_dir), "robot": robot.name, "task": cfg.task, "algorithm": art.algorithm,
+           "rate_hz": art.rate_hz, "episodes": episodes, "seed": seed, "shielded": bool(args.shielded),
+           "trained_randomization": trained.to_dict() if trained is not None else None,
+           "nominal_success_rate": nominal, "worst_cell": worst["name"], "worst_success_rate": worst["success_rate"],
+           "cells": results, "png": args.png, "rrd": args.rrd}
+    if args.json:
+        emit_json(out)
+    else:
+        print_table(results)
+        if nominal is not None:
+            print(f"worst cell: {worst['name']} ({worst['success_rate']:.2f}; nominal {nominal:.2f}, "
+                  f"{(nominal - worst['success_rate']) * 100:.0f} points lower)")
+        for flag, value in (("heat map", args.png), ("recording", args.rrd)):
+            if value:
+                print(f"{flag}: {value}")
+    return EXIT_OK
+
+
 def run_eval(args: argparse.Namespace) -> int:
     episodes = _number(args.episodes, "--episodes", integer=True, positive=True)
     seed = _number(args.seed, "--seed", integer=True, nonneg=True)
     rate = _number(args.rate, "--rate", positive=True)
-    randomize = _choice(args.randomize, "--randomize", RANDOMIZE)
+    randomization = randomization_arg(args.randomize)
+    if args.matrix is None and (args.png or args.rrd):
+        raise CommandError("--png / --rrd need --matrix")
+    if args.matrix is not None and randomization is not None:
+        raise CommandError("--matrix and --randomize: the matrix's cells are the twins it evaluates on")
+    for flag, value, suffix in (("--png", args.png, ".png"), ("--rrd", args.rrd, ".rrd")):
+        path = Path(value) if value is not None else None
+        if path is not None and (path.suffix != suffix or not path.parent.is_dir() or path.is_dir()):
+            raise CommandError(f"{flag} {value!r}: expected a {suffix} file in an existing directory")
     policy_dir = Path(args.policy)
     if not policy_dir.is_dir():
         raise CommandError(f"--policy {args.policy!r} is not a directory")
     from tether.policies.artifact import load_artifact
     from tether.policies.deploy import check_against_robot, task_config_of
     from tether.policies.evaluation import evaluate_policy
-    from tether.policies.tasks import DomainRandomization, TetherEnv
+    from tether.policies.tasks import TaskModel, TetherEnv
     from tether.robots import load
 
     # the artifact's own claims first (corrupted files, unknown robot), then this machine's robot
@@ -347,13 +425,31 @@ def run_eval(args: argparse.Namespace) -> int:
     art = load_artifact(policy_dir, expect_robot=robot.name, expect_urdf_sha256=robot.urdf_sha256,
                         expect_joint_names=robot.joint_names, expect_rate_hz=rate)
     cfg = task_config_of(art)
-    cfg = cfg.replace(shielded=bool(args.shielded), randomization=DomainRandomization.preset(randomize))
-    env = TetherEnv(robot, config=cfg, monitor_safety=not args.shielded)
-    check_against_robot(art, env.model)
+    trained = cfg.randomization
+    from tether.tools.deploy_cmd import twin_config_arg
+
+    twin_config = twin_config_arg(args.twin_config, robot)
+    if twin_config is not None:
+        cfg = cfg.replace(twin=twin_config.to_dict())
+    if args.matrix is not None:
+        from tether.tools.matrix import parse_cells
+
+        cells = parse_cells(args.matrix, robot)
+    cfg = cfg.replace(shielded=bool(args.shielded))
+    check_against_robot(art, TaskModel(robot, cfg))
+    if args.matrix is not None:
+        return _run_matrix(args, art, robot, cfg, cells, episodes, seed, policy_dir)
+    outside = _outside_training(trained, randomization)
+    if outside and not args.json:
+        info(f"eval: outside what the policy was trained with: {', '.join(outside)}")
+    env = TetherEnv(robot, config=cfg.replace(randomization=randomization), monitor_safety=not args.shielded)
     result = evaluate_policy(env, art.act, episodes, seed)
     env.close()
     result.update(policy=str(policy_dir), robot=robot.name, task=cfg.task, algorithm=art.algorithm,
-                  action_mode=cfg.action_mode, rate_hz=art.rate_hz, randomize=randomize, seed=seed)
+                  action_mode=cfg.action_mode, rate_hz=art.rate_hz, randomize=args.randomize, seed=seed,
+                  randomization=randomization.to_dict() if randomization is not None else None,
+                  trained_randomization=trained.to_dict() if trained is not None else None,
+                  outside_training=outside)
     if args.json:
         emit_json(result)
     else:
@@ -361,6 +457,8 @@ def run_eval(args: argparse.Namespace) -> int:
         how = "applied" if args.shielded else "would-be (layer watching)"
         print(f"{episodes} episodes of {robot.name} {cfg.task} ({art.algorithm}, {cfg.action_mode}, "
               f"{art.rate_hz:g} Hz{', shielded' if args.shielded else ''}) in {result['wall_s']:.1f} s")
+        if outside:
+            print(f"outside training: {'; '.join(outside)}")
         print(f"success rate {result['success_rate']:.2f}, mean return {result['mean_return']:.1f} "
               f"(std {result['std_return']:.1f}), final distance {result['mean_final_distance_m'] * 100:.1f} cm")
         print(f"safety: {inter:.2f} {how} interventions per episode, {result['stops_per_episode']:.2f} stops per "
