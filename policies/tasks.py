@@ -832,15 +832,16 @@ class TetherEnv(gym.Env):
                 self.backend.stop()
             self.backend = self._backend_factory(q0, perturbations, seed)
             self.perturbations = perturbations
-        elif self.backend is None or perturbations != self.perturbations:
-            if self.backend is not None and self.backend.started:
-                self.backend.stop()
+        elif self.backend is None:
             self.backend = MujocoTwin(self.robot, physics_dt=cfg.physics_dt, control_dt=cfg.control_dt,
                                       perturbations=perturbations, seed=seed, q0=q0, **self._twin_kwargs)
             self.perturbations = perturbations
         else:
             if self.backend.started:
                 self.backend.stop()
+            if perturbations != self.perturbations:  # a new draw: the same compiled twin, re-perturbed
+                self.backend.set_perturbations(perturbations)
+                self.perturbations = perturbations
             self.backend.q0 = np.array(q0, dtype=float)
             self.backend.seed = seed
         self.backend.start()

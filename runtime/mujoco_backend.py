@@ -148,6 +148,11 @@ class Perturbations:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items() if v != nominal[k]}
 
 
+#: the model arrays the dynamics perturbations change (restored by MujocoTwin.set_perturbations)
+_PERTURBED_FIELDS = ("body_mass", "body_inertia", "body_ipos", "body_iquat", "dof_damping", "dof_frictionloss",
+                     "dof_armature", "dof_solref", "dof_solimp")
+
+
 def _as_slice(index: np.ndarray) -> slice | np.ndarray:
     """``index`` as a basic slice when it is a contiguous ascending run, else itself."""
     idx = np.asarray(index)
@@ -193,8 +198,10 @@ class MujocoTwin(Backend):
         self._qpos_view, self._qvel_view, self._qfrc_view = d.qpos, d.qvel, d.qfrc_actuator
         self._ctrl_view = d.ctrl
         self._qpos_at, self._dof_at = _as_slice(self._qpos), _as_slice(self._dof)
-        self._apply_dynamics_perturbations()
         m = self.model
+        # the compiled model's own values: set_perturbations starts from them (no recompile)
+        self._unperturbed = {k: getattr(m, k).copy() for k in _PERTURBED_FIELDS}
+        self._apply_dynamics_perturbations()
         self._nominal = (m.dof_damping.copy(), m.dof_frictionloss.copy(), m.dof_solref.copy(), m.dof_solimp.copy())
         tau_lim = np.abs(m.actuator_ctrlrange).max(axis=1)  # actuator i drives joint i (robots/twin.py)
         self._ctrl_lo, self._ctrl_hi = m.actuator_ctrlrange[:, 0].copy(), m.actuator_ctrlrange[:, 1].copy()
@@ -328,6 +335,20 @@ class MujocoTwin(Backend):
     def started(self) -> bool:
         return self._state == "started"
 
+    def set_perturbations(self, perturbations: Perturbations) -> None:
+        """Another twin of the same robot without compiling it again (a new episode's draw): the
+        model's masses, inertias and joint parameters are reset to the compiled ones, then perturbed.
+        Call it stopped (between runs); ``start`` then puts the twin at ``q0``."""
+        if self._state == "started":
+            raise BackendStateError("MujocoTwin.set_perturbations: stop the twin first")
+        m = self.model
+        self._set_brake(False)
+        for k, v in self._unperturbed.items():
+            getattr(m, k)[:] = v
+        self.perturbations = perturbations
+        self._apply_dynamics_perturbations(recompute=True)
+        self._nominal = (m.dof_damping.copy(), m.dof_frictionloss.copy(), m.dof_solref.copy(), m.dof_solimp.copy())
+
     # ------------------------------------------------------------------ model changes
     def _set_brake(self, on: bool) -> None:
         m, dof = self.model, self._dof
@@ -344,7 +365,7 @@ class MujocoTwin(Backend):
             m.dof_solimp[:] = solimp
         self.brake_engaged = on
 
-    def _apply_dynamics_perturbations(self) -> None:
+    def _apply_dynamics_perturbations(self, recompute: bool = False) -> None:
         p, m = self.perturbations, self.model
         if p.mass_scale != 1.0:
             m.body_mass[1:] *= p.mass_scale  # body 0 is the world
@@ -354,7 +375,7 @@ class MujocoTwin(Backend):
         m.dof_armature[self._dof] *= p.armature_scale
         m.dof_damping[self._dof] *= p.damping_scale
         m.dof_frictionloss[self._dof] = m.dof_frictionloss[self._dof] * p.friction_scale + p.extra_friction_nm
-        if p.mass_scale != 1.0 or p.payload_kg > 0 or p.armature_scale != 1.0:
+        if recompute or p.mass_scale != 1.0 or p.payload_kg > 0 or p.armature_scale != 1.0:
             mujoco.mj_setConst(m, self.data)  # derived quantities (subtree masses, ...) from the new masses
         mujoco.mj_forward(m, self.data)
 

@@ -150,3 +150,26 @@ def test_a_nominal_and_a_randomised_pair_side_by_side(tmp_path: Path) -> None:
                             "mass_scale=0.5:1.0", "--json")
     assert code == 0, err
     assert json.loads(out)["outside_training"] == ["mass_scale 0.5:1 (trained 0.8:1.2)"]
+
+
+def test_a_reperturbed_twin_is_the_freshly_built_one() -> None:
+    """Episodes re-perturb one compiled twin (no recompile per draw): the same steps as a new twin's."""
+    from tether.robots import load
+
+    robot = load("panda")
+    draws = [Perturbations(mass_scale=1.2, payload_kg=2.0, payload_com_m=(0.01, 0.0, 0.02), armature_scale=0.8,
+                           damping_scale=2.0, extra_friction_nm=0.3),
+             Perturbations(), Perturbations(mass_scale=0.8, friction_scale=0.5, extra_friction_nm=0.1)]
+    reused = MujocoTwin(robot, control_dt=0.01, perturbations=draws[-1])
+    tau = robot.gravity(robot.home) + 1.0
+    for p in draws:
+        fresh = MujocoTwin(robot, control_dt=0.01, perturbations=p)
+        reused.set_perturbations(p)
+        runs = []
+        for twin in (fresh, reused):
+            twin.start()
+            for _ in range(30):
+                twin.write(tau)
+            runs.append(twin.read().q.copy())
+            twin.stop()
+        assert np.array_equal(runs[0], runs[1]), p

@@ -23,6 +23,7 @@ BENCHMARKS = {
     "train": "TD3/SAC update throughput and learning against Stable-Baselines3",
     "can": "CAN cycle (send all, collect all) on the virtual bus at 500 Hz and 1 kHz",
     "sweep": "an N-run training sweep serially and on a local Ray instance with 1 and 2 workers",
+    "randomize": "training steps/s with domain randomisation against nominal training, interleaved",
 }
 
 
