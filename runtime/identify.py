@@ -50,6 +50,8 @@ __all__ = ["IdentificationError", "Identification", "Run", "identify", "load_run
 MIN_SPEED_RAD_S = 0.05
 CUTOFF_HZ = 20.0
 MAX_LATENCY_TICKS = 5
+#: a fitted payload lighter than this (kg) is none (its centre of mass is not reported)
+NO_PAYLOAD_KG = 0.01
 
 
 class IdentificationError(TetherError, ValueError):
@@ -301,7 +303,10 @@ def identify(robot: Robot, runs: Sequence[Run], *, max_latency: int = MAX_LATENC
     s2 = float(sol.fun @ sol.fun) / dof
     cov = s2 * np.linalg.pinv(J.T @ J)
     std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-    return Identification(robot=robot.name, rate_hz=runs[0].rate_hz, latency_ticks=latency, p=sol.x.copy(), std=std,
+    p = sol.x.copy()
+    if p[0] < NO_PAYLOAD_KG:  # no payload: its centre of mass means nothing
+        p[1:4], std[1:4] = 0.0, np.nan
+    return Identification(robot=robot.name, rate_hz=runs[0].rate_hz, latency_ticks=latency, p=p, std=std,
                           rms_residual_nm=rms, residual_by_latency=by_latency, joint_names=list(robot.joint_names),
                           rows=len(eq.b))
 

@@ -23,6 +23,7 @@ from tether.runtime.twin_config import TwinConfig
 from tether.tools.cli import main
 
 PANDA_JOINTS = [f"panda_joint{i}" for i in range(1, 8)]
+PRETRAINED = Path(__file__).resolve().parents[1] / "policies" / "pretrained" / "panda-reach"
 
 
 def tether(*argv: str) -> tuple[int, str, str]:
@@ -85,6 +86,11 @@ def test_identify_recovers_a_hidden_twin_and_replays_a_held_out_run(tmp_path: Pa
     code, _, err = tether("deploy", "--robot", "panda", "--policy", "hold", "--duration", "0.2", "--twin-config",
                           str(out), "--no-log", "--json")
     assert code == 0, err
+    if command == "deploy":  # and the policy evaluation on it
+        code, stdout, err = tether("eval", "--policy", str(PRETRAINED), "--episodes", "1", "--twin-config", str(out),
+                                   "--json")
+        assert code == 0, err
+        assert json.loads(stdout)["episodes"] == 1
 
 
 def _torqueless_recording(path: Path, robot: str = "panda") -> None:

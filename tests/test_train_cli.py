@@ -56,7 +56,7 @@ def _one_line_error(capsys, command: str) -> str:
     (["--rate", "300"], "does not divide"),
     (["--stop-success", "1.5"], "--stop-success must be in (0, 1]"),
     (["--hidden", "64,x"], "--hidden '64,x'"),
-    (["--randomize", "wild"], "--randomize 'wild' is not known"),
+    (["--randomize", "wild"], "--randomize: unknown randomization 'wild'"),
     (["--resume"], "holds no run to resume"),
     (["--device", "tpu"], "--device 'tpu' is not known"),
     (["--intervention-penalty", "0.1"], "--intervention-penalty needs --shielded"),

@@ -89,11 +89,11 @@ def run_identify(args: argparse.Namespace) -> int:
           f"{result.latency_ticks} ticks")
     com = ", ".join(f"{c:.4f}" for c in par["payload_com"]["value"])
     print(f"payload {par['payload_kg']['value']:.3f} +- {par['payload_kg']['std']:.3f} kg at [{com}] m (EE frame)")
-    print(f"{'joint':<16}{'armature kg m^2':>18}{'damping Nm s/rad':>20}{'Coulomb Nm':>16}")
+    print(f"{'joint':<16}{'armature kg m^2':>22}{'damping Nm s/rad':>22}{'Coulomb Nm':>22}")
     for j in robot.joint_names:
         cells = [f"{par[k][j]['value']:.4f} +- {par[k][j]['std']:.4f}" for k in ("armature", "damping",
                                                                                  "friction_coulomb")]
-        print(f"{j:<16}{cells[0]:>18}{cells[1]:>20}{cells[2]:>16}")
+        print(f"{j:<16}{cells[0]:>22}{cells[1]:>22}{cells[2]:>22}")
     if "replay" in summary:
         rp = summary["replay"]
         print(f"replay of {rp['recording']}: nominal twin {rp['nominal_rms_rad'] * 1e3:.3f} mrad rms, identified "

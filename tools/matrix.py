@@ -97,7 +97,8 @@ class _HilEpisode:
     """One episode's backend for the ``can`` cell: simulated MIT actuators (lock-step) answering the
     CAN backend on fresh ``virtual`` buses; ``twin`` is their arm's true state (the env's reward)."""
 
-    def __init__(self, robot: Robot, rate_hz: float, q0: np.ndarray, seed: int, physics_dt: float) -> None:
+    def __init__(self, robot: Robot, rate_hz: float, q0: np.ndarray, seed: int, physics_dt: float,
+                 perturbations: Any = None, twin_kwargs: dict[str, Any] | None = None) -> None:
         from tether.runtime.can import MotorMap
         from tether.runtime.can.backend import CanBackend
         from tether.runtime.can.hil import HilSimulator, override_buses
@@ -105,7 +106,11 @@ class _HilEpisode:
         mm = MotorMap.shipped(robot.name)
         run = uuid.uuid4().hex[:10]
         mm = override_buses(mm, "virtual", {n: f"matrix-{n}-{run}" for n in mm.buses})
-        self.sim = HilSimulator(robot, mm, rate_hz, lockstep=True, q0=q0, seed=seed, physics_dt=physics_dt)
+        if perturbations is not None and perturbations.latency_ticks:  # the motors count physics steps
+            substeps = round(1.0 / (rate_hz * physics_dt))
+            perturbations = dataclasses.replace(perturbations, latency_ticks=perturbations.latency_ticks * substeps)
+        self.sim = HilSimulator(robot, mm, rate_hz, lockstep=True, q0=q0, seed=seed, physics_dt=physics_dt,
+                                perturbations=perturbations, twin_kwargs=twin_kwargs)
         self.can = CanBackend(robot, mm, rate_hz, sync=self.sim.sync)
         self.robot = robot
         self.twin = self.sim.twin.twin
@@ -156,7 +161,11 @@ def run_matrix(artifact: Any, robot: Robot, cfg: Any, cells: list[Cell], episode
                 MotorMap.shipped(robot.name)
             except FileNotFoundError as exc:
                 raise CommandError(f"--matrix can: {exc}") from None
-            kwargs["backend_factory"] = (lambda q0, _p, s: _HilEpisode(robot, cfg.control_hz, q0, s, cfg.physics_dt))
+            from tether.runtime.twin_config import TwinConfig
+
+            hil_twin = TwinConfig.from_dict(cfg.twin).twin_kwargs(robot) if cfg.twin is not None else None
+            kwargs["backend_factory"] = (lambda q0, p_, s, tk=hil_twin: _HilEpisode(
+                robot, cfg.control_hz, q0, s, cfg.physics_dt, p_, tk))
         env = TetherEnv(robot, config=cfg.replace(randomization=fixed), monitor_safety=monitor_safety, **kwargs)
         res = evaluate_policy(env, artifact.act, episodes, seed)
         env.close()
