@@ -161,6 +161,8 @@ class DomainRandomization:
     dq_noise_std: tuple[float, float] = (0.0, 0.0)
     tau_noise_std: tuple[float, float] = (0.0, 0.0)
     latency_ticks: tuple[int, int] = (0, 0)
+    q_quantum: tuple[float, float] = (0.0, 0.0)
+    dq_quantum: tuple[float, float] = (0.0, 0.0)
     armature_scale: tuple[float, float] = (1.0, 1.0)
     #: each coordinate of the payload's centre of mass (m, EE frame) drawn in [lo, hi]
     payload_com_m: tuple[float, float] = (0.0, 0.0)
@@ -183,6 +185,10 @@ class DomainRandomization:
         if lat[0] != int(lat[0]) or lat[1] != int(lat[1]):
             raise TaskError(f"randomization latency_ticks must be integers, got {lat!r}")
         self.latency_ticks = (int(lat[0]), int(lat[1]))
+        from tether.runtime.mujoco_backend import MAX_LATENCY_TICKS
+
+        if lat[1] > MAX_LATENCY_TICKS:
+            raise TaskError(f"randomization latency_ticks must be <= {MAX_LATENCY_TICKS}, got {lat[1]:g}")
 
     @classmethod
     def preset(cls, name: str) -> DomainRandomization | None:
@@ -199,34 +205,40 @@ class DomainRandomization:
         raise TaskError(f"unknown randomization preset {name!r}; choose off, light or full")
 
     @classmethod
-    def parse(cls, spec: str) -> DomainRandomization | None:
-        """A preset name, a TOML file (``[randomize]`` table, or top-level keys) or ``key=lo:hi,...``.
-
-        Values are ``lo:hi`` ranges or one number (a fixed value); keys are this class's fields.
-        TaskError names an unknown key, a range with min > max or a non-finite bound.
-        """
-        text = str(spec).strip()
-        if text in ("off", "light", "full"):
-            return cls.preset(text)
-        if text.endswith(".toml"):
-            return cls.from_toml(text)
-        if "=" not in text:
-            raise TaskError(f"unknown randomization {text!r}: a preset (off, light, full), a TOML file or "
-                            "key=lo:hi,... (keys: " + ", ".join(cls.field_names()) + ")")
-        ranges: dict[str, tuple[float, float]] = {}
-        for item in filter(None, (part.strip() for part in text.split(","))):
-            key, sep, value = item.partition("=")
+    def parse(cls, spec: str, presets: dict[str, DomainRandomization] | None = None) -> DomainRandomization:
+        """``[PRESET,]KEY=LO:HI|KEY=VALUE,...``: a preset of ``presets`` (or the built-in ``light`` /
+        ``full``; ``off`` is nominal), then each key's range over it; keys are the fields. A path
+        ending in ``.toml`` is a file's ``[randomize]`` table (:meth:`from_toml`)."""
+        if str(spec).strip().endswith(".toml"):
+            return cls.from_toml(str(spec).strip())
+        keys = {f.name for f in dataclasses.fields(cls)}
+        values: dict[str, tuple[float, float]] = {}
+        items = [x.strip() for x in str(spec).split(",") if x.strip()]
+        if not items:
+            raise TaskError("empty randomization spec")
+        if "=" not in items[0]:
+            name = items.pop(0)
+            base = presets[name] if presets and name in presets else cls.preset(name)
+            values = base.to_dict() if base is not None else {}  # type: ignore[assignment]
+        for item in items:
+            key, sep, rng = item.partition("=")
             key = key.strip()
-            if not sep:
-                raise TaskError(f"randomization {item!r}: expected key=lo:hi")
-            lo_s, _, hi_s = value.partition(":")
+            if not sep or "=" in rng:
+                raise TaskError(f"randomization item {item!r}: expected KEY=LO:HI or KEY=VALUE")
+            if key not in keys:
+                raise TaskError(f"unknown randomization key {key!r}; keys: {', '.join(sorted(keys))}")
+            parts = rng.split(":")
             try:
-                lo = float(lo_s)
-                hi = float(hi_s) if hi_s else lo
+                nums = [float(x) for x in parts]
             except ValueError:
-                raise TaskError(f"randomization {key}: {value!r} is not a number or a range lo:hi") from None
-            ranges[key] = (lo, hi)
-        return cls.from_ranges(ranges)
+                raise TaskError(f"randomization {key}={rng!r}: expected numbers LO:HI or VALUE") from None
+            if len(nums) not in (1, 2):
+                raise TaskError(f"randomization {key}={rng!r}: expected LO:HI or VALUE")
+            lo, hi = nums[0], nums[-1]
+            if lo > hi:
+                raise TaskError(f"randomization {key}={rng}: min {lo:g} > max {hi:g}")
+            values[key] = (lo, hi)
+        return cls(**{k: tuple(v) for k, v in values.items()})  # type: ignore[arg-type]
 
     @classmethod
     def from_toml(cls, path: str) -> DomainRandomization:
@@ -272,13 +284,18 @@ class DomainRandomization:
         fixed = all(a == b for a, b in (getattr(self, f.name) for f in dataclasses.fields(self)))
         return fixed and not self.sample(np.random.default_rng(0)).any
 
-    def sample(self, rng: np.random.Generator) -> Perturbations:
+    def sample(self, rng: np.random.Generator, ends: float = 0.0) -> Perturbations:
+        """One draw: uniform per field, or, with probability ``ends`` per field, one end of its range
+        (an attacker's draw: the corners of the envelope are where a guarantee breaks)."""
         values: dict[str, Any] = {}
         for f in dataclasses.fields(self):
             lo, hi = getattr(self, f.name)
             if f.name == "init_spread_rad":
                 continue  # the episode's start, not the twin (TetherEnv.reset)
-            if f.name == "latency_ticks":
+            at_end = lo != hi and ends > 0 and rng.random() < ends
+            if at_end and f.name != "payload_com_m":
+                values[f.name] = type(lo)(lo if rng.random() < 0.5 else hi)
+            elif f.name == "latency_ticks":
                 values[f.name] = int(rng.integers(lo, hi + 1))
             elif f.name == "payload_com_m":
                 values[f.name] = tuple(float(lo if lo == hi else rng.uniform(lo, hi)) for _ in range(3))

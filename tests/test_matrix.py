@@ -77,6 +77,7 @@ def test_default_matrix_of_the_shipped_policy(tmp_path: Path) -> None:
     (["--matrix", "mass_scale=nan"], "--matrix mass_scale must be finite"),
     (["--matrix", "mass_scale=-1"], "mass_scale must be >= 0"),
     (["--randomize", "mass_scale=1.2:0.8"], "min 1.2 > max 0.8"),
+    (["--randomize", "wild"], "unknown randomization preset 'wild'"),
     (["--randomize", "wind=0:1"], "unknown randomization key 'wind'"),
     (["--randomize", "payload_kg=0:inf"], "payload_kg must be a range"),
     (["--png", "x.png"], "--png / --rrd need --matrix"),

@@ -116,6 +116,8 @@ def randomization_arg(value: str) -> Any:
     """--randomize SPEC as a DomainRandomization (None: off), or CommandError in one line."""
     from tether.policies.tasks import DomainRandomization, TaskError
 
+    if str(value).strip() == "off":
+        return None
     try:
         return DomainRandomization.parse(value)
     except TaskError as exc:
