@@ -174,3 +174,27 @@ def test_a_reperturbed_twin_is_the_freshly_built_one() -> None:
             runs.append(twin.read().q.copy())
             twin.stop()
         assert np.array_equal(runs[0], runs[1]), p
+
+
+def test_train_on_an_identified_twin_records_it(tmp_path: Path) -> None:
+    from tether.runtime.twin_config import TwinConfig
+
+    twin = TwinConfig(robot="panda", rate_hz=500.0, latency_ticks=5, payload_kg=1.0, payload_com_m=(0.0, 0.0, 0.03),
+                      joints={"panda_joint2": {"damping": 0.4, "friction": 0.3, "armature": 0.12}})
+    path = tmp_path / "twin.toml"
+    path.write_text(twin.to_toml())
+    code, _, err = tether("train", "--robot", "panda", "--steps", "120", "--learning-starts", "50", "--hidden", "16,16",
+                          "--eval-every", "0", "--threads", "1", "--twin-config", str(path), "--out",
+                          str(tmp_path / "run"), "--json")
+    assert code == 0, err
+    recorded = load_artifact(tmp_path / "run").manifest["extra"]["task"]["twin"]
+    assert TwinConfig.from_dict(recorded) == twin
+    # its episodes run on that twin: the payload and the latency (5 ticks of 500 Hz = 1 tick of 100 Hz)
+    from tether.policies.deploy import task_config_of
+    from tether.policies.tasks import TetherEnv
+
+    env = TetherEnv("panda", config=task_config_of(load_artifact(tmp_path / "run")))
+    env.reset(seed=0)
+    assert env.perturbations.payload_kg == 1.0 and env.perturbations.latency_ticks == 1
+    assert env.backend.model.dof_damping[env.backend.twin.dof_adr[1]] == pytest.approx(0.4)
+    env.close()
