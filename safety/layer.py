@@ -5,7 +5,10 @@ One tick (``filter``):
 1. watchdog and input guard: a late call, a command of the wrong shape or with NaN/Inf, or an
    invalid state never reaches the robot; each triggers the stop configured for its cause;
 2. dynamics from Pinocchio at (q, dq): M, M^-1, h, and the braking deceleration the torque limits
-   leave (``a_brake``);
+   leave (``a_brake``); the momentum observer (:mod:`tether.safety.observer`) takes the state and
+   the torque sent at the last tick: its estimate d_hat of the torque the model does not explain
+   is taken off h (and its bound tightens the barriers, see ``set_disturbance``); an estimate
+   outside the declared envelope for ``mismatch_ticks`` ticks is the ``model_mismatch`` stop;
 3. constraints (see :mod:`tether.safety.constraints`): torque and torque-rate box, position and
    velocity barriers on qdd, self-collision rows;
 4. if ``tau_cmd`` satisfies all of them it is returned bit for bit; otherwise one dense QP (daqp)
@@ -37,6 +40,7 @@ import numpy as np
 import pinocchio as pin
 
 from tether.robots import Robot
+from tether.robots.errors import ConfigError
 
 from . import kernels, qp
 from .cartesian import cartesian_constraints
@@ -54,6 +58,7 @@ from .constraints import (
     TorqueRateLimit,
     VelocityBarrier,
 )
+from .observer import MomentumObserver
 
 #: weight of a barrier's miss (in its row's scale) against the normalised distance to the target
 _SLACK_WEIGHT = 1e4
@@ -123,8 +128,15 @@ class SafetyLayer:
                  extra_constraints: Sequence[JointConstraint | RowConstraint] = ()) -> None:
         if not (isinstance(dt, int | float) and math.isfinite(dt) and dt > 0):
             raise ValueError(f"dt (the control period) must be > 0 s, got {dt!r}")
+        cfg = config or SafetyConfig()
+        rated_kg = robot.config.payload_kg
+        if rated_kg is not None and cfg.payload_kg > rated_kg:
+            raise ConfigError("safety.payload_kg", f"declared payload {cfg.payload_kg:g} kg exceeds {robot.name}'s "
+                              f"rated payload {rated_kg:g} kg (robot.payload_kg)")
+        if cfg.payload_kg > 0:  # the declared payload is part of the layer's model (its own copy of the robot)
+            robot = robot.with_payload(cfg.payload_kg, cfg.payload_com)
         self.robot = robot
-        self.config = cfg = config or SafetyConfig()
+        self.config = cfg
         self.dt = float(dt)
         nv = robot.nv
         self.nv = nv
@@ -149,8 +161,22 @@ class SafetyLayer:
         # own bounds or rows at a tick; filter stacks what they return and solves one QP.
         self.torque = TorqueLimit(self.tau_max)
         self.torque_rate = TorqueRateLimit(self.rate_max)
-        self.position = PositionBarrier(self.q_min, self.q_max, cfg.position_tolerance)
-        self.velocity = VelocityBarrier(self.v_max, self._v_plan, cfg.velocity_tolerance)
+        # the declared envelope (SafetyConfig): latency, reading bands, and the disturbance terms
+        held = cfg.sample_and_hold
+        self.latency_s = cfg.latency_ticks * self.dt if held else 0.0
+        q_band = 0.5 * cfg.q_quantum + cfg.q_noise
+        dq_band = 0.5 * cfg.dq_quantum + cfg.dq_noise
+        payload = cfg.payload_max_kg if cfg.payload_max_kg is not None else (robot.config.payload_kg or 0.0)
+        self.payload_max_kg = float(payload)
+        self._envelope = np.zeros(6)
+        self._envelope[[kernels.E_MASS, kernels.E_FRICTION, kernels.E_FRICTION_NM, kernels.E_PAYLOAD,
+                        kernels.E_GRAVITY, kernels.E_HOLD]] = (
+            cfg.model_mass_error, cfg.friction_error, cfg.friction_error_nm, self.payload_max_kg,
+            float(np.linalg.norm(robot.model.gravity.linear)), self.dt if held else 0.0)
+        self._payload_frame = robot.ee_frame_id
+        self._Jp = np.zeros((3, nv))  # the payload point's linear Jacobian (world), when there is a payload
+        self.position = PositionBarrier(self.q_min, self.q_max, cfg.position_tolerance, self.latency_s, q_band, held)
+        self.velocity = VelocityBarrier(self.v_max, self._v_plan, cfg.velocity_tolerance, self.latency_s, dq_band)
         self.collision: SelfCollisionBarrier | None = None
         if cfg.self_collision and robot.collision.pairs:
             self.collision = SelfCollisionBarrier(robot, cfg.collision_min_distance,
@@ -223,12 +249,63 @@ class SafetyLayer:
         self._compiled_outside = self._compiled_joint = -1  # the last tick_terms' verdict (see _constrain)
         self._q_shape = (robot.nq,)
         self._v_shape = (nv,)
+        # kg: how far the actual payload may be from the declared one: more, up to payload_max_kg in
+        # all (the rated one); less, by the model's mass error (a declaration is a measurement)
+        self._payload_error_kg = max(self.payload_max_kg - cfg.payload_kg, cfg.model_mass_error * cfg.payload_kg)
+        self._mismatch_run = 0  # ticks in a row with the estimate outside the envelope
+        self._mismatch_share = 0.0  # the estimate's largest share of the model's envelope, this tick
+        self._mismatch_limit = 1.0 + cfg.mismatch_margin
+        self._gravity_vector = np.asarray(robot.model.gravity.linear, dtype=float).copy()
         self.tick = 0
         self.stop_state: StopState | None = None
         self.tau_prev: np.ndarray | None = None
         self.last_call: float | None = None
         self.brake_engaged = False
         self.power = True
+        # the generalized disturbance (see set_disturbance): the observer's estimate and its bound
+        self.disturbance_hat = np.zeros(nv)  # Nm
+        self.disturbance_bound = np.zeros(nv)  # Nm, >= 0
+        #: Nm per joint: the bound on d that the declared envelope gave at the last tick
+        self.envelope_bound = np.zeros(nv)
+        # The model-error estimate (see safety/observer.py): it is the disturbance the barriers plan
+        # with (rewritten every tick; set_disturbance's values last one tick), and an estimate outside
+        # the declared envelope for mismatch_ticks ticks is a model_mismatch stop.
+        self.observer: MomentumObserver | None = None
+        if cfg.observer_bandwidth_hz > 0:
+            # its envelope's floor: 2 % of the torque limit, what sensor noise alone may show; its
+            # bound's: 0.5 %, the discrete model's own resolution
+            self.observer = MomentumObserver(nv, self.dt, cfg.observer_bandwidth_hz, robot.damping, robot.friction,
+                                             kernels.FRICTION_SPEED, d_max=self.tau_max,
+                                             mass_error=cfg.model_mass_error, friction_error=cfg.friction_error,
+                                             floor=0.02 * self.tau_max, bound_floor=0.005 * self.tau_max)
+            self.disturbance_hat, self.disturbance_bound = self.observer.d_hat, self.observer.bound
+
+    # ------------------------------------------------------------------ disturbance
+    def set_disturbance(self, d_hat: np.ndarray, d_bound: np.ndarray) -> None:
+        """Feed the barriers a generalized disturbance estimate (e.g. a momentum observer's).
+
+        The layer models the arm as ``M(q) qdd + h(q, dq) = tau + d``: ``d`` (Nm, per joint) is the
+        torque the model does not explain (mass and inertia error, a payload, friction). Each tick
+        the barriers plan with ``d`` in ``[d_hat - d_bound - e, d_hat + d_bound + e]``, where
+        ``e`` is the declared envelope's own bound at that state (``envelope_bound``; see
+        SafetyConfig's ``model_mass_error``, ``payload_max_kg``, ``friction_error``): the
+        predicted motion uses ``d_hat``, and every acceleration bound on joint i is tightened by
+        ``sum_j |M^-1_ij| (d_bound_j + e_j)`` (a robust barrier). Defaults: ``d_hat = 0``,
+        ``d_bound = 0`` (the envelope alone). The values hold until the next call (the layer's
+        attributes ``disturbance_hat`` and ``disturbance_bound``); with the layer's own momentum
+        observer (``observer_bandwidth_hz`` > 0, the default) they are its estimate and bound,
+        rewritten every tick. A non-finite value, a negative bound or a wrong shape is a ValueError
+        (and nothing changes).
+        """
+        hat = np.asarray(d_hat, dtype=float)
+        bound = np.asarray(d_bound, dtype=float)
+        if hat.shape != (self.nv,) or bound.shape != (self.nv,):
+            raise ValueError(f"disturbance: d_hat and d_bound must have shape ({self.nv},), got {hat.shape} "
+                             f"and {bound.shape}")
+        if not (np.isfinite(hat).all() and np.isfinite(bound).all()) or (bound < 0).any():
+            raise ValueError("disturbance: d_hat must be finite and d_bound finite and >= 0 (Nm)")
+        self.disturbance_hat[:] = hat
+        self.disturbance_bound[:] = bound
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, q: np.ndarray, tau: np.ndarray | None = None, now: float | None = None) -> None:
@@ -320,6 +397,9 @@ class SafetyLayer:
         self.stop_state = None
         self.last_call = None
         self.power = True  # brakes stay on until the torque is tracked again (see _release_brake)
+        self._mismatch_run, self._mismatch_share = 0, 0.0
+        if self.observer is not None:
+            self.observer.reset()
 
     @property
     def stopped(self) -> bool:
@@ -379,7 +459,7 @@ class SafetyLayer:
                 tau = None
             else:
                 tau = checked
-        s = self._tick_state(q, dq)
+        s = self._tick_state(q, dq, observe=True)
         if s is None:  # no dynamics at this q: nothing can be planned
             problem = "invalid state: the mass matrix is not positive definite at q (a broken model?)"
             self.stop(self.config.stop_category["invalid_state"], problem, "invalid_state", now)
@@ -390,6 +470,13 @@ class SafetyLayer:
         if self.stop_state is None and outside is not None:
             reason = f"outside the safe set: {outside}"
             self.stop(self.config.stop_category["outside_safe_set"], reason, "outside_safe_set", now)
+        if self._mismatch_share <= self._mismatch_limit:  # this tick's estimate inside the model's envelope
+            self._mismatch_run = 0
+        elif self.stop_state is None and self.observer is not None and self.observer.started:
+            mismatch = self._model_mismatch(s)
+            if mismatch is not None:
+                reason = f"model_mismatch: {mismatch}"
+                self.stop(self.config.stop_category["model_mismatch"], reason, "model_mismatch", now)
         if self.stop_state is not None:
             return self._stop_tick(s, tau, now, reason, lo, hi, qlo, qhi)
         rows = self._rows
@@ -453,12 +540,22 @@ class SafetyLayer:
             return "q or dq contains NaN or Inf"
         return None
 
-    def _tick_state(self, q: np.ndarray, dq: np.ndarray) -> TickState | None:
+    def _tick_state(self, q: np.ndarray, dq: np.ndarray, observe: bool = False) -> TickState | None:
         """The dynamics every constraint needs at (q, dq), and the built-in joint constraints'
-        bounds; None when M(q) is not positive definite."""
+        bounds; None when M(q) is not positive definite. ``observe``: (q, dq) is the measured state
+        of this tick (filter's): the observer takes it, and h includes its estimate."""
         m, d = self.robot.model, self._data
         # M, h = C dq + g, g, the joint placements, Jacobians and their time variation in one pass
         pin.computeAllTerms(m, d, q, dq)
+        obs = self.observer
+        if observe and obs is not None:
+            if self.brake_engaged or not self.power:  # brakes or no torque: the plant is not the model
+                obs.reset()
+                self._mismatch_share = 0.0
+            else:  # its estimate is disturbance_hat, which tick_terms takes off h
+                self._mismatch_share = obs.update(self._M_upper, self._h, dq, self.tau_prev)
+        if self.payload_max_kg > 0.0:
+            self._Jp[:] = pin.getFrameJacobian(m, d, self._payload_frame, pin.LOCAL_WORLD_ALIGNED)[:3]
         positions = self.robot.joint_positions(q)
         s = self._tick_state_buf  # its arrays are the buffers dynamics_terms rewrites
         b = self._joint_bounds
@@ -466,7 +563,8 @@ class SafetyLayer:
         ok, self._compiled_outside, self._compiled_joint = kernels.tick_terms(
             self._M_upper, self._h, self._g, self.tau_prev, positions, dq, self.robot.damping, self.robot.friction,
             self.tau_max, self.rate_max, self.config.braking_fraction, self.dt, self._a_cap, self._M, self._Minv,
-            self._work, s.h_rigid, b.values, b.ids, self._program, self._program_params)
+            self._work, s.h_rigid, b.values, b.ids, self._program, self._program_params, self.disturbance_hat,
+            self.disturbance_bound, self._envelope, self._Jp, self.envelope_bound)
         if not ok:
             return None
         s.q, s.positions, s.dq, s.tau_prev = q, positions, dq, self.tau_prev  # type: ignore[assignment]
@@ -499,6 +597,34 @@ class SafetyLayer:
                 if outside is not None:
                     break
         return outside
+
+    def _model_mismatch(self, s: TickState) -> str | None:
+        """Why the observer's estimate says the model no longer holds, or None: the estimate on some
+        joint beyond (1 + mismatch_margin) x the declared envelope for mismatch_ticks ticks in a
+        row. The envelope at this state: the observer's (model_mass_error of the model's torques,
+        friction_error of the joints' damping and friction, 2 % of the torque limit), plus the
+        payload error (kg) as a point mass at the end effector."""
+        cfg, obs = self.config, self.observer
+        assert obs is not None
+        limit = self._mismatch_limit
+        envelope = obs.envelope
+        if self._payload_error_kg > 0:  # a point mass at the end effector: J^T m (a - g), a its acceleration
+            model, data, frame = self.robot.model, self._data, self.robot.ee_frame_id
+            J = pin.getFrameJacobian(model, data, frame, pin.LOCAL_WORLD_ALIGNED)[:3]
+            dJ = pin.getFrameJacobianTimeVariation(model, data, frame, pin.LOCAL_WORLD_ALIGNED)[:3]
+            a = J @ obs.qdd + dJ @ s.dq  # LOCAL_WORLD_ALIGNED: d/dt (J dq), no cross term
+            envelope = envelope + self._payload_error_kg * np.abs(J.T @ (a - self._gravity_vector))
+        d_hat = obs.d_hat
+        share = np.abs(d_hat) / envelope
+        if np.all(share <= limit):
+            self._mismatch_run = 0
+            return None
+        self._mismatch_run += 1
+        if self._mismatch_run < cfg.mismatch_ticks:
+            return None
+        j = int(np.argmax(share))
+        return (f"{self.robot.joint_names[j]}: the model misses {d_hat[j]:+.2f} Nm, {share[j]:.0%} of the declared "
+                f"envelope ({envelope[j]:.2f} Nm) for {self._mismatch_run} ticks")
 
     def _full_joint_bounds(self, s: TickState) -> Bounds:
         """The acceleration constraints' bounds with all the braking the limits give (the
@@ -704,13 +830,14 @@ class SafetyLayer:
         # braking that keeps them (or misses them least). Holding (category 2): gravity
         # compensation plus a PD law on the stop posture, within the box, barriers kept alike.
         friction = self.robot.friction
+        h_rigid = s.h_rigid - self.disturbance_hat  # the braking and the hold compensate the estimate too
         if st.phase == "braking":
-            qdd_des, weight, inside = kernels.stop_acceleration(s.M, s.h_rigid, s.dq, lo, hi, s.positions, self.q_min,
+            qdd_des, weight, inside = kernels.stop_acceleration(s.M, h_rigid, s.dq, lo, hi, s.positions, self.q_min,
                                                                 self.q_max, s.jerk, s.dt)
             # the joints' damping and friction help braking: no feed-forward for them, except to
             # pull a joint that ended past its limit back (there friction holds it where it is)
             past = np.where(s.positions > self.q_max, -1.0, np.where(s.positions < self.q_min, 1.0, 0.0))
-            tau = np.clip(s.M @ qdd_des + s.h_rigid + friction * past, lo, hi)
+            tau = np.clip(s.M @ qdd_des + h_rigid + friction * past, lo, hi)
             if not inside:  # closest to it in acceleration (per v_max, weighted), within the box
                 ok, tau_ls, _ = self._solve(s, tau, lo, hi, self._qdd_unbounded_lo, self._qdd_unbounded_hi, None,
                                             qdd_target=qdd_des, qdd_weight=weight)
@@ -721,7 +848,7 @@ class SafetyLayer:
             qdd_des = -self.config.hold_stiffness * err - self.config.hold_damping * s.dq
             weight = None
             # friction would hold a joint a little off its hold posture: push through it when off by > 1 mrad
-            tau = np.clip(s.M @ qdd_des + s.h_rigid - friction * np.tanh(err / 1e-3), lo, hi)
+            tau = np.clip(s.M @ qdd_des + h_rigid - friction * np.tanh(err / 1e-3), lo, hi)
         # Both phases: the position and velocity barriers (bounds on qdd) and the rows (self-collision,
         # planes, TCP speed) still apply: braking along the path is no promise that the path stays
         # clear. Where the torque would break them, take the torque closest to the law's
@@ -732,6 +859,12 @@ class SafetyLayer:
         # cannot all be, a least miss would trade the joint limits for the rows' margins, so the
         # stop keeps the joint barriers alone, as without the rows.
         rows = self._rows
+        if st.phase == "braking":
+            # braking slows every moving joint or holds its speed: no joint is sped up to meet another's
+            # row (a bound toward rest on each moving joint's acceleration, kept as the barriers are)
+            moving = np.abs(s.dq) > self.config.rest_velocity
+            qhi = np.where(moving & (s.dq > 0.0), np.minimum(qhi, np.maximum(qlo, 0.0)), qhi)
+            qlo = np.where(moving & (s.dq < 0.0), np.maximum(qlo, np.minimum(qhi, 0.0)), qlo)
         qdd = s.Minv @ tau + s.qdd_free
         breaks_joints = bool(np.any(qdd < qlo) or np.any(qdd > qhi))
         kept = False
