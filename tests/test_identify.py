@@ -44,7 +44,13 @@ def hidden_twin(seed: int, rate_hz: float = 500.0) -> TwinConfig:
 
 def record(tmp: Path, command: str, twin: Path, seed: int, duration: float, name: str) -> Path:
     path = tmp / f"{name}.rrd"
-    extra = ("--lockstep",) if command == "hil" else ()
+    extra: tuple[str, ...] = ()
+    if command == "hil":
+        # the hidden twin is outside the layer's declared envelope, which is the point of identifying it:
+        # the observer's model_mismatch stop would end the run before there is anything to fit
+        safety = tmp / "no-observer.toml"
+        safety.write_text("[safety]\nobserver_bandwidth_hz = 0\n")
+        extra = ("--lockstep", "--safety-config", str(safety))
     code, _, err = tether(command, "--robot", "panda", "--policy", "excite", "--seed", str(seed), "--rate", "500",
                           "--duration", str(duration), "--twin-config", str(twin), "--log", str(path), "--json",
                           *extra)
