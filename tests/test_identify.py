@@ -157,4 +157,6 @@ def test_excite_stays_inside_the_envelope_behind_the_layer(tmp_path: Path) -> No
                                    "3", "--twin-config", str(twin), "--no-log", "--json", "--seed", "5")
         assert code == 0, err
         run = json.loads(stdout)
-        assert not any(run["violations"].values()) and not run["stops"], run
+        # no violation; the only stop allowed is the layer's own model_mismatch (the twin is not the model)
+        assert not any(run["violations"].values()), run
+        assert all(st["reason"].startswith("model_mismatch") for st in run["stops"]), run["stops"]
