@@ -127,7 +127,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from tether.runtime.preflight import preflight
 
     for rate in rates:
-        checked = preflight(robot, make_policy(args.policy, robot, rate, 0), rate)  # what `tether hil` checks before it starts
+        # what `tether hil` checks before it starts
+        checked = preflight(robot, make_policy(args.policy, robot, rate, 0), rate)
         r = _can_run(robot, rate, args.seconds, args.policy, two_process=True)
         r["preflight"] = checked.as_dict()
         if not args.no_baseline:

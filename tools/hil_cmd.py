@@ -359,6 +359,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                                              "process on the virtual bus (default: a `tether can-sim` "
                                                              "process)")
     p.add_argument("--log", metavar="PATH.rrd", help="record the run")
+    p.add_argument("--twin-config", metavar="TOML", help="the simulated arm's joint dynamics, payload and latency "
+                                                        "(a file `tether identify` writes)")
     from tether.tools.deploy_cmd import add_preflight_arguments
 
     add_preflight_arguments(p)
@@ -396,6 +398,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                                           "safety layer's limits (position, velocity, contacts, "
                                                           "planes) and report the violations")
     q.add_argument("--safety-config", metavar="TOML", help="SafetyConfig file whose limits --monitor checks")
+    q.add_argument("--twin-config", metavar="TOML", help="the simulated arm's joint dynamics, payload and latency "
+                                                        "(a file `tether identify` writes)")
     q.add_argument("--parent", action="store_true", help="run as the child of another process (`tether hil` "
                                                          "does this): one JSON line {\"ready\": ...} on stdout once "
                                                          "the buses are open, stop when standard input closes")
@@ -471,6 +475,7 @@ def run_hil(args: argparse.Namespace) -> int:
     checked = None if args.lockstep else preflight_or_refuse(
         robot, args.policy, rate, no_preflight=args.no_preflight, share=share, safety_config=safety_config,
         seed=seed, quiet=args.json)
+    physics_dt = 0.001
     if two_process:
         child: Any = SimProcess(_can_sim_args(args, mm, rate))
         sim = None
@@ -478,7 +483,8 @@ def run_hil(args: argparse.Namespace) -> int:
         from tether.runtime.can.hil import HilSimulator
 
         sim = HilSimulator(robot, mm, rate, lockstep=args.lockstep, faults=faults, seed=seed,
-                           cpu_latency_us=cpu_latency)
+                           cpu_latency_us=cpu_latency, physics_dt=physics_dt,
+                           **_sim_twin(args.twin_config, robot, physics_dt))
         child = None
     realtime = not args.lockstep
     ended: list[str] = []
@@ -491,7 +497,7 @@ def run_hil(args: argparse.Namespace) -> int:
             stop_timeout_s=stop_timeout, progress=progress, cpu_latency_us=cpu_latency, sensor_noise=faults.noise,
             map_check=args.map_check, startup_timeout_s=0.2 if child is not None else None,
             run_info={"hil": True, "faults": faults.as_dict(), "lockstep": args.lockstep, "preflight": checked,
-                      "simulated_motors": "process" if child is not None else "threads"},
+                      "simulated_motors": "process" if child is not None else "threads", "physics_dt_s": physics_dt},
             overrun_guard=guard)
         preflight_note(rec, checked)
         if child is not None:
@@ -556,6 +562,17 @@ def run_hil(args: argparse.Namespace) -> int:
     return exit_code(summary)
 
 
+def _sim_twin(twin_config_path: str | None, robot: Robot, physics_dt: float) -> dict[str, Any]:
+    """The simulated arm's ``HilSimulator`` arguments from ``--twin-config`` (none: the nominal twin).
+    The simulated motors step the twin every physics step: its latency counts those."""
+    from tether.tools.deploy_cmd import twin_config_arg
+
+    twin_config = twin_config_arg(twin_config_path, robot)
+    if twin_config is None:
+        return {}
+    return {"perturbations": twin_config.perturbations(1.0 / physics_dt), "twin_kwargs": twin_config.twin_kwargs(robot)}
+
+
 def _can_sim_args(args: argparse.Namespace, mm: MotorMap, rate_hz: float) -> list[str]:
     """The `tether can-sim` arguments that simulate ``mm``'s motors for this `tether hil` run."""
     interfaces = {b.interface for b in mm.buses.values()}
@@ -568,6 +585,8 @@ def _can_sim_args(args: argparse.Namespace, mm: MotorMap, rate_hz: float) -> lis
         out += ["--faults", args.faults]
     if args.safety_config:
         out += ["--safety-config", args.safety_config]
+    if args.twin_config:
+        out += ["--twin-config", args.twin_config]
     return out
 
 
@@ -588,7 +607,8 @@ def run_can_sim(args: argparse.Namespace) -> int:
         raise CommandError(f"--safety-config {args.safety_config!r}: no such file")
     robot, mm, rate = _common(args, unique_virtual=False)
     faults = parse_faults(args.faults, mm)
-    sim = HilSimulator(robot, mm, rate, faults=faults, seed=seed, cpu_latency_us=cpu_latency)
+    sim = HilSimulator(robot, mm, rate, faults=faults, seed=seed, cpu_latency_us=cpu_latency,
+                       **_sim_twin(args.twin_config, robot, 0.001))
     mon, check_pending = _twin_monitor(robot, rate, args.safety_config, sim) if args.monitor else (None, None)
     done = threading.Event()
     previous: dict[int, Any] = {}
