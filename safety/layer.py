@@ -569,7 +569,9 @@ class SafetyLayer:
         pin.computeAllTerms(m, d, q, dq)
         obs = self.observer
         if observe and obs is not None:
-            if self.brake_engaged or not self.power:  # brakes or no torque: the plant is not the model
+            # brakes or no torque: the plant is not the model; a reading known bad: the momentum
+            # residual of every joint is computed from it (M couples them), so none is trusted
+            if self.brake_engaged or not self.power or self.unknown is not None:
                 obs.reset()
                 self._mismatch_share = 0.0
             else:  # its estimate is disturbance_hat, which tick_terms takes off h

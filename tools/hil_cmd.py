@@ -250,8 +250,14 @@ def build_can_loop(robot: Robot, mm: MotorMap, rate_hz: float, policy_spec: str,
             from tether.tools.map_check import MapCheckError, check_map_at_rest
 
             check_clock = RealTimeClock(rate_hz, cpu_latency_us=cpu_latency_us) if realtime else SimulatedClock(rate_hz)
-            try:  # its own layer: the run's starts clean
-                check_map_at_rest(backend, SafetyLayer(backend.safety_robot, safety_config, dt=1.0 / rate_hz),
+            # its own layer (the run's starts clean), without the momentum observer: the check is
+            # the model test here and names the joint from the motion and the gravity residual
+            # (the observer would stop first and name the joint the error couples into)
+            import dataclasses
+
+            check_config = dataclasses.replace(safety_config, observer_bandwidth_hz=0.0)
+            try:
+                check_map_at_rest(backend, SafetyLayer(backend.safety_robot, check_config, dt=1.0 / rate_hz),
                                   check_clock)
             except MapCheckError as exc:
                 raise CommandError(f"start-up refused: {exc}") from None

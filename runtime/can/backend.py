@@ -293,6 +293,8 @@ class CanBackend(Backend):
         self.sensor_noise = float(sensor_noise)
         # a difference of two noisy readings has sqrt(2) x the noise
         self._encoder_allowance = self.encoder_tolerance + _NOISE_SIGMAS * math.sqrt(2.0) * self.sensor_noise
+        # a noisy reading of a joint at its limit is no fault: the fault is a reading no noise explains
+        self._reading_allowance = self.position_tolerance + _NOISE_SIGMAS * self.sensor_noise
         if max_reply_age_s is None:
             max_reply_age_s = DEFAULT_MAX_REPLY_AGE_PERIODS / self.rate_hz
         if not (isinstance(max_reply_age_s, int | float) and math.isfinite(max_reply_age_s) and max_reply_age_s > 0):
@@ -331,7 +333,7 @@ class CanBackend(Backend):
             m = jm.model
             self._motors.append(_Motor(
                 index=i, jm=jm, bus=bus_index[jm.bus], describe=desc,
-                lo=float(lim.q_min[i]) - self.position_tolerance, hi=float(lim.q_max[i]) + self.position_tolerance,
+                lo=float(lim.q_min[i]) - self._reading_allowance, hi=float(lim.q_max[i]) + self._reading_allowance,
                 q_min=float(lim.q_min[i]), q_max=float(lim.q_max[i]),
                 t_per_tau=jm.direction / jm.gear_ratio, v_sat=m.v_max - 1.5 * m.step("v"),
                 unwrapper=PositionUnwrapper(m.p_max),
@@ -887,7 +889,7 @@ class CanBackend(Backend):
                 continue
             if not m.lo <= m.q <= m.hi:
                 self._fault(m, f"reply outside the joint limits: {m.q:.4f} rad not in [{m.q_min:.4f}, {m.q_max:.4f}] "
-                               f"(tolerance {self.position_tolerance:g} rad) ({m.describe})")
+                               f"(tolerance {self._reading_allowance:g} rad) ({m.describe})")
                 continue
             warn, top = m.jm.temperature_limits
             hot = max(r.temperature, r.rotor_temperature or -math.inf)
