@@ -231,9 +231,11 @@ def test_sensor_noise_is_no_stuck_encoder_but_a_stuck_one_is_still_found(robot_f
     robot = robot_factory("panda")
     quiet = run_case(robot, "noise=0.01", "sine", 1000.0, duration_s=0.4)
     assert quiet.stats["faults"] == [] and quiet.summary.stops == []
-    stuck = run_case(robot, "noise=0.01,stuck=panda_joint1@0.1", "sine", 1000.0, duration_s=0.4)
+    # a joint that keeps moving under `sine` (joint 7, ~2.4 rad/s): with 0.01 rad of noise the check
+    # allows ~0.1 rad of disagreement per window, which a joint coming to rest never reaches
+    stuck = run_case(robot, "noise=0.01,stuck=panda_joint7@0.1", "sine", 1000.0, duration_s=0.4)
     f = stuck.stats["faults"][0]
-    assert f["motor"] == "panda_joint1" and "encoder inconsistent" in f["reason"]
+    assert f["motor"] == "panda_joint7" and "encoder inconsistent" in f["reason"]
 
 
 def test_over_temperature_warns_then_stops(robot_factory) -> None:
