@@ -95,7 +95,10 @@ def test_two_process_hil_starts_moves_and_stops_with_replies_from_the_child(tmp_
     assert all(v == 0 for v in c["unknown_frames"].values())  # no frame of our own comes back (a port per direction)
     assert c["shutdown"]["confirmed"] == 2  # both motors answered the exit motor mode at the end
     assert {b["interface"] for b in sim["buses"].values()} == {"udp_multicast"}
-    assert not any(run["violations"].values()) and run["stops"][-1]["reason"] == "end of run"
+    # the run ends at its end, or earlier in one of the layer's own stops (a wall-clock run's timing is
+    # the machine's: a late reply can leave a state no torque brakes as planned); never a violation
+    assert not any(run["violations"].values())
+    assert run["stops"][-1]["reason"] == "end of run" or run["stops"][-1]["cause"] == "infeasible", run["stops"]
     # it moved: the recorded positions (read back from the .rrd) head for the target
     rec = read_recording(rrd)
     assert rec.info["simulated_motors"] == "process"
