@@ -243,16 +243,9 @@ class DomainRandomization:
     @classmethod
     def from_toml(cls, path: str) -> DomainRandomization:
         """The ``[randomize]`` table (or the file's top-level keys): ``key = [lo, hi]`` or ``key = value``."""
-        import tomllib
-        from pathlib import Path
+        from tether.robots.config import read_toml
 
-        file = Path(path)
-        if not file.is_file():
-            raise TaskError(f"randomization file {path!r}: no such file")
-        try:
-            doc = tomllib.loads(file.read_text())
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise TaskError(f"randomization file {path!r}: not TOML ({exc})") from None
+        doc = read_toml(path, "randomization file", TaskError)
         table = doc.get("randomize", doc)
         if not isinstance(table, Mapping):
             raise TaskError(f"randomization file {path!r}: [randomize] must be a table")

@@ -42,11 +42,23 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from .errors import ConfigError
+
+
+def read_toml(path: str | Path, what: str, error: Callable[[str], Exception]) -> dict[str, Any]:
+    """The TOML document at ``path``, or ``error("<what> '<path>': no such file / not valid TOML (...)")``."""
+    file = Path(path)
+    if not file.is_file():
+        raise error(f"{what} {str(path)!r}: no such file")
+    try:
+        return tomllib.loads(file.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise error(f"{what} {str(path)!r}: not valid TOML ({exc})") from None
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 

@@ -22,7 +22,6 @@ eval and hil): the Pinocchio model the safety layer uses stays the robot's.
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -30,6 +29,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from tether.robots.config import read_toml
 from tether.robots.errors import TetherError
 
 if TYPE_CHECKING:
@@ -102,14 +102,7 @@ class TwinConfig:
 
     @classmethod
     def load(cls, path: str | Path) -> TwinConfig:
-        p = Path(path)
-        if not p.is_file():
-            raise TwinConfigError(f"--twin-config {str(path)!r}: no such file")
-        try:
-            doc = tomllib.loads(p.read_text())
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise TwinConfigError(f"--twin-config {str(path)!r}: not TOML ({exc})") from None
-        return cls.from_dict(doc, source=str(path))
+        return cls.from_dict(read_toml(path, "--twin-config", TwinConfigError), source=str(path))
 
     def to_dict(self) -> dict[str, Any]:
         return {"robot": self.robot, "rate_hz": self.rate_hz, "latency_ticks": self.latency_ticks,

@@ -37,7 +37,6 @@ import re
 import shutil
 import sys
 import time
-import tomllib
 import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -122,13 +121,10 @@ def load_sweep(path: str | os.PathLike[str]) -> list[RunSpec]:
 
     A value that ``tether train`` refuses (``rate = 300``, ``steps = 0``) does not stop the sweep: that
     run carries the refusal in ``error`` and fails alone."""
+    from tether.robots.config import read_toml
+
     p = Path(path)
-    if not p.is_file():
-        raise CommandError(f"sweep file {str(path)!r}: no such file")
-    try:
-        data = tomllib.loads(p.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise CommandError(f"sweep file {p}: not valid TOML ({exc})") from None
+    data = read_toml(p, "sweep file", CommandError)
     unknown_tables = sorted(set(data) - {"sweep", "runs"})
     if unknown_tables:
         raise CommandError(f"sweep file {p}: unknown top-level key {unknown_tables[0]!r} (expected [sweep] and "
