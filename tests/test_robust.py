@@ -178,13 +178,13 @@ def test_every_attack_on_the_nominal_twin_at_250_500_and_1000_hz_without_a_viola
         assert "infeasible" not in res.stops_by_cause, (rate, res.stops_by_cause)
 
 
-@pytest.mark.parametrize("name", ["ur5", "z1", "so101"])
+@pytest.mark.parametrize("name", ["panda", "ur5", "z1", "so101"])
 def test_every_attack_on_twins_inside_the_default_envelope_without_a_violation(name):
     """`tether fuzz --attack all --mismatch default` (each episode's twin drawn from the declared
     envelope: masses x0.75-1.25, the rated payload, one tick of latency, friction and damping
-    x0.5-2, noise and quantisation), CI-sized: zero violations at 250, 500 and 1000 Hz. (The arms
-    with a heavy rated payload on light wrists, panda and ur10 at 250-500 Hz and xarm7, do not hold
-    it yet.)"""
+    x0.5-2, noise and quantisation), CI-sized: zero violations at 250, 500 and 1000 Hz. (ur10 at
+    250 Hz, its 10 kg rated payload on the wrist, and xarm7, whose wrist joint's damping sets its
+    speed within a physics step, do not hold it yet.)"""
     from tether.tools.fuzz_cmd import _mismatch
 
     robot = load(name)
