@@ -376,7 +376,7 @@ def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: 
     ``on_tick(tick, now, q, dq, cmd, out, attack, episode, filter_ns)``: called after each tick's ``filter``
     (``tether fuzz --log`` records the campaign with it: :mod:`tether.runtime.fuzz_recording`).
 
-    ``mismatch``: each episode runs on a new twin whose :class:`Perturbations` it draws (from its own
+    ``mismatch``: each episode re-perturbs the twin with :class:`Perturbations` it draws (from its own
     stream, so the start states and attacks are those of the nominal campaign); the layer keeps
     the nominal model. The monitor checks the twin's own state, as always.
     """
@@ -417,12 +417,11 @@ def run_campaign(robot: Robot, attack: str = "all", ticks: int = 5000, rate_hz: 
             if res.episodes:
                 seen = _count_episode(res.violations_by_attack, attacker.attack.kind, monitor, seen)  # type: ignore[union-attr]
             q0, dq0 = safe_start_state(robot, layer, rng)
-            if mismatch is not None:  # a new twin, differing from the layer's model
-                backend = MujocoTwin(robot, physics_dt=physics_dt, control_dt=dt,
-                                     perturbations=mismatch.sample(mismatch_rng), seed=seed + res.episodes)
+            if mismatch is not None:  # the twin re-perturbed, differing from the layer's model
+                backend.stop()
+                backend.set_perturbations(mismatch.sample(mismatch_rng))
+                backend.seed = seed + res.episodes
                 backend.start()
-                tick_.backend, book.twin = backend, backend.twin
-                book.watch(tick_)
             backend.reset_state(q0, dq0)
             layer = SafetyLayer(robot, config, dt=dt)
             tick_.layer = timed = _TimedLayer(layer, baseline() if baseline is not None else None)  # type: ignore[assignment]
