@@ -7,7 +7,9 @@ Built-ins (``make_policy(spec, robot, rate_hz, seed)``):
 - ``zero``: no torque at all (the arm falls; the safety layer brakes it at the limits).
 - ``hold``: gravity compensation + PD to the robot's home posture (= ``pd:home``).
 - ``pd:<target>``: gravity compensation + PD to a reference configuration (``pd:neutral``) or to
-  comma-separated joint positions in rad/m (``pd:0,-0.5,0,-2,0,1.5,0.8``).
+  comma-separated joint positions in rad/m (``pd:0,-0.5,0,-2,0,1.5,0.8``); ``pd:<target>@<wn>`` sets
+  the closed-loop natural frequency in rad/s (default ``PD_NATURAL_FREQUENCY``): lower it where the
+  state reaches the controller late (a loaded bus), since the derivative term then loses its phase.
 - ``sine``: every joint sweeps a sine around home whose amplitude goes 25 % past the farther joint
   limit, at its own frequency, asking for 1.5 x v_max: velocity, position, collision, torque limits bind.
 - ``random``: seeded uniform torques within +-tau_max, a new draw every 50 ms.
@@ -254,6 +256,20 @@ class RandomPolicy(Policy):
 
 # ------------------------------------------------------------------------ specs
 
+def _pd_natural_frequency(spec: str) -> tuple[str, float]:
+    """``pd:<target>@<wn>`` -> (``pd:<target>``, wn in rad/s); without ``@`` the default."""
+    if "@" not in spec:
+        return spec, PD_NATURAL_FREQUENCY
+    target_spec, raw = spec.rsplit("@", 1)
+    try:
+        wn = float(raw)
+    except ValueError:
+        wn = math.nan
+    if not (math.isfinite(wn) and wn > 0):
+        raise PolicySpecError(f"policy '{spec}': natural frequency '{raw}' must be a number > 0 (rad/s)")
+    return target_spec, wn
+
+
 def _pd_target(spec: str, robot: Robot) -> tuple[np.ndarray, str]:
     arg = spec.split(":", 1)[1].strip()
     refs = robot.reference_configurations
@@ -290,8 +306,9 @@ def make_policy(spec: str, robot: Robot, rate_hz: float, seed: int = 0) -> Polic
     if spec == "hold":
         return PDPolicy(robot, robot.joint_positions(robot.home), name="hold")
     if spec.startswith("pd:"):
-        target, name = _pd_target(spec, robot)
-        return PDPolicy(robot, target, name=name)
+        target_spec, wn = _pd_natural_frequency(spec)
+        target, name = _pd_target(target_spec, robot)
+        return PDPolicy(robot, target, name=name, natural_frequency=wn)
     if spec == "sine":
         return SinePolicy(robot)
     if spec == "random":

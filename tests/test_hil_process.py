@@ -79,7 +79,10 @@ def test_two_process_hil_starts_moves_and_stops_with_replies_from_the_child(tmp_
     lo, hi = np.asarray(dp.limits.q_min), np.asarray(dp.limits.q_max)
     target = np.clip(dp.joint_positions(dp.home) + 0.05, lo + 0.1, hi - 0.1)
     rrd = tmp_path / "hil.rrd"
-    out = subprocess.run(hil_argv(tmp_path, "--policy", "pd:" + ",".join(f"{x:.3f}" for x in target), "--json",
+    # a gentle PD (5 rad/s): on a loaded machine the replies come a tick or more late, and the default
+    # 20 rad/s loop then rings until the layer stops it (safe, but not the lifecycle this test is about)
+    policy = "pd:" + ",".join(f"{x:.3f}" for x in target) + "@5"
+    out = subprocess.run(hil_argv(tmp_path, "--policy", policy, "--json",
                                   "--log", str(rrd)), capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     run = json.loads(out.stdout)

@@ -657,6 +657,12 @@ def test_policy_specs(panda) -> None:
         make_policy("pd:0,1", panda, RATE)
     with pytest.raises(PolicySpecError, match="neither a reference configuration"):
         make_policy("pd:nowhere", panda, RATE)
+    soft = make_policy("pd:neutral@5", panda, RATE)  # the natural frequency after '@', rad/s
+    assert (soft.kp, soft.kd, soft.name) == (25.0, 10.0, "pd-neutral")
+    assert make_policy("pd:0,-0.5,0,-2,0,1.5,0.8@2.5", panda, RATE).kp == 6.25
+    for bad in ("pd:neutral@0", "pd:neutral@-3", "pd:neutral@nan", "pd:neutral@fast"):
+        with pytest.raises(PolicySpecError, match="natural frequency .* must be a number > 0"):
+            make_policy(bad, panda, RATE)
 
 
 def test_a_directory_spec_is_loaded_as_an_artifact_and_refused_when_it_is_not_one(panda, tmp_path) -> None:

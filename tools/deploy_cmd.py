@@ -54,7 +54,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "the run, 2 bad input or a rate the pre-flight refuses, 130 interrupted.")
     p.add_argument("--robot", required=True, help="robot name (see `tether robots`), URDF path or robot TOML")
     p.add_argument("--policy", required=True,
-                   help="zero | hold | pd:<target> (pd:home, pd:neutral, pd:q1,q2,...) | sine | random | ARTIFACT_DIR")
+                   help="zero | hold | pd:<target>[@wn] (pd:home, pd:q1,q2,...; wn in rad/s) | sine | random | "
+                        "ARTIFACT_DIR")
     p.add_argument("--backend", default="mujoco", help="mujoco (the twin) or can (MIT actuators on CAN buses: needs "
                                                        "--motors; always real time; see `tether can-sim --help`)")
     p.add_argument("--rate", metavar="HZ", help="control rate, 100-1000 (default: a policy artifact's own rate, "

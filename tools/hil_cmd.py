@@ -352,7 +352,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                               "stuck=JOINT@S, jump=JOINT@S, overheat=JOINT@S, bus_error=BUS@S (comma-separated; "
                               "times in s of simulated time, 0 = from the start)")
     p.add_argument("--robot", required=True, help="robot name (see `tether robots`), URDF path or robot TOML")
-    p.add_argument("--policy", required=True, help="zero | hold | pd:<target> | sine | random | ARTIFACT_DIR")
+    p.add_argument("--policy", required=True, help="zero | hold | pd:<target>[@wn] | sine | random | ARTIFACT_DIR")
     p.add_argument("--rate", metavar="HZ", help="control rate, 100-1000 (default: a policy artifact's own rate, "
                                                 "else the motor map's bus rate)")
     p.add_argument("--duration", default=str(DEFAULT_DURATION_S), metavar="S", help="run length in s (default 5)")
