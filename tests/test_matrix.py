@@ -81,6 +81,10 @@ def test_default_matrix_of_the_shipped_policy(tmp_path: Path) -> None:
     (["--randomize", "wind=0:1"], "unknown randomization key 'wind'"),
     (["--randomize", "payload_kg=0:inf"], "payload_kg must be a range"),
     (["--png", "x.png"], "--png / --rrd need --matrix"),
+    (["--ray"], "--ray spreads the cells of --matrix: it needs --matrix"),
+    (["--matrix", "nominal", "--workers", "2"], "--address and --workers go with --ray"),
+    (["--matrix", "nominal", "--ray", "--workers", "0"], "--workers must be >= 1"),
+    (["--matrix", "nominal", "--ray", "--address", "nohost"], "--address 'nohost': expected auto, HOST:PORT"),
 ])
 def test_bad_matrix_and_randomize_specs_are_refused_in_one_line(tmp_path: Path, argv: list[str],
                                                                 phrase: str) -> None:

@@ -1,4 +1,5 @@
-"""`tether sweep` and `tether fuzz --ray` on a real local Ray instance (2 workers), against serial runs.
+"""`tether sweep`, `tether fuzz --ray` and `tether eval --matrix --ray` on a real local Ray instance (2 workers),
+against serial runs.
 
 The runs are short (600 steps of the double pendulum, 32-wide networks): they check that a run made as a
 Ray task is the run `tether train` makes (weights bit for bit), that a bad run fails alone, that --resume
@@ -133,6 +134,21 @@ def test_a_fuzz_campaign_over_three_robots_on_ray_reports_what_the_serial_one_do
                     "episodes", "ticks"):
             assert a[key] == b[key], (a["robot"], key)
     assert any(c["interventions"] > 0 for c in serial)  # the attacks made the layer act
+
+
+@pytest.mark.timeout(300)
+def test_an_eval_matrix_on_ray_gives_the_serial_matrix_cell_for_cell(capsys) -> None:
+    """Each cell a Ray task that loads the shipped artifact itself; the CAN cell's buses live in its worker."""
+    policy = Path(__file__).resolve().parents[1] / "policies" / "pretrained" / "panda-reach"
+    argv = ["eval", "--policy", str(policy), "--shielded", "--matrix", "nominal;payload_kg=3;latency_ticks=2;can",
+            "--episodes", "2", "--json"]
+    assert tether(*argv) == 0
+    serial = json.loads(capsys.readouterr().out)
+    assert tether(*argv, "--ray", "--workers", "2") == 0
+    on_ray = json.loads(capsys.readouterr().out)
+    assert [c["name"] for c in on_ray["cells"]] == ["nominal", "payload_kg=3", "latency_ticks=2", "can (HIL lock-step)"]
+    assert on_ray == serial  # every figure of every cell, and the worst cell named from them
+    assert len({c["mean_final_distance_m"] for c in serial["cells"]}) == 4  # four different twins, not one four times
 
 
 def _loopback(ip: str) -> bool:

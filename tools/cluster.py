@@ -1,4 +1,5 @@
-"""Ray for `tether sweep` and `tether fuzz --ray`: a local instance on 127.0.0.1 by default, or an existing cluster.
+"""Ray for `tether sweep`, `tether fuzz --ray` and `tether eval --matrix --ray`: a local instance on 127.0.0.1
+by default, or an existing cluster.
 
 Ray is an optional dependency (``pip install -e '.[ray]'``); without it the commands say how to install it
 (or, for sweeps, to run the grid in one process with ``--serial``).
@@ -69,6 +70,24 @@ def check_address(address: str | None) -> str | None:
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise CommandError(f"--address {address!r}: expected auto, HOST:PORT or ray://HOST:PORT")
     return address
+
+
+def add_ray_arguments(p: Any, per_task: str) -> None:
+    """``--ray``, ``--address`` and ``--workers`` for a command whose ``per_task`` items become Ray tasks."""
+    p.add_argument("--ray", action="store_true", help=f"run the {per_task} as Ray tasks (one CPU each)")
+    p.add_argument("--address", metavar="ADDR", help="with --ray: an existing cluster (auto | HOST:PORT | "
+                                                     "ray://HOST:PORT; default: a local instance on 127.0.0.1)")
+    p.add_argument("--workers", type=int, metavar="N", help=f"with --ray on a local instance: {per_task} at a time "
+                                                            "(default: this machine's CPUs)")
+
+
+def ray_arguments(args: Any) -> str | None:
+    """The checked ``--address`` (None: a local instance) of :func:`add_ray_arguments`'s options."""
+    if (args.address or args.workers is not None) and not args.ray:
+        raise CommandError("--address and --workers go with --ray")
+    if args.workers is not None and args.workers < 1:
+        raise CommandError("--workers must be >= 1")
+    return check_address(args.address)
 
 
 @contextmanager

@@ -12,6 +12,7 @@ import math
 from typing import TYPE_CHECKING
 
 from tether.tools.cli import EXIT_FAILED, EXIT_OK, CommandError, emit_json, info
+from tether.tools.cluster import add_ray_arguments, ray_arguments
 
 if TYPE_CHECKING:
     from tether.policies.tasks import DomainRandomization
@@ -53,11 +54,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                           "the layer stops (cause model_mismatch, naming the joint and the size)")
     p.add_argument("--log", metavar="PATH.rrd", help="record the campaign to a Rerun recording (fuzz layout: "
                                                      "each episode's attack and every stop as events; one campaign)")
-    p.add_argument("--ray", action="store_true", help="run the campaigns as Ray tasks (one CPU each)")
-    p.add_argument("--address", metavar="ADDR", help="with --ray: an existing cluster (auto | HOST:PORT | "
-                                                     "ray://HOST:PORT; default: a local instance on 127.0.0.1)")
-    p.add_argument("--workers", type=int, metavar="N", help="with --ray on a local instance: campaigns at a time "
-                                                            "(default: this machine's CPUs)")
+    add_ray_arguments(p, "campaigns")
     p.add_argument("--json", action="store_true", help="print one JSON object (several campaigns: "
                                                        "{\"campaigns\": [...], \"total_violations\": N})")
     p.set_defaults(func=run)
@@ -167,10 +164,7 @@ def run(args: argparse.Namespace) -> int:
         steps = round(1.0 / rate / args.physics_dt)
         if abs(steps * args.physics_dt - 1.0 / rate) > 1e-9:
             raise CommandError(f"--physics-dt {args.physics_dt:g} s does not divide the period {1.0 / rate:g} s")
-    if (args.address or args.workers is not None) and not args.ray:
-        raise CommandError("--address and --workers go with --ray")
-    if args.workers is not None and args.workers < 1:
-        raise CommandError("--workers must be >= 1")
+    address = ray_arguments(args)
     log_path = None
     if args.log:
         if args.ray or len(robots) * len(rates) * len(seeds) > 1:
@@ -178,9 +172,6 @@ def run(args: argparse.Namespace) -> int:
         from tether.tools.deploy_cmd import check_log_path
 
         log_path = str(check_log_path(args.log))
-    from tether.tools.cluster import check_address
-
-    address = check_address(args.address)
     for name in robots:
         mismatch_ranges(args.mismatch, load(name))  # an unknown robot or a bad spec: exit 2 before any campaign
     if args.safety_config:

@@ -9,6 +9,8 @@ answering on python-can's ``virtual`` bus in lock-step (16/12-bit quantisation o
 reply), the controller on the CAN backend. Every cell runs the same episodes (reset seeds ``seed +
 k``), shielded or not as asked. ``SPEC`` chooses cells: ``;``-separated, each ``can``, ``nominal``
 or ``key=value,...`` of :class:`~tether.runtime.mujoco_backend.Perturbations` fields.
+With ``--ray`` each cell is a Ray task (:func:`matrix_cell`) that loads the artifact from its directory,
+so on a cluster the directory must be on every node; the results are those of the serial matrix.
 """
 
 from __future__ import annotations
@@ -176,6 +178,19 @@ def run_matrix(artifact: Any, robot: Robot, cfg: Any, cells: list[Cell], episode
                     "outside_training": outside, "episodes": episodes,
                     **{k: res.get(k) for k in (*METRICS, "failures", "std_return")}})
     return out
+
+
+def matrix_cell(job: dict[str, Any]) -> dict[str, Any]:
+    """One cell of ``tether eval --matrix --ray`` (a Ray task): the artifact and the robot loaded (and
+    checked against each other) in this worker from ``job``'s paths, then :func:`run_matrix` on the cell."""
+    from tether.policies.artifact import load_artifact
+    from tether.robots import load
+
+    robot = load(job["robot"])
+    art = load_artifact(Path(job["policy"]), expect_robot=robot.name, expect_urdf_sha256=robot.urdf_sha256,
+                        expect_joint_names=robot.joint_names)
+    return run_matrix(art, robot, job["config"], [job["cell"]], job["episodes"], job["seed"],
+                      monitor_safety=job["monitor_safety"])[0]
 
 
 def print_table(cells: list[dict[str, Any]]) -> None:

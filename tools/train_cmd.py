@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from tether.tools.cli import EXIT_OK, CommandError, emit_json, info
+from tether.tools.cluster import add_ray_arguments, ray_arguments
 
 ROBOT_HELP = "robot name (see `tether robots`), URDF path or robot TOML (see `tether robots init`)"
 TASKS = ("reach", "track")
@@ -90,6 +91,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "each can, nominal or key=value,...)")
     e.add_argument("--png", metavar="PATH.png", help="--matrix: also write its heat map")
     e.add_argument("--rrd", metavar="PATH.rrd", help="--matrix: also write it as a Rerun recording")
+    add_ray_arguments(e, "matrix cells (--matrix)")
     e.add_argument("--twin-config", metavar="TOML", help="evaluate on this twin (a file `tether identify` writes)")
     e.add_argument("--json", action="store_true", help="print one JSON object")
     e.set_defaults(func=run_eval)
@@ -354,13 +356,22 @@ def _outside_training(trained: Any, evaluated: Any) -> list[str]:
 
 
 def _run_matrix(args: argparse.Namespace, art: Any, robot: Any, cfg: Any, cells: Any, episodes: int, seed: int,
-                policy_dir: Path) -> int:
-    from tether.tools.matrix import heatmap_png, matrix_recording, print_table, run_matrix
+                policy_dir: Path, robot_spec: str, address: str | None) -> int:
+    from tether.tools.matrix import heatmap_png, matrix_cell, matrix_recording, print_table, run_matrix
 
     if not args.json:
         info(f"eval --matrix: {len(cells)} cells x {episodes} episodes of {robot.name} {cfg.task} "
-             f"({art.algorithm}, {art.rate_hz:g} Hz{', shielded' if args.shielded else ''})")
-    results = run_matrix(art, robot, cfg, cells, episodes, seed, monitor_safety=not args.shielded)
+             f"({art.algorithm}, {art.rate_hz:g} Hz{', shielded' if args.shielded else ''})"
+             + (f" as {len(cells)} Ray tasks" if args.ray else ""))
+    if args.ray:
+        from tether.tools.cluster import ray_map
+
+        jobs = [{"policy": str(policy_dir.resolve()), "robot": robot_spec, "config": cfg, "cell": cell,
+                 "episodes": episodes, "seed": seed, "monitor_safety": not args.shielded} for cell in cells]
+        results = ray_map(matrix_cell, jobs, address=address, workers=args.workers,
+                          what="tether eval --matrix --ray")
+    else:
+        results = run_matrix(art, robot, cfg, cells, episodes, seed, monitor_safety=not args.shielded)
     trained = cfg.randomization
     title = (f"{policy_dir.name}: {robot.name} {cfg.task}, {episodes} episodes per cell, seed {seed}"
              f"{', shielded' if args.shielded else ''}")
@@ -395,6 +406,9 @@ def run_eval(args: argparse.Namespace) -> int:
     randomization = randomization_arg(args.randomize)
     if args.matrix is None and (args.png or args.rrd):
         raise CommandError("--png / --rrd need --matrix")
+    if args.matrix is None and args.ray:
+        raise CommandError("--ray spreads the cells of --matrix: it needs --matrix")
+    address = ray_arguments(args)
     if args.matrix is not None and randomization is not None:
         raise CommandError("--matrix and --randomize: the matrix's cells are the twins it evaluates on")
     for flag, value, suffix in (("--png", args.png, ".png"), ("--rrd", args.rrd, ".rrd")):
@@ -440,7 +454,9 @@ def run_eval(args: argparse.Namespace) -> int:
     cfg = cfg.replace(shielded=bool(args.shielded))
     check_against_robot(art, TaskModel(robot, cfg))
     if args.matrix is not None:
-        return _run_matrix(args, art, robot, cfg, cells, episodes, seed, policy_dir)
+        robot_spec = str(Path(args.robot).resolve()) if args.robot is not None and is_robot_file(args.robot) \
+            else robot.name  # what a Ray worker loads the same robot from
+        return _run_matrix(args, art, robot, cfg, cells, episodes, seed, policy_dir, robot_spec, address)
     outside = _outside_training(trained, randomization)
     if outside and not args.json:
         info(f"eval: outside what the policy was trained with: {', '.join(outside)}")
