@@ -278,6 +278,7 @@ class SafetyLayer:
             # bound's: 0.5 %, the discrete model's own resolution
             self.observer = MomentumObserver(nv, self.dt, cfg.observer_bandwidth_hz, robot.damping, robot.friction,
                                              kernels.FRICTION_SPEED, d_max=self.tau_max,
+                                             latency_ticks=cfg.latency_ticks, latency_min_ticks=0,
                                              mass_error=cfg.model_mass_error, friction_error=cfg.friction_error,
                                              floor=0.02 * self.tau_max, bound_floor=0.005 * self.tau_max)
             self.disturbance_hat, self.disturbance_bound = self.observer.d_hat, self.observer.bound

@@ -25,17 +25,32 @@ to second order. The momentum balance over the period is then::
 
 (the exact discretisation of dr/dt = K_O (d - r)). It needs only M and h, which the layer computes
 every tick anyway: no Coriolis matrix, no extra Pinocchio call. ``tau_applied`` is the torque that
-acted over the period: the one sent ``latency_ticks`` ticks before the previous tick.
+acted over the period: one sent between ``latency_min_ticks`` and ``latency_ticks`` ticks before the
+previous tick, or a mix of them (a command that lands within a period). Where the latency is known
+only to that range, the period's torque is only known to lie, per joint, in ``[tau_lo, tau_hi]``
+(the least and largest of those torques), so d_k is known to an interval::
+
+    d_k in [base_k - tau_hi, base_k - tau_lo],   base_k = M_avg (dq_k - dq_{k-1}) / dt + (h_k + h_{k-1}) / 2
+
+and the update uses the point of it nearest the estimate (the estimate moves only when no torque the
+latency allows explains the period with it): a command that changes fast is not read as a disturbance
+that flips sign each tick, which, planned with, would tighten every barrier by the torque's change.
 
 ``bound`` is how far d may be from ``d_hat`` while the estimate is in use, measured, not assumed.
 On a disturbance changing at a steady rate, the estimate lags the period's mean by |d_k - r_k| and
 the disturbance moves on by |r_k - r_{k-1}| per period; the estimate is used until the end of the
 next period, 1.5 periods after the middle of the one it measured (plus the latency), so::
 
-    bound_k = max(2 (|d_k - r_k| + (1.5 + latency_ticks) |r_k - r_{k-1}|), decay bound_{k-1}, floor)
+    bound_k = max(2 (|d_k - r_k| + (1.5 + latency_ticks) |r_k - r_{k-1}|), decay bound_{k-1}, floor,
+                  min(spread_k, |r_k|))
 
 twice the steady-rate figure (a disturbance that also curves), held and decaying over ten of the
 observer's time constants, and never below ``bound_floor`` (the model's own discretisation).
+``spread_k`` is how far the interval's farther end is from r_k (0 where the latency is known): d may
+be anywhere in it, and the bound covers it up to |r_k|, so that [r_k - bound_k, r_k + bound_k]
+always holds 0 and the barriers' interval ``[d_hat - bound - e, d_hat + bound + e]`` holds
+``[-e, e]``: on an arm inside the declared envelope (``|d| <= e``) the guarantee never rests on an
+estimate the latency leaves unsure, however fast the command changes.
 """
 
 from __future__ import annotations
@@ -54,9 +69,10 @@ S_FRICTION_SPEED, S_ALPHA, S_DECAY, S_HORIZON, S_DT, S_MASS_ERROR, S_FRICTION_ER
 
 
 @njit(cache=True)
-def observer_step(Mu, h, dq, tau_applied, M_prev, rows, scalars, h_out, started):  # noqa: ANN001,ANN201
+def observer_step(Mu, h, dq, tau_lo, tau_hi, M_prev, rows, scalars, h_out, started):  # noqa: ANN001,ANN201
     """One discrete momentum-observer update in place (see the module doc). ``Mu``: M(q) with its
-    upper triangle filled (Pinocchio's); ``h``: Pinocchio's C dq + g; ``M_prev`` and the rows
+    upper triangle filled (Pinocchio's); ``h``: Pinocchio's C dq + g; ``tau_lo``, ``tau_hi``: the
+    least and largest torque the latency allows over the period (equal where it is known); ``M_prev`` and the rows
     R_H_PREV (h with damping and friction), R_DQ_PREV: the previous tick's, rewritten; R_HAT: the
     estimate, |.| at most R_D_MAX; R_BOUND: its error bound, at least R_BOUND_FLOOR. ``started``
     False: only the previous-tick terms are stored.
@@ -84,11 +100,16 @@ def observer_step(Mu, h, dq, tau_applied, M_prev, rows, scalars, h_out, started)
             s += 0.5 * (m_now + M_prev[i, k]) * qdd[k]
             a += abs(m_now) * abs(qdd[k])
         if started:
-            d_k = s + 0.5 * (h_full[i] + h_prev[i]) - tau_applied[i]
+            base = s + 0.5 * (h_full[i] + h_prev[i])
+            d_k = min(max(r[i], base - tau_hi[i]), base - tau_lo[i])  # the nearest consistent value
             r_new = min(max(r[i] + alpha * (d_k - r[i]), -d_max[i]), d_max[i])
             step = r_new - r[i]
             r[i] = r_new
-            bound[i] = max(2.0 * (abs(d_k - r_new) + horizon * abs(step)), decay * bound[i], bound_floor[i])
+            # the period's d may be anywhere in its interval; covering that spread only up to |r| keeps
+            # [r - bound, r + bound] around 0, so the envelope's own bound still holds the true d
+            spread = max(abs(base - tau_hi[i] - r_new), abs(base - tau_lo[i] - r_new))
+            bound[i] = max(2.0 * (abs(d_k - r_new) + horizon * abs(step)), decay * bound[i], bound_floor[i],
+                           min(spread, abs(r_new)))
         envelope[i] = (mass_error * (abs(h[i]) + a) + friction_error * (damping[i] * abs(dq[i]) + friction[i])
                        + floor[i])
         share = max(share, abs(r[i]) / max(envelope[i], 1e-12))
@@ -112,7 +133,10 @@ class MomentumObserver:
         damping, friction: the joints' viscous damping (Nm s/rad) and dry friction (Nm) of the model.
         friction_speed: rad/s over which dry friction builds up (tanh), as the layer's model.
         latency_ticks: ticks between a torque being sent and it acting (the torque of a period is
-            the one sent that many ticks before its start).
+            the one sent that many ticks before its start): the largest, where it is a range.
+        latency_min_ticks: the least (default: ``latency_ticks``, a latency known exactly); below it, the
+            period's torque may be any of (or between) those sent ``latency_min_ticks`` to
+            ``latency_ticks`` ticks before its start (see the module doc).
         d_max: Nm per joint, the largest estimate (a reading's glitch, differentiated, must not
             become a disturbance larger than the actuators could ever counter); None: no limit.
         mass_error, friction_error, floor: the model's envelope (see :func:`observer_step`) that
@@ -127,12 +151,18 @@ class MomentumObserver:
 
     def __init__(self, nv: int, dt: float, bandwidth_hz: float, damping: np.ndarray, friction: np.ndarray,
                  friction_speed: float, latency_ticks: int = 0, d_max: np.ndarray | None = None,
+                 latency_min_ticks: int | None = None,
                  mass_error: float = 0.25, friction_error: float = 1.0, floor: np.ndarray | None = None,
                  bound_floor: np.ndarray | None = None) -> None:
         if not (math.isfinite(bandwidth_hz) and bandwidth_hz > 0):
             raise ValueError(f"observer bandwidth must be > 0 Hz, got {bandwidth_hz!r}")
         if not (isinstance(latency_ticks, int) and latency_ticks >= 0):
             raise ValueError(f"latency_ticks must be an integer >= 0, got {latency_ticks!r}")
+        if latency_min_ticks is None:
+            latency_min_ticks = latency_ticks
+        if not (isinstance(latency_min_ticks, int) and 0 <= latency_min_ticks <= latency_ticks):
+            raise ValueError(f"latency_min_ticks must be an integer in 0..{latency_ticks}, got {latency_min_ticks!r}")
+        self.latency_min_ticks = latency_min_ticks
         self.nv, self.dt, self.bandwidth_hz = nv, float(dt), float(bandwidth_hz)
         gain = 2.0 * math.pi * self.bandwidth_hz  # K_O, 1/s
         self.latency_ticks = latency_ticks
@@ -153,6 +183,7 @@ class MomentumObserver:
         self.qdd = rows[R_QDD]  # rad/s^2, the last period's measured acceleration
         self._M_prev = np.zeros((nv, nv))
         self._h_out = np.zeros(nv)
+        self._tau_lo, self._tau_hi = np.zeros(nv), np.zeros(nv)
         self._sent: deque[np.ndarray] = deque(maxlen=latency_ticks + 1)
         self.started = False
 
@@ -168,15 +199,18 @@ class MomentumObserver:
         """Update the estimate at the state whose M (upper triangle filled), h = C dq + g and dq are
         given; ``tau_sent``: the torque sent at the previous tick (None at the first). ``h_out``
         (may be ``h``) receives h - d_hat. Returns the estimate's largest share of ``envelope``."""
-        if self.latency_ticks == 0:  # the torque of the period just ended is the one sent last
-            tau, full = tau_sent, self.started and tau_sent is not None
-        else:
-            sent = self._sent
-            if self.started and tau_sent is not None:
-                sent.append(tau_sent)
-            full = len(sent) == sent.maxlen
-            tau = sent[0] if full else None
-        share = observer_step(M_upper, h, dq, self.d_hat if tau is None else tau, self._M_prev, self._rows,
+        sent = self._sent
+        if self.started and tau_sent is not None:
+            sent.append(tau_sent)
+        full = len(sent) == sent.maxlen
+        if full:
+            # sent[0] was sent latency_ticks ticks before the last; sent[-1 - latency_min_ticks] the least late
+            np.copyto(self._tau_lo, sent[0])
+            np.copyto(self._tau_hi, sent[0])
+            for k in range(1, len(sent) - self.latency_min_ticks):
+                np.minimum(self._tau_lo, sent[k], out=self._tau_lo)
+                np.maximum(self._tau_hi, sent[k], out=self._tau_hi)
+        share = observer_step(M_upper, h, dq, self._tau_lo, self._tau_hi, self._M_prev, self._rows,
                               self._scalars, self._h_out if h_out is None else h_out, full)
         self.started = True
         return share

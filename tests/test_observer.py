@@ -119,6 +119,73 @@ def test_the_bound_covers_the_estimates_error_while_it_is_in_use(name, rate_hz, 
     assert np.all(np.median(observer.bound) < 0.1 * tau_max)  # a bound, not the whole torque range
 
 
+def _chattering_run(robot, rate_hz: float, twin_latency: int, observer: MomentumObserver) -> tuple[np.ndarray, ...]:  # noqa: ANN001
+    """A twin 20 % heavier than the model (inside the declared envelope) driven by a command that flips
+    by +-10 % of the torque limit every tick: (|d - d_hat|, bound, envelope, |d|) per tick after 0.2 s."""
+    dt, tau_max = 1.0 / rate_hz, robot.limits.tau_max
+    twin = MujocoTwin(robot, control_dt=dt, perturbations=Perturbations(mass_scale=1.2, latency_ticks=twin_latency))
+    twin.start()
+    nominal = robot.twin(timestep=0.001)
+    data = robot.model.createData()
+    phase = np.random.default_rng(1).uniform(0, 2 * np.pi, robot.nv)
+    sent, rows = None, []
+    for k in range(int(2.0 * rate_hz)):
+        s = twin.read()
+        pin.computeAllTerms(robot.model, data, s.q, s.dq)
+        observer.update(data.M, data.nle, s.dq, sent)
+        d_hat, bound, envelope = observer.d_hat.copy(), observer.bound.copy(), observer.envelope.copy()
+        pos = robot.joint_positions(s.q)
+        sent = (robot.gravity(s.q) - 0.2 * tau_max * (pos - robot.joint_positions(robot.home)) - 0.05 * tau_max * s.dq
+                + 0.05 * tau_max * np.sin(2 * np.pi * 0.8 * k * dt + phase) + 0.1 * tau_max * (1 if k % 2 else -1))
+        twin.write(sent)
+        if k * dt > 0.2:
+            d = _mujoco_disturbance(twin, nominal)
+            rows.append((np.abs(d - d_hat), bound, envelope, np.abs(d)))
+    return tuple(np.array(x) for x in zip(*rows, strict=True))
+
+
+@pytest.mark.parametrize(("name", "rate_hz"), [("panda", 250.0), ("panda", 1000.0), ("ur5", 250.0), ("ur5", 1000.0)])
+@pytest.mark.parametrize("twin_latency", [0, 1])
+def test_a_latency_known_only_to_its_range_leaves_the_envelope_holding_the_disturbance(name, rate_hz, twin_latency,
+                                                                                         robot_factory) -> None:
+    """The layer's observer is told the declared range (0 to latency_ticks), not the latency: a command
+    that changes fast is then no disturbance it chases, and [d_hat - bound - e, d_hat + bound + e] (what
+    the barriers plan with) holds the true d on every tick, with the latency 0 or 1; an observer told
+    one exact latency on a twin with the other reads the command's change as d and its bound swells."""
+    robot = robot_factory(name)
+    dt, tau_max = 1.0 / rate_hz, robot.limits.tau_max
+
+    def observer(latency: int, least: int) -> MomentumObserver:
+        return MomentumObserver(robot.nv, dt, 30.0, robot.damping, robot.friction, FRICTION_SPEED,
+                                latency_ticks=latency, latency_min_ticks=least, floor=0.02 * tau_max,
+                                bound_floor=0.005 * tau_max)
+
+    error, bound, envelope, size = _chattering_run(robot, rate_hz, twin_latency, observer(1, 0))
+    assert np.all(size <= envelope)  # the twin is inside the envelope: the claim applies
+    assert np.all(error <= bound + envelope)
+    assert np.all(np.median(bound, axis=0) < 0.1 * tau_max)  # the chatter did not become the bound
+    _, wrong_bound, _, _ = _chattering_run(robot, rate_hz, twin_latency, observer(1 - twin_latency, 1 - twin_latency))
+    assert np.median(wrong_bound, axis=0).max() > 3 * np.median(bound, axis=0).max(), np.median(wrong_bound, axis=0)
+
+
+def test_the_shipped_policy_on_a_twin_one_tick_late_is_not_stopped() -> None:
+    """One tick of latency is inside the declared envelope (latency_ticks 1): the shielded reach policy
+    reaches with no stop on such a twin (its observer chased the torque's change and stopped it)."""
+    from pathlib import Path
+
+    from tether.policies.artifact import load_artifact
+    from tether.policies.deploy import task_config_of
+    from tether.policies.evaluation import evaluate_policy
+    from tether.policies.tasks import DomainRandomization, TetherEnv
+
+    art = load_artifact(Path(__file__).resolve().parents[1] / "policies" / "pretrained" / "panda-reach")
+    cfg = task_config_of(art).replace(shielded=True, randomization=DomainRandomization(latency_ticks=(1, 1)))
+    env = TetherEnv(load("panda"), config=cfg)
+    result = evaluate_policy(env, art.act, 4, 0)
+    env.close()
+    assert result["stops_per_episode"] == 0.0 and result["success_rate"] == 1.0, result
+
+
 def _zero_torque_episodes(robot, rate_hz: float, twin_payload_kg: float, config: SafetyConfig, episodes: int,
                           seconds: float, seed: int = 0) -> tuple[dict[str, int], list[object], list[np.ndarray]]:  # noqa: ANN001
     """The ``zero`` policy (gravity drop) from random safe states on a twin carrying

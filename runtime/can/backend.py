@@ -198,6 +198,8 @@ class _Motor:
     enc_epoch: list[int] = field(default_factory=lambda: [-1] * _RING)
     enc_q: list[float] = field(default_factory=lambda: [0.0] * _RING)
     enc_int: list[float] = field(default_factory=lambda: [0.0] * _RING)
+    #: the running sum of |dq change| dt / 2 (rad): how far the trapezoid may be from the true integral
+    enc_slack: list[float] = field(default_factory=lambda: [0.0] * _RING)
     enc_last: int = -1  # batch of the last entry
     enc_n: int = 0  # epoch: a gap longer than the window starts a new integral
     enc_dq: float = 0.0  # rad/s at the last entry
@@ -911,7 +913,8 @@ class CanBackend(Backend):
 
     def _encoder_check(self, m: _Motor, batch: int, window: int) -> None:
         """Position change over ``window`` batches vs the trapezoid integral of the velocity readings
-        (a stuck or jumping encoder breaks it; quantisation and the configured sensor noise stay below).
+        (a stuck or jumping encoder breaks it; quantisation and the configured sensor noise stay below,
+        and the tolerance widens by how unsure the trapezoid is where the velocity changes fast).
         The integral runs over the backend's time, so periods skipped after an overrun count."""
         last = m.enc_last
         if batch == last:
@@ -919,22 +922,28 @@ class CanBackend(Backend):
         t = self._reading_time(batch)
         if last < 0 or batch - last > window:
             m.enc_n += 1  # start over after a long gap: no integral across it
-            integral = 0.0
+            integral = slack = 0.0
         else:
             j = last % _RING
-            integral = m.enc_int[j] + 0.5 * (m.enc_dq + m.dq) * (t - m.enc_t[j])
+            step = t - m.enc_t[j]
+            integral = m.enc_int[j] + 0.5 * (m.enc_dq + m.dq) * step
+            # a velocity that changes a lot between readings (a loop that rings, readings late on a
+            # busy machine) leaves the trapezoid unsure by up to half the change times the step
+            slack = m.enc_slack[j] + 0.5 * abs(m.dq - m.enc_dq) * step
         i = batch % _RING
         m.enc_batch[i], m.enc_epoch[i], m.enc_q[i], m.enc_int[i], m.enc_t[i] = batch, m.enc_n, m.q, integral, t
+        m.enc_slack[i] = slack
         m.enc_last, m.enc_dq = batch, m.dq
         k = (batch - window) % _RING
         if m.enc_batch[k] != batch - window or m.enc_epoch[k] != m.enc_n:
             return
         moved = m.q - m.enc_q[k]
         expected = integral - m.enc_int[k]
-        if abs(moved - expected) > self._encoder_allowance + 0.1 * abs(expected):
+        tolerance = self._encoder_allowance + slack - m.enc_slack[k]
+        if abs(moved - expected) > tolerance + 0.1 * abs(expected):
             self._fault(m, f"encoder inconsistent (stuck?): position moved {moved:+.4f} rad in "
                            f"{(t - m.enc_t[k]) * 1e3:.0f} ms while its velocity integrates to "
-                           f"{expected:+.4f} rad (tolerance {self._encoder_allowance:.4f} rad) ({m.describe})")
+                           f"{expected:+.4f} rad (tolerance {tolerance:.4f} rad) ({m.describe})")
 
     def _reading_time(self, batch: int) -> float:
         """Backend time (s) of a reading of ``batch``: simulated, or wall time with the skipped periods."""
