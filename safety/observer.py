@@ -56,7 +56,6 @@ estimate the latency leaves unsure, however fast the command changes.
 from __future__ import annotations
 
 import math
-from collections import deque
 
 import numpy as np
 from numba import njit
@@ -69,10 +68,11 @@ S_FRICTION_SPEED, S_ALPHA, S_DECAY, S_HORIZON, S_DT, S_MASS_ERROR, S_FRICTION_ER
 
 
 @njit(cache=True)
-def observer_step(Mu, h, dq, tau_lo, tau_hi, M_prev, rows, scalars, h_out, started):  # noqa: ANN001,ANN201
+def observer_step(Mu, h, dq, sent, last, least, most, M_prev, rows, scalars, h_out, started):  # noqa: ANN001,ANN201
     """One discrete momentum-observer update in place (see the module doc). ``Mu``: M(q) with its
-    upper triangle filled (Pinocchio's); ``h``: Pinocchio's C dq + g; ``tau_lo``, ``tau_hi``: the
-    least and largest torque the latency allows over the period (equal where it is known); ``M_prev`` and the rows
+    upper triangle filled (Pinocchio's); ``h``: Pinocchio's C dq + g; ``sent``: a ring of the torques
+    sent, the last at row ``last``: the period's torque lies, per joint, between the least and the
+    largest of those sent ``least`` to ``most`` ticks before the last; ``M_prev`` and the rows
     R_H_PREV (h with damping and friction), R_DQ_PREV: the previous tick's, rewritten; R_HAT: the
     estimate, |.| at most R_D_MAX; R_BOUND: its error bound, at least R_BOUND_FLOOR. ``started``
     False: only the previous-tick terms are stored.
@@ -100,14 +100,20 @@ def observer_step(Mu, h, dq, tau_lo, tau_hi, M_prev, rows, scalars, h_out, start
             s += 0.5 * (m_now + M_prev[i, k]) * qdd[k]
             a += abs(m_now) * abs(qdd[k])
         if started:
+            n_sent = sent.shape[0]
+            tau_lo = tau_hi = sent[(last - least) % n_sent, i]
+            for back in range(least + 1, most + 1):
+                tau = sent[(last - back) % n_sent, i]
+                tau_lo = min(tau_lo, tau)
+                tau_hi = max(tau_hi, tau)
             base = s + 0.5 * (h_full[i] + h_prev[i])
-            d_k = min(max(r[i], base - tau_hi[i]), base - tau_lo[i])  # the nearest consistent value
+            d_k = min(max(r[i], base - tau_hi), base - tau_lo)  # the nearest consistent value
             r_new = min(max(r[i] + alpha * (d_k - r[i]), -d_max[i]), d_max[i])
             step = r_new - r[i]
             r[i] = r_new
             # the period's d may be anywhere in its interval; covering that spread only up to |r| keeps
             # [r - bound, r + bound] around 0, so the envelope's own bound still holds the true d
-            spread = max(abs(base - tau_hi[i] - r_new), abs(base - tau_lo[i] - r_new))
+            spread = max(abs(base - tau_hi - r_new), abs(base - tau_lo - r_new))
             bound[i] = max(2.0 * (abs(d_k - r_new) + horizon * abs(step)), decay * bound[i], bound_floor[i],
                            min(spread, abs(r_new)))
         envelope[i] = (mass_error * (abs(h[i]) + a) + friction_error * (damping[i] * abs(dq[i]) + friction[i])
@@ -183,15 +189,15 @@ class MomentumObserver:
         self.qdd = rows[R_QDD]  # rad/s^2, the last period's measured acceleration
         self._M_prev = np.zeros((nv, nv))
         self._h_out = np.zeros(nv)
-        self._tau_lo, self._tau_hi = np.zeros(nv), np.zeros(nv)
-        self._sent: deque[np.ndarray] = deque(maxlen=latency_ticks + 1)
+        self._sent = np.zeros((latency_ticks + 1, nv))  # a ring of the torques sent, the last at _last
+        self._last, self._count = -1, 0
         self.started = False
 
     def reset(self) -> None:
         """Forget the estimate and the history: the next update starts it again from zero."""
         self.d_hat[:] = 0.0
         self.bound[:] = 0.0
-        self._sent.clear()
+        self._last, self._count = -1, 0
         self.started = False
 
     def update(self, M_upper: np.ndarray, h: np.ndarray, dq: np.ndarray, tau_sent: np.ndarray | None,
@@ -201,16 +207,11 @@ class MomentumObserver:
         (may be ``h``) receives h - d_hat. Returns the estimate's largest share of ``envelope``."""
         sent = self._sent
         if self.started and tau_sent is not None:
-            sent.append(tau_sent)
-        full = len(sent) == sent.maxlen
-        if full:
-            # sent[0] was sent latency_ticks ticks before the last; sent[-1 - latency_min_ticks] the least late
-            np.copyto(self._tau_lo, sent[0])
-            np.copyto(self._tau_hi, sent[0])
-            for k in range(1, len(sent) - self.latency_min_ticks):
-                np.minimum(self._tau_lo, sent[k], out=self._tau_lo)
-                np.maximum(self._tau_hi, sent[k], out=self._tau_hi)
-        share = observer_step(M_upper, h, dq, self._tau_lo, self._tau_hi, self._M_prev, self._rows,
-                              self._scalars, self._h_out if h_out is None else h_out, full)
+            self._last = (self._last + 1) % sent.shape[0]
+            sent[self._last] = tau_sent
+            self._count += 1
+        share = observer_step(M_upper, h, dq, sent, self._last, self.latency_min_ticks, self.latency_ticks,
+                              self._M_prev, self._rows, self._scalars, self._h_out if h_out is None else h_out,
+                              self._count >= sent.shape[0])
         self.started = True
         return share
