@@ -60,6 +60,7 @@ class TickState:
     frac: float = 1.0  # the braking fraction a and jerk were planned with (a / frac: all the limits give)
     h_rigid: np.ndarray | None = None  # C dq + g alone (h without the joints' damping and friction)
     qdd_unknown: np.ndarray | None = None  # rad/s^2 the model cannot predict (friction at rest), per joint
+    qdd_gain: np.ndarray | None = None  # the most a torque's acceleration may be on the arm, x the model's (>= 1)
     tick: int = 0  # the layer's tick count (what is computed once per tick is keyed on it)
 
 
@@ -166,6 +167,7 @@ class PositionBarrier(JointConstraint):
         self.band = float(band)  # rad (m) a position reading may be off
         self.held = bool(held)  # sample-and-hold: the position moves by the period at the end speed
         self._no_unknown = np.zeros(len(self.q_min))
+        self._no_gain = np.ones(len(self.q_min))
 
     def kernel_params(self) -> np.ndarray:
         n = len(self.q_min)
@@ -174,8 +176,10 @@ class PositionBarrier(JointConstraint):
 
     def tighten(self, s: TickState, b: Bounds, full: bool = False) -> int:
         unknown = self._no_unknown if full or s.qdd_unknown is None else s.qdd_unknown
+        gain = self._no_gain if full or s.qdd_gain is None else s.qdd_gain
         return kernels.tighten_position(s.positions, s.dq, s.qdd_prev, self.q_min, self.q_max, s.a_brake, s.jerk,
-                                        s.frac if full else 1.0, s.jump, s.dt, unknown, b.qlo, b.qhi, b.ids[2],
+                                        s.frac if full else 1.0, s.jump, s.dt, unknown, s.qdd_free, gain, b.qlo,
+                                        b.qhi, b.ids[2],
                                         b.ids[3], self.name_base, self.tolerance, self.latency_s, self.band, s.frac,
                                         self.held)
 
@@ -201,6 +205,7 @@ class VelocityBarrier(JointConstraint):
         self.latency_s = float(latency_s)  # s the command waits before it acts (held for this plus a period)
         self.band = float(band)  # rad/s (m/s) a velocity reading may be off
         self._no_unknown = np.zeros(len(self.v_max))
+        self._no_gain = np.ones(len(self.v_max))
 
     def kernel_params(self) -> np.ndarray:
         n = len(self.v_max)
@@ -209,9 +214,10 @@ class VelocityBarrier(JointConstraint):
 
     def tighten(self, s: TickState, b: Bounds, full: bool = False) -> int:
         unknown = self._no_unknown if full or s.qdd_unknown is None else s.qdd_unknown
+        gain = self._no_gain if full or s.qdd_gain is None else s.qdd_gain
         return kernels.tighten_velocity(s.dq, self.v_plan, self.v_max, s.jerk, s.frac if full else 1.0, s.dt,
-                                        unknown, b.qlo, b.qhi, b.ids[2], b.ids[3], self.name_base, self.tolerance,
-                                        s.qdd_prev, self.latency_s, self.band)
+                                        unknown, s.qdd_free, gain, b.qlo, b.qhi, b.ids[2], b.ids[3], self.name_base,
+                                        self.tolerance, s.qdd_prev, self.latency_s, self.band)
 
     def outside_reason(self, s: TickState, joint: int, joint_names: tuple[str, ...]) -> str:
         return f"{joint_names[joint]} at {s.dq[joint]:.3f} rad/s beyond v_max {self.v_max[joint]:.3f}"

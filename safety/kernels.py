@@ -194,16 +194,28 @@ def tighten_rate_box(tau_prev, rate_max, T, lo, hi, lo_id, hi_id, base):  # noqa
 
 
 @njit(cache=True)
-def tighten_position(positions, dq, qdd_prev, q_min, q_max, a, jerk, frac, jump, T, unknown, qlo, qhi, qlo_id,
-                     qhi_id, base, tolerance, pre=0.0, band=0.0, braking_fraction=1.0,
+def toward_limit(b, free, gain, side):  # noqa: ANN001,ANN201
+    """An acceleration bound ``b`` (rad/s^2; ``side`` +1 an upper bound, -1 a lower one) made to hold
+    where a torque's acceleration, qdd - free, may be up to ``gain`` x the model's (an arm lighter
+    than its model, see :func:`dynamics_terms`): a bound that lets the joint speed up toward its
+    limit from ``free`` shrinks toward ``free``; one that asks for braking stays as planned."""
+    if (b - free) * side > 0.0:
+        return free + (b - free) / gain
+    return b
+
+
+@njit(cache=True)
+def tighten_position(positions, dq, qdd_prev, q_min, q_max, a, jerk, frac, jump, T, unknown, free, gain, qlo, qhi,
+                     qlo_id, qhi_id, base, tolerance, pre=0.0, band=0.0, braking_fraction=1.0,
                      held=True):  # noqa: ANN001,ANN201
     """The position barrier's bounds on qdd (rad/s^2), intersected with [qlo, qhi] in place as
     :func:`tighten_box` does: each boundary approached with :func:`approach_bound` at braking
     ``a / frac`` and jerk ``jerk / frac`` (the command held for the latency ``pre`` (s) and one
     period), then tightened by ``unknown`` (the acceleration the model cannot predict), but never
     beyond all the braking the limits give (``a / braking_fraction``: a row no torque meets helps no
-    one). ``band``: how far a reading may be off (see :func:`past_curve_bound`). Returns the first
-    joint beyond a limit by more than ``tolerance`` (-1: none)."""
+    one), and held for a torque's acceleration up to ``gain`` x the model's (:func:`toward_limit`,
+    ``free`` the acceleration at zero torque). ``band``: how far a reading may be off (see
+    :func:`past_curve_bound`). Returns the first joint beyond a limit by more than ``tolerance`` (-1: none)."""
     outside = -1
     for i in range(positions.shape[0]):
         a_i = a[i] / frac
@@ -214,14 +226,14 @@ def tighten_position(positions, dq, qdd_prev, q_min, q_max, a, jerk, frac, jump,
         if math.isfinite(q_max[i]):
             b = approach_bound(q_max[i] - positions[i], dq[i], qdd_prev[i], a_i, j_i, T, reach, pre, a_all,
                                band, held) - unknown[i]
-            b = max(b, -a_all)
+            b = max(toward_limit(b, free[i], gain[i], 1.0), -a_all)
             if b < qhi[i]:
                 qhi[i] = b
                 qhi_id[i] = base + 2 * i + 1
         if math.isfinite(q_min[i]):
             b = -approach_bound(positions[i] - q_min[i], -dq[i], -qdd_prev[i], a_i, j_i, T, reach, pre, a_all,
                                 band, held) + unknown[i]
-            b = min(b, a_all)
+            b = min(toward_limit(b, free[i], gain[i], -1.0), a_all)
             if b > qlo[i]:
                 qlo[i] = b
                 qlo_id[i] = base + 2 * i
@@ -231,21 +243,23 @@ def tighten_position(positions, dq, qdd_prev, q_min, q_max, a, jerk, frac, jump,
 
 
 @njit(cache=True)
-def tighten_velocity(dq, v_plan, v_max, jerk, frac, T, unknown, qlo, qhi, qlo_id, qhi_id, base,
+def tighten_velocity(dq, v_plan, v_max, jerk, frac, T, unknown, free, gain, qlo, qhi, qlo_id, qhi_id, base,
                      tolerance, qdd_prev, pre=0.0, band=0.0):  # noqa: ANN001,ANN201
     """The velocity barrier's bounds on qdd (:func:`velocity_bound` toward ``v_plan`` at jerk
     ``jerk / frac``, the command held for the latency ``pre`` (s) and one period after the
-    acceleration already sent, ``qdd_prev``; the reading up to ``band`` rad/s off), intersected as
-    :func:`tighten_position` does. Returns the first joint faster than ``v_max (1 + tolerance)``
-    (-1: none)."""
+    acceleration already sent, ``qdd_prev``; the reading up to ``band`` rad/s off), intersected and
+    held for the inertia error (``free``, ``gain``) as :func:`tighten_position` does. Returns the
+    first joint faster than ``v_max (1 + tolerance)`` (-1: none)."""
     outside = -1
     for i in range(dq.shape[0]):
         j_i = jerk[i] / frac
-        b = velocity_bound(v_plan[i] - band - dq[i], j_i, T, pre, qdd_prev[i]) - unknown[i]
+        b = toward_limit(velocity_bound(v_plan[i] - band - dq[i], j_i, T, pre, qdd_prev[i]) - unknown[i], free[i],
+                         gain[i], 1.0)
         if b < qhi[i]:
             qhi[i] = b
             qhi_id[i] = base + 2 * i + 1
-        b = -velocity_bound(v_plan[i] - band + dq[i], j_i, T, pre, -qdd_prev[i]) + unknown[i]
+        b = toward_limit(-velocity_bound(v_plan[i] - band + dq[i], j_i, T, pre, -qdd_prev[i]) + unknown[i],
+                         free[i], gain[i], -1.0)
         if b > qlo[i]:
             qlo[i] = b
             qlo_id[i] = base + 2 * i
@@ -617,9 +631,9 @@ def active_codes(tau, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, ids, G, h_rows,
 
 
 #: rows of dynamics_terms' work buffer
-W_A, W_J, W_JUMP, W_FREE, W_PREV, W_H, W_UNKNOWN, W_DQ, W_TAU_PREV = range(9)
+W_A, W_J, W_JUMP, W_FREE, W_PREV, W_H, W_UNKNOWN, W_DQ, W_TAU_PREV, W_GAIN = range(10)
 #: the work buffer's first row of M^-1 (its last nv rows): one array holds the tick's terms
-W_MINV = 9
+W_MINV = 10
 #: joint speed (rad/s) over which dry friction builds up (tanh), as MuJoCo's regularised friction loss
 FRICTION_SPEED = 0.01
 
@@ -652,6 +666,9 @@ def dynamics_terms(Mu, h, g, tau_prev, dq, damping, friction, tau_max, rate_max,
     fraction and some Nm, and a joint at rest holds with any friction torque in [-f, f], which no
     model predicts: these and ``d_extra`` are per joint, through sum_k |M^-1_ik| d_k. ``d_bound``
     (written, Nm per joint) is the envelope's own bound on d: e |h| + m |Jp^T g| + the friction terms.
+    A mass and inertia error also scales what a torque does, which no additive bound covers (it grows
+    with the torque being chosen): ``work[W_GAIN]`` is the most a torque's acceleration may be on the
+    arm as a multiple of the model's, which the barriers hold for (:func:`toward_limit`).
     """
     n = h.shape[0]
     h_full = work[W_H]  # h with the joints' damping and friction, less the estimated disturbance
@@ -704,6 +721,10 @@ def dynamics_terms(Mu, h, g, tau_prev, dq, damping, friction, tau_max, rate_max,
         work[W_FREE, i] = free[i]
         work[W_PREV, i] = prev[i]
         work[W_UNKNOWN, i] = delta + e_m * abs(rigid) + m_pay * g0 * abs(pay)
+        # an arm lighter than its model by e_m: a torque's acceleration up to 1 / (1 - e) x the plan,
+        # e the inertia's share of M_ii times e_m (M carries the held period's damping, unscaled)
+        e_i = e_m * max(M[i, i] - envelope[E_HOLD] * damping[i], 0.0) / M[i, i]
+        work[W_GAIN, i] = 1.0 / (1.0 - e_i)
     return True
 
 
@@ -1491,6 +1512,8 @@ def tighten_joint_bounds(program, params, positions, dq, tau_prev, work, T, frac
     n = dq.shape[0]
     a, jerk, jump, prev = work[W_A], work[W_J], work[W_JUMP], work[W_PREV]
     unknown = np.zeros(n) if full else work[W_UNKNOWN]
+    gain = np.ones(n) if full else work[W_GAIN]
+    free = work[W_FREE]
     div = frac if full else 1.0
     lo, hi, qlo, qhi = values[0], values[1], values[2], values[3]
     first, where = -1, -1
@@ -1505,10 +1528,11 @@ def tighten_joint_bounds(program, params, positions, dq, tau_prev, work, T, frac
                 tighten_rate_box(tau_prev, params[p], T, lo, hi, ids[0], ids[1], base)
         elif code == JC_POSITION:  # params: q_min, q_max, tolerance, latency (s), reading band, held
             out = tighten_position(positions, dq, prev, params[p], params[p + 1], a, jerk, div, jump, T, unknown,
-                                   qlo, qhi, ids[2], ids[3], base, params[p + 2, 0], params[p + 3, 0],
+                                   free, gain, qlo, qhi, ids[2], ids[3], base, params[p + 2, 0], params[p + 3, 0],
                                    params[p + 4, 0], frac, params[p + 5, 0] > 0.0)
         elif code == JC_VELOCITY:  # params: v_plan, v_max, tolerance, latency (s), reading band
-            out = tighten_velocity(dq, params[p], params[p + 1], jerk, div, T, unknown, qlo, qhi, ids[2], ids[3],
+            out = tighten_velocity(dq, params[p], params[p + 1], jerk, div, T, unknown, free, gain, qlo, qhi, ids[2],
+                                   ids[3],
                                    base, params[p + 2, 0], prev, params[p + 3, 0], params[p + 4, 0])
         if out >= 0 and first < 0:
             first, where = k, out

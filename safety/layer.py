@@ -232,7 +232,8 @@ class SafetyLayer:
         self._tick_state_buf = TickState(np.zeros(robot.nq), np.zeros(nv), np.zeros(nv), self.dt, self._M,
                                          self._Minv, w[kernels.W_H], w[kernels.W_FREE], np.zeros(nv),
                                          w[kernels.W_PREV], w[kernels.W_A], w[kernels.W_J], w[kernels.W_JUMP],
-                                         cfg.braking_fraction, np.empty(nv), w[kernels.W_UNKNOWN])
+                                         cfg.braking_fraction, np.empty(nv), w[kernels.W_UNKNOWN],
+                                         w[kernels.W_GAIN])
         self._rows: Rows = self._no_rows  # the tick's rows, all row constraints' stacked
         # (constraint, its first row) per part of the stacked rows, and the same as a cache key
         self._row_owners: tuple[tuple[RowConstraint, int], ...] = tuple((c, 0) for c in self._row_constraints[:1])

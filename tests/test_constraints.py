@@ -37,10 +37,11 @@ def _decode(x: dict) -> object:
 
 def test_recorded_fuzz_replays_bit_for_bit_through_the_layer():
     """Every call a seeded fuzz campaign made to its layers (every attack, operator stops of
-    category 1 and 2, resets; panda 500 Hz, ur5 1 kHz, so101 250 Hz: 2700 ticks), recorded with the
-    layer before its constraints became objects (tick_terms, packed limits, integer codes), replays
-    through today's layer to the same torques bit for bit, the same active names, modes and stops.
-    (The recording predates the momentum observer: the layer replays without it.)"""
+    category 1 and 2, resets; panda 500 Hz, ur5 1 kHz, so101 250 Hz: 2700 ticks), recorded by
+    tests/data/record_layer_replay.py when the layer's maths last changed on purpose, replays through
+    today's layer to the same torques bit for bit, the same active names, modes and stops: a change
+    that was not meant to change the layer's output cannot pass unseen.
+    (Recorded and replayed without the momentum observer, whose estimate is state the calls do not carry.)"""
     data = json.loads(gzip.decompress((DATA / "layer_replay.json.gz").read_bytes()))
     kinds: set[str] = set()
     for name, rec in data.items():

@@ -178,16 +178,28 @@ def test_every_attack_on_the_nominal_twin_at_250_500_and_1000_hz_without_a_viola
         assert "infeasible" not in res.stops_by_cause, (rate, res.stops_by_cause)
 
 
-@pytest.mark.parametrize("name", ["panda", "ur5", "z1", "so101"])
+@pytest.mark.parametrize("name", ["panda", "ur5", "ur10", "z1", "so101"])
 def test_every_attack_on_twins_inside_the_default_envelope_without_a_violation(name):
     """`tether fuzz --attack all --mismatch default` (each episode's twin drawn from the declared
     envelope: masses x0.75-1.25, the rated payload, one tick of latency, friction and damping
-    x0.5-2, noise and quantisation), CI-sized: zero violations at 250, 500 and 1000 Hz. (ur10 at
-    250 Hz, its 10 kg rated payload on the wrist, and xarm7, whose wrist joint's damping sets its
-    speed within a physics step, do not hold it yet.)"""
+    x0.5-2, noise and quantisation), CI-sized: zero violations at 250, 500 and 1000 Hz. (xarm7,
+    whose wrist joint's damping sets its speed within a physics step, does not hold it yet.)"""
     from tether.tools.fuzz_cmd import _mismatch
 
     robot = load(name)
     for rate in (250.0, 500.0, 1000.0):
         res = run_campaign(robot, "all", ticks=700, rate_hz=rate, seed=0, mismatch=_mismatch("default", robot))
         assert res.total_violations == 0, (rate, res.violations, res.first_violations)
+
+
+def test_a_twin_lighter_than_its_model_does_not_overshoot_v_max():
+    """ur10 at 250 Hz, seed 1, episode 3: links x0.79, a 4.9 kg payload, one tick of latency; the
+    `limits` attack from rest drove wrist_2 to 3.73 rad/s (v_max 3.2) in four ticks, because a torque
+    moves a lighter arm up to 1 / (1 - 0.21) x faster than the model plans, which no additive bound
+    covers. The barriers now hold for that gain (kernels.toward_limit): no violation."""
+    from tether.tools.fuzz_cmd import _mismatch
+
+    robot = load("ur10")
+    res = run_campaign(robot, "all", ticks=2000, rate_hz=250.0, seed=1, mismatch=_mismatch("default", robot))
+    assert res.total_violations == 0, (res.violations, res.first_violations)
+    assert res.interventions > 0

@@ -14,7 +14,7 @@ import numpy as np
 
 from tether.robots import load
 from tether.runtime.fuzz import run_campaign
-from tether.safety import SafetyLayer
+from tether.safety import SafetyConfig, SafetyLayer
 
 CAMPAIGNS = (("panda", 500.0), ("ur5", 1000.0), ("so101", 250.0))
 TICKS = 900
@@ -65,7 +65,9 @@ def record() -> dict:
     try:
         for name, rate in CAMPAIGNS:
             log.clear()
-            run_campaign(load(name), "all", ticks=TICKS, rate_hz=rate, seed=0, stops_at=STOPS)
+            # without the observer, as the test replays: its estimate is the layer's own state, not a call
+            run_campaign(load(name), "all", ticks=TICKS, rate_hz=rate, seed=0, stops_at=STOPS,
+                         config=SafetyConfig(observer_bandwidth_hz=0))
             out[name] = {"rate": rate, "log": list(log)}
     finally:
         SafetyLayer.__init__, SafetyLayer.reset, SafetyLayer.stop, SafetyLayer.filter = init, reset, stop, filt
