@@ -44,38 +44,46 @@ def _mujoco_disturbance(twin: MujocoTwin, nominal) -> np.ndarray:  # noqa: ANN00
     return -((twin.twin.mass_matrix() - nominal.mass_matrix()) @ qacc + twin.twin.bias() - nominal.bias())
 
 
+def _observed_run(robot, rate_hz: float, perturbations: Perturbations, observer: MomentumObserver,  # noqa: ANN001
+                  extra_torque=None) -> tuple[np.ndarray, ...]:  # noqa: ANN001
+    """The twin with ``perturbations`` driven for 2 s by gravity held by the nominal model, a PD toward
+    home, a 0.8 Hz sine of 5 % of the torque limit per joint and ``extra_torque(k, dt, phase)`` (the arm
+    swings, a payload too), the observer fed every tick: (d, d_hat, bound, envelope) per tick after
+    0.2 s (the estimate settled: its time constant is ~5 ms), d by MuJoCo's own account."""
+    dt, tau_max = 1.0 / rate_hz, robot.limits.tau_max
+    twin = MujocoTwin(robot, control_dt=dt, perturbations=perturbations)
+    twin.start()
+    nominal = robot.twin(timestep=0.001)
+    data = robot.model.createData()
+    phase = np.random.default_rng(1).uniform(0, 2 * np.pi, robot.nv)
+    sent, rows = None, []
+    for k in range(int(2.0 * rate_hz)):
+        s = twin.read()
+        pin.computeAllTerms(robot.model, data, s.q, s.dq)
+        observer.update(data.M, data.nle, s.dq, sent)
+        seen = (observer.d_hat.copy(), observer.bound.copy(), observer.envelope.copy())
+        pos = robot.joint_positions(s.q)
+        sent = (robot.gravity(s.q) - 0.2 * tau_max * (pos - robot.joint_positions(robot.home)) - 0.05 * tau_max * s.dq
+                + 0.05 * tau_max * np.sin(2 * np.pi * 0.8 * k * dt + phase))
+        if extra_torque is not None:
+            sent = sent + extra_torque(k, dt, phase)
+        twin.write(sent)
+        if k * dt > 0.2:
+            rows.append((_mujoco_disturbance(twin, nominal), *seen))
+    return tuple(np.array(x) for x in zip(*rows, strict=True))
+
+
 @pytest.mark.parametrize(("name", "rate_hz", "payload_kg", "mass_scale", "latency"), [
     ("panda", 250.0, 2.0, 1.2, 0), ("panda", 1000.0, 2.0, 0.8, 0), ("ur5", 500.0, 3.0, 1.25, 0),
     ("panda", 500.0, 2.0, 1.1, 1)])
 def test_the_estimate_follows_mujocos_own_disturbance(name, rate_hz, payload_kg, mass_scale, latency,
                                                       robot_factory) -> None:
     robot = robot_factory(name)
-    dt = 1.0 / rate_hz
-    twin = MujocoTwin(robot, control_dt=dt, perturbations=Perturbations(payload_kg=payload_kg, mass_scale=mass_scale,
-                                                                        latency_ticks=latency))
-    twin.start()
-    nominal = robot.twin(timestep=0.001)
     # the torque of a period is the one sent latency_ticks before it: the observer is told the delay
-    observer = MomentumObserver(robot.nv, dt, 30.0, robot.damping, robot.friction, FRICTION_SPEED,
+    observer = MomentumObserver(robot.nv, 1.0 / rate_hz, 30.0, robot.damping, robot.friction, FRICTION_SPEED,
                                 latency_ticks=latency)
-    data = robot.model.createData()
-    rng = np.random.default_rng(1)
-    phase, amp = rng.uniform(0, 2 * np.pi, robot.nv), 0.05 * robot.limits.tau_max
-    sent, est, true = None, [], []
-    for k in range(int(2.0 * rate_hz)):
-        s = twin.read()
-        pin.computeAllTerms(robot.model, data, s.q, s.dq)
-        observer.update(data.M, data.nle, s.dq, sent)
-        d_hat = observer.d_hat
-        # gravity held by the nominal model, a PD toward home and sines: the arm swings, the payload too
-        pos = robot.joint_positions(s.q)
-        sent = (robot.gravity(s.q) - 0.2 * robot.limits.tau_max * (pos - robot.joint_positions(robot.home))
-                - 0.05 * robot.limits.tau_max * s.dq + amp * np.sin(2 * np.pi * 0.8 * k * dt + phase))
-        twin.write(sent)
-        if k * dt > 0.2:  # after the estimate has settled (its time constant is ~5 ms)
-            est.append(d_hat.copy())
-            true.append(_mujoco_disturbance(twin, nominal))
-    est, true = np.array(est), np.array(true)
+    true, est, _, _ = _observed_run(robot, rate_hz, Perturbations(payload_kg=payload_kg, mass_scale=mass_scale,
+                                                                  latency_ticks=latency), observer)
     size = np.sqrt((true**2).mean(axis=0))
     error = np.sqrt(((est - true) ** 2).mean(axis=0))
     assert size.max() > 2.0  # the twin really differs (Nm)
@@ -92,56 +100,15 @@ def test_the_bound_covers_the_estimates_error_while_it_is_in_use(name, rate_hz, 
     second; the ticks it may miss are those of a step (the mass error's share of an acceleration
     that no measurement has seen yet: the envelope's robust part, not the observer's)."""
     robot = robot_factory(name)
-    dt = 1.0 / rate_hz
     tau_max = robot.limits.tau_max
-    twin = MujocoTwin(robot, control_dt=dt, perturbations=Perturbations(payload_kg=2.0, mass_scale=1.2))
-    twin.start()
-    nominal = robot.twin(timestep=0.001)
-    observer = MomentumObserver(robot.nv, dt, 30.0, robot.damping, robot.friction, FRICTION_SPEED,
+    observer = MomentumObserver(robot.nv, 1.0 / rate_hz, 30.0, robot.damping, robot.friction, FRICTION_SPEED,
                                 bound_floor=0.005 * tau_max)
-    data = robot.model.createData()
-    phase = np.random.default_rng(1).uniform(0, 2 * np.pi, robot.nv)
-    sent, covered = None, []
-    for k in range(int(2.0 * rate_hz)):
-        s = twin.read()
-        pin.computeAllTerms(robot.model, data, s.q, s.dq)
-        observer.update(data.M, data.nle, s.dq, sent)
-        d_hat, bound = observer.d_hat.copy(), observer.bound.copy()
-        pos = robot.joint_positions(s.q)
-        square = np.sign(np.sin(2 * np.pi * 2.0 * k * dt + phase))
-        sent = (robot.gravity(s.q) - 0.2 * tau_max * (pos - robot.joint_positions(robot.home)) - 0.05 * tau_max * s.dq
-                + 0.05 * tau_max * np.sin(2 * np.pi * 0.8 * k * dt + phase) + 0.1 * tau_max * square)
-        twin.write(sent)
-        if k * dt > 0.2:
-            covered.append(np.abs(_mujoco_disturbance(twin, nominal) - d_hat) <= bound)
-    share = np.mean(covered, axis=0)
+    true, d_hat, bound, _ = _observed_run(
+        robot, rate_hz, Perturbations(payload_kg=2.0, mass_scale=1.2), observer,
+        lambda k, dt, phase: 0.1 * tau_max * np.sign(np.sin(2 * np.pi * 2.0 * k * dt + phase)))
+    share = np.mean(np.abs(true - d_hat) <= bound, axis=0)
     assert np.all(share >= 0.95), share.round(3)
     assert np.all(np.median(observer.bound) < 0.1 * tau_max)  # a bound, not the whole torque range
-
-
-def _chattering_run(robot, rate_hz: float, twin_latency: int, observer: MomentumObserver) -> tuple[np.ndarray, ...]:  # noqa: ANN001
-    """A twin 20 % heavier than the model (inside the declared envelope) driven by a command that flips
-    by +-10 % of the torque limit every tick: (|d - d_hat|, bound, envelope, |d|) per tick after 0.2 s."""
-    dt, tau_max = 1.0 / rate_hz, robot.limits.tau_max
-    twin = MujocoTwin(robot, control_dt=dt, perturbations=Perturbations(mass_scale=1.2, latency_ticks=twin_latency))
-    twin.start()
-    nominal = robot.twin(timestep=0.001)
-    data = robot.model.createData()
-    phase = np.random.default_rng(1).uniform(0, 2 * np.pi, robot.nv)
-    sent, rows = None, []
-    for k in range(int(2.0 * rate_hz)):
-        s = twin.read()
-        pin.computeAllTerms(robot.model, data, s.q, s.dq)
-        observer.update(data.M, data.nle, s.dq, sent)
-        d_hat, bound, envelope = observer.d_hat.copy(), observer.bound.copy(), observer.envelope.copy()
-        pos = robot.joint_positions(s.q)
-        sent = (robot.gravity(s.q) - 0.2 * tau_max * (pos - robot.joint_positions(robot.home)) - 0.05 * tau_max * s.dq
-                + 0.05 * tau_max * np.sin(2 * np.pi * 0.8 * k * dt + phase) + 0.1 * tau_max * (1 if k % 2 else -1))
-        twin.write(sent)
-        if k * dt > 0.2:
-            d = _mujoco_disturbance(twin, nominal)
-            rows.append((np.abs(d - d_hat), bound, envelope, np.abs(d)))
-    return tuple(np.array(x) for x in zip(*rows, strict=True))
 
 
 @pytest.mark.parametrize(("name", "rate_hz"), [("panda", 250.0), ("panda", 1000.0), ("ur5", 250.0), ("ur5", 1000.0)])
@@ -149,22 +116,25 @@ def _chattering_run(robot, rate_hz: float, twin_latency: int, observer: Momentum
 def test_a_latency_known_only_to_its_range_leaves_the_envelope_holding_the_disturbance(name, rate_hz, twin_latency,
                                                                                          robot_factory) -> None:
     """The layer's observer is told the declared range (0 to latency_ticks), not the latency: a command
-    that changes fast is then no disturbance it chases, and [d_hat - bound - e, d_hat + bound + e] (what
-    the barriers plan with) holds the true d on every tick, with the latency 0 or 1; an observer told
-    one exact latency on a twin with the other reads the command's change as d and its bound swells."""
+    that flips by +-10 % of the torque limit every tick is then no disturbance it chases, and
+    [d_hat - bound - e, d_hat + bound + e] (what the barriers plan with) holds the true d on every tick
+    of a twin 20 % heavier than the model (inside the envelope), with the latency 0 or 1; an observer
+    told one exact latency on a twin with the other reads the command's change as d and its bound swells."""
     robot = robot_factory(name)
     dt, tau_max = 1.0 / rate_hz, robot.limits.tau_max
 
-    def observer(latency: int, least: int) -> MomentumObserver:
-        return MomentumObserver(robot.nv, dt, 30.0, robot.damping, robot.friction, FRICTION_SPEED,
-                                latency_ticks=latency, latency_min_ticks=least, floor=0.02 * tau_max,
-                                bound_floor=0.005 * tau_max)
+    def run(latency: int, least: int) -> tuple[np.ndarray, ...]:
+        observer = MomentumObserver(robot.nv, dt, 30.0, robot.damping, robot.friction, FRICTION_SPEED,
+                                    latency_ticks=latency, latency_min_ticks=least, floor=0.02 * tau_max,
+                                    bound_floor=0.005 * tau_max)
+        return _observed_run(robot, rate_hz, Perturbations(mass_scale=1.2, latency_ticks=twin_latency), observer,
+                             lambda k, dt, phase: 0.1 * tau_max * (1 if k % 2 else -1))
 
-    error, bound, envelope, size = _chattering_run(robot, rate_hz, twin_latency, observer(1, 0))
-    assert np.all(size <= envelope)  # the twin is inside the envelope: the claim applies
-    assert np.all(error <= bound + envelope)
+    true, d_hat, bound, envelope = run(1, 0)
+    assert np.all(np.abs(true) <= envelope)  # the twin is inside the envelope: the claim applies
+    assert np.all(np.abs(true - d_hat) <= bound + envelope)
     assert np.all(np.median(bound, axis=0) < 0.1 * tau_max)  # the chatter did not become the bound
-    _, wrong_bound, _, _ = _chattering_run(robot, rate_hz, twin_latency, observer(1 - twin_latency, 1 - twin_latency))
+    wrong_bound = run(1 - twin_latency, 1 - twin_latency)[2]
     assert np.median(wrong_bound, axis=0).max() > 3 * np.median(bound, axis=0).max(), np.median(wrong_bound, axis=0)
 
 
