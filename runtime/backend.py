@@ -92,6 +92,16 @@ class Backend(ABC):
     def stop(self) -> None:
         """Torque off, brakes on, disconnect. Idempotent; never raises for a backend already stopped."""
 
+    #: True right after the ``write`` that enabled the hardware (a handshake with a timeout of its own):
+    #: the control tick then starts the layer's watchdog anew. A backend without one leaves it False.
+    enabled_now: bool = False
+
+    @property
+    def untrusted(self) -> np.ndarray | None:
+        """Per joint, True where the backend knows the reading is bad (frozen after a fault; see
+        ``SafetyLayer.mark_unknown``); None: every reading is trusted."""
+        return None
+
     @property
     def name(self) -> str:
         return type(self).__name__

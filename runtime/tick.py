@@ -177,7 +177,7 @@ class ControlTick:
         try:
             self.backend.write(cmd.tau, brake=cmd.report.brake)
             self.written = True
-            if layer is not None and getattr(self.backend, "enabled_now", False):
+            if layer is not None and self.backend.enabled_now:
                 layer.restart_watchdog()  # the enable handshake had its own timeout
         except BackendFault as exc:
             self.written = exc.sent  # a backend that sent the command first: the monitor checks it
@@ -232,7 +232,7 @@ class ControlTick:
         if self.layer is None:
             raise exc
         self.layer.fault(what, now=self.now)
-        untrusted = getattr(self.backend, "untrusted", None)  # joints whose reading the backend froze
+        untrusted = self.backend.untrusted  # joints whose reading the backend froze
         if untrusted is not None and untrusted.any():
             self.layer.mark_unknown(np.flatnonzero(untrusted))
         self.events.append(("fault", "ERROR", f"fault: {what}", self.k, self.stamp))

@@ -639,8 +639,8 @@ FRICTION_SPEED = 0.01
 
 
 #: envelope (dynamics_terms' ``envelope``): mass/inertia error (fraction), friction and damping error
-#: (fraction), friction error (Nm), payload (kg) the model may be missing, gravity (m/s^2)
-#: (s), and the period the damping acts implicitly over (s; 0: at the instant the torque is set)
+#: (fraction), friction error (Nm), payload (kg) the model may be missing, gravity (m/s^2), and the
+#: period the damping acts implicitly over (s; 0: at the instant the torque is set)
 E_MASS, E_FRICTION, E_FRICTION_NM, E_PAYLOAD, E_GRAVITY, E_HOLD = range(6)
 
 

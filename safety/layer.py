@@ -253,6 +253,8 @@ class SafetyLayer:
         # kg: how far the actual payload may be from the declared one: more, up to payload_max_kg in
         # all (the rated one); less, by the model's mass error (a declaration is a measurement)
         self._payload_error_kg = max(self.payload_max_kg - cfg.payload_kg, cfg.model_mass_error * cfg.payload_kg)
+        # the end effector's linear Jacobian (self._Jp) is needed each tick where a payload may be missing
+        self._payload_point = self.payload_max_kg > 0.0 or self._payload_error_kg > 0.0
         self._mismatch_run = 0  # ticks in a row with the estimate outside the envelope
         self._mismatch_share = 0.0  # the estimate's largest share of the model's envelope, this tick
         self._mismatch_limit = 1.0 + cfg.mismatch_margin
@@ -578,7 +580,7 @@ class SafetyLayer:
                 self._mismatch_share = 0.0
             else:  # its estimate is disturbance_hat, which tick_terms takes off h
                 self._mismatch_share = obs.update(self._M_upper, self._h, dq, self.tau_prev)
-        if self.payload_max_kg > 0.0:
+        if self._payload_point:
             self._Jp[:] = pin.getFrameJacobian(m, d, self._payload_frame, pin.LOCAL_WORLD_ALIGNED)[:3]
         positions = self.robot.joint_positions(q)
         s = self._tick_state_buf  # its arrays are the buffers dynamics_terms rewrites
@@ -633,9 +635,9 @@ class SafetyLayer:
         limit = self._mismatch_limit
         envelope = obs.envelope
         if self._payload_error_kg > 0:  # a point mass at the end effector: J^T m (a - g), a its acceleration
-            model, data, frame = self.robot.model, self._data, self.robot.ee_frame_id
-            J = pin.getFrameJacobian(model, data, frame, pin.LOCAL_WORLD_ALIGNED)[:3]
-            dJ = pin.getFrameJacobianTimeVariation(model, data, frame, pin.LOCAL_WORLD_ALIGNED)[:3]
+            J = self._Jp  # this tick's, from _tick_state
+            dJ = pin.getFrameJacobianTimeVariation(self.robot.model, self._data, self._payload_frame,
+                                                   pin.LOCAL_WORLD_ALIGNED)[:3]
             a = J @ obs.qdd + dJ @ s.dq  # LOCAL_WORLD_ALIGNED: d/dt (J dq), no cross term
             envelope = envelope + self._payload_error_kg * np.abs(J.T @ (a - self._gravity_vector))
         d_hat = obs.d_hat

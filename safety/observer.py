@@ -68,7 +68,7 @@ S_FRICTION_SPEED, S_ALPHA, S_DECAY, S_HORIZON, S_DT, S_MASS_ERROR, S_FRICTION_ER
 
 
 @njit(cache=True)
-def observer_step(Mu, h, dq, sent, last, least, most, M_prev, rows, scalars, h_out, started):  # noqa: ANN001,ANN201
+def observer_step(Mu, h, dq, sent, last, least, most, M_prev, rows, scalars, started):  # noqa: ANN001,ANN201
     """One discrete momentum-observer update in place (see the module doc). ``Mu``: M(q) with its
     upper triangle filled (Pinocchio's); ``h``: Pinocchio's C dq + g; ``sent``: a ring of the torques
     sent, the last at row ``last``: the period's torque lies, per joint, between the least and the
@@ -78,8 +78,8 @@ def observer_step(Mu, h, dq, sent, last, least, most, M_prev, rows, scalars, h_o
     False: only the previous-tick terms are stored.
 
     Also the model's own envelope at this state (R_ENVELOPE, Nm): mass_error x (|h| + |M| |qdd|,
-    qdd the period's measured acceleration, in R_QDD) + friction_error x (b |dq| + f) + R_FLOOR;
-    and ``h_out`` = h - estimate (the model with it). Returns max_i |estimate_i| / envelope_i."""
+    qdd the period's measured acceleration, in R_QDD) + friction_error x (b |dq| + f) + R_FLOOR.
+    Returns max_i |estimate_i| / envelope_i."""
     n = h.shape[0]
     damping, friction, d_max, bound_floor, floor = rows[R_DAMPING], rows[R_FRICTION], rows[R_D_MAX], \
         rows[R_BOUND_FLOOR], rows[R_FLOOR]
@@ -92,6 +92,7 @@ def observer_step(Mu, h, dq, sent, last, least, most, M_prev, rows, scalars, h_o
         h_full[i] = h[i] + damping[i] * dq[i] + friction[i] * math.tanh(dq[i] / friction_speed)
         qdd[i] = (dq[i] - dq_prev[i]) / dt if started else 0.0
     share = 0.0
+    n_sent = sent.shape[0]
     for i in range(n):
         s = 0.0
         a = 0.0
@@ -100,7 +101,6 @@ def observer_step(Mu, h, dq, sent, last, least, most, M_prev, rows, scalars, h_o
             s += 0.5 * (m_now + M_prev[i, k]) * qdd[k]
             a += abs(m_now) * abs(qdd[k])
         if started:
-            n_sent = sent.shape[0]
             tau_lo = tau_hi = sent[(last - least) % n_sent, i]
             for back in range(least + 1, most + 1):
                 tau = sent[(last - back) % n_sent, i]
@@ -124,7 +124,6 @@ def observer_step(Mu, h, dq, sent, last, least, most, M_prev, rows, scalars, h_o
             M_prev[i, k] = Mu[i, k] if k >= i else Mu[k, i]
         h_prev[i] = h_full[i]
         dq_prev[i] = dq[i]
-        h_out[i] = h[i] - r[i]
     return share
 
 
@@ -188,7 +187,6 @@ class MomentumObserver:
         self.envelope = rows[R_ENVELOPE]  # Nm, the model's envelope at the last update
         self.qdd = rows[R_QDD]  # rad/s^2, the last period's measured acceleration
         self._M_prev = np.zeros((nv, nv))
-        self._h_out = np.zeros(nv)
         self._sent = np.zeros((latency_ticks + 1, nv))  # a ring of the torques sent, the last at _last
         self._last, self._count = -1, 0
         self.started = False
@@ -200,18 +198,16 @@ class MomentumObserver:
         self._last, self._count = -1, 0
         self.started = False
 
-    def update(self, M_upper: np.ndarray, h: np.ndarray, dq: np.ndarray, tau_sent: np.ndarray | None,
-               h_out: np.ndarray | None = None) -> float:
+    def update(self, M_upper: np.ndarray, h: np.ndarray, dq: np.ndarray, tau_sent: np.ndarray | None) -> float:
         """Update the estimate at the state whose M (upper triangle filled), h = C dq + g and dq are
-        given; ``tau_sent``: the torque sent at the previous tick (None at the first). ``h_out``
-        (may be ``h``) receives h - d_hat. Returns the estimate's largest share of ``envelope``."""
+        given; ``tau_sent``: the torque sent at the previous tick (None at the first). Returns the
+        estimate's largest share of ``envelope``."""
         sent = self._sent
         if self.started and tau_sent is not None:
             self._last = (self._last + 1) % sent.shape[0]
             sent[self._last] = tau_sent
             self._count += 1
         share = observer_step(M_upper, h, dq, sent, self._last, self.latency_min_ticks, self.latency_ticks,
-                              self._M_prev, self._rows, self._scalars, self._h_out if h_out is None else h_out,
-                              self._count >= sent.shape[0])
+                              self._M_prev, self._rows, self._scalars, self._count >= sent.shape[0])
         self.started = True
         return share

@@ -335,6 +335,8 @@ def print_can(can_stats: dict[str, Any]) -> None:
 
 # ------------------------------------------------------------------------ tether hil
 
+TWIN_CONFIG_HELP = "the simulated arm's joint dynamics, payload and latency (a file `tether identify` writes)"
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     from tether.tools.deploy_cmd import CPU_LATENCY_HELP
@@ -365,8 +367,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                                              "process on the virtual bus (default: a `tether can-sim` "
                                                              "process)")
     p.add_argument("--log", metavar="PATH.rrd", help="record the run")
-    p.add_argument("--twin-config", metavar="TOML", help="the simulated arm's joint dynamics, payload and latency "
-                                                        "(a file `tether identify` writes)")
+    p.add_argument("--twin-config", metavar="TOML", help=TWIN_CONFIG_HELP)
     from tether.tools.deploy_cmd import add_preflight_arguments
 
     add_preflight_arguments(p)
@@ -404,8 +405,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                                                           "safety layer's limits (position, velocity, contacts, "
                                                           "planes) and report the violations")
     q.add_argument("--safety-config", metavar="TOML", help="SafetyConfig file whose limits --monitor checks")
-    q.add_argument("--twin-config", metavar="TOML", help="the simulated arm's joint dynamics, payload and latency "
-                                                        "(a file `tether identify` writes)")
+    q.add_argument("--twin-config", metavar="TOML", help=TWIN_CONFIG_HELP)
     q.add_argument("--parent", action="store_true", help="run as the child of another process (`tether hil` "
                                                          "does this): one JSON line {\"ready\": ...} on stdout once "
                                                          "the buses are open, stop when standard input closes")

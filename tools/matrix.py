@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from tether.runtime.backend import Backend
 from tether.tools.cli import CommandError
 
 if TYPE_CHECKING:
@@ -95,7 +96,7 @@ def parse_cells(spec: str | None, robot: Robot) -> list[Cell]:
     return cells
 
 
-class _HilEpisode:
+class _HilEpisode(Backend):
     """One episode's backend for the ``can`` cell: simulated MIT actuators (lock-step) answering the
     CAN backend on fresh ``virtual`` buses; ``twin`` is their arm's true state (the env's reward)."""
 
@@ -114,13 +115,25 @@ class _HilEpisode:
         self.sim = HilSimulator(robot, mm, rate_hz, lockstep=True, q0=q0, seed=seed, physics_dt=physics_dt,
                                 perturbations=perturbations, twin_kwargs=twin_kwargs)
         self.can = CanBackend(robot, mm, rate_hz, sync=self.sim.sync)
-        self.robot = robot
+        self._robot = robot
         self.twin = self.sim.twin.twin
         self.model, self.data = self.sim.twin.model, self.sim.twin.data
 
     @property
+    def robot(self) -> Robot:
+        return self._robot
+
+    @property
     def time(self) -> float:
         return self.can.time
+
+    @property
+    def enabled_now(self) -> bool:  # type: ignore[override]
+        return self.can.enabled_now
+
+    @property
+    def untrusted(self) -> np.ndarray | None:
+        return self.can.untrusted
 
     @property
     def started(self) -> bool:

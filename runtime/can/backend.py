@@ -881,6 +881,7 @@ class CanBackend(Backend):
     def _check_fresh(self, batch: int, motors: Sequence[_Motor]) -> None:
         """Error status, limits, saturation and the encoder check on fresh readings (of ``batch``)."""
         ew = self.encoder_ticks
+        t = self._reading_time(batch) if ew is not None else 0.0  # one clock read for the batch's readings
         for m in motors:
             if not m.fresh or m.faulted:
                 continue
@@ -907,19 +908,19 @@ class CanBackend(Backend):
                                f"{m.jm.model.v_max:g} rad/s): the joint moves faster than it can report ({m.describe})")
                 continue
             if ew is not None:
-                self._encoder_check(m, batch, ew)
+                self._encoder_check(m, batch, ew, t)
             if not m.faulted:
                 m.q_good, m.dq_good, m.tau_good = m.q, m.dq, m.tau
 
-    def _encoder_check(self, m: _Motor, batch: int, window: int) -> None:
+    def _encoder_check(self, m: _Motor, batch: int, window: int, t: float) -> None:
         """Position change over ``window`` batches vs the trapezoid integral of the velocity readings
         (a stuck or jumping encoder breaks it; quantisation and the configured sensor noise stay below,
         and the tolerance widens by how unsure the trapezoid is where the velocity changes fast).
-        The integral runs over the backend's time, so periods skipped after an overrun count."""
+        The integral runs over the backend's time ``t`` (s) of the batch's readings, so periods skipped
+        after an overrun count."""
         last = m.enc_last
         if batch == last:
             return  # a second reading within one batch: the first one is in the ring
-        t = self._reading_time(batch)
         if last < 0 or batch - last > window:
             m.enc_n += 1  # start over after a long gap: no integral across it
             integral = slack = 0.0
