@@ -8,15 +8,13 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
-import pytest
+import trimesh  # a dependency of tether (the viewer meshes are decimated with it): no skip
 from scipy.spatial import cKDTree
 from test_recorder import PANDA_JOINTS, urdf_robot
 
 from tether.robots.meshes import VIEWER_MESH_TRIANGLES, VIEWER_MIN_PART_TRIANGLES, viewer_mesh
 from tether.runtime.recorder import Recorder
 from tether.runtime.recording import read_recording
-
-trimesh = pytest.importorskip("trimesh")
 
 
 def _visual_files(robot) -> list[Path]:
