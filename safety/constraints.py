@@ -61,6 +61,7 @@ class TickState:
     h_rigid: np.ndarray | None = None  # C dq + g alone (h without the joints' damping and friction)
     qdd_unknown: np.ndarray | None = None  # rad/s^2 the model cannot predict (friction at rest), per joint
     qdd_gain: np.ndarray | None = None  # the most a torque's acceleration may be on the arm, x the model's (>= 1)
+    qdd_box: np.ndarray | None = None  # rad/s^2 the torque box reaches per joint, sum_k |M^-1_ik| tau_max_k
     tick: int = 0  # the layer's tick count (what is computed once per tick is keyed on it)
 
 
@@ -168,6 +169,7 @@ class PositionBarrier(JointConstraint):
         self.held = bool(held)  # sample-and-hold: the position moves by the period at the end speed
         self._no_unknown = np.zeros(len(self.q_min))
         self._no_gain = np.ones(len(self.q_min))
+        self._no_box = np.full(len(self.q_min), -np.inf)  # unknown: ask no more than every joint gets at once
 
     def kernel_params(self) -> np.ndarray:
         n = len(self.q_min)
@@ -177,11 +179,11 @@ class PositionBarrier(JointConstraint):
     def tighten(self, s: TickState, b: Bounds, full: bool = False) -> int:
         unknown = self._no_unknown if full or s.qdd_unknown is None else s.qdd_unknown
         gain = self._no_gain if full or s.qdd_gain is None else s.qdd_gain
+        box = self._no_box if s.qdd_box is None else s.qdd_box
         return kernels.tighten_position(s.positions, s.dq, s.qdd_prev, self.q_min, self.q_max, s.a_brake, s.jerk,
-                                        s.frac if full else 1.0, s.jump, s.dt, unknown, s.qdd_free, gain, b.qlo,
-                                        b.qhi, b.ids[2],
-                                        b.ids[3], self.name_base, self.tolerance, self.latency_s, self.band, s.frac,
-                                        self.held)
+                                        s.frac if full else 1.0, s.jump, s.dt, unknown, s.qdd_free, gain, box, b.qlo,
+                                        b.qhi, b.ids[2], b.ids[3], self.name_base, self.tolerance, self.latency_s,
+                                        self.band, s.frac, self.held)
 
     def outside_reason(self, s: TickState, joint: int, joint_names: tuple[str, ...]) -> str:
         return (f"{joint_names[joint]} at {s.positions[joint]:.4f} outside "

@@ -32,6 +32,14 @@ def past_curve_bound(D: float, v: float, a: float, a_all: float = math.inf, band
 
 
 @njit(cache=True)
+def stopping_deceleration(D: float, v: float, pre: float = 0.0, band: float = 0.0) -> float:
+    """The constant deceleration (rad/s^2, m/s^2) that stops an approach at speed ``v`` within the
+    distance ``D`` (the reading up to ``band`` off; the latency ``pre`` (s) travelled at v first)."""
+    vp = v if v > 0.0 else 0.0
+    return vp * vp / (2.0 * max(D - pre * vp + band, 1e-6))
+
+
+@njit(cache=True)
 def stopping_margin(D: float, v: float, u: float, a: float, j: float, T: float, pre: float = 0.0,
                     u_pre: float = 0.0, held: bool = True) -> float:
     """F(u): distance left after one tick at acceleration u toward the boundary and the plan from
@@ -205,25 +213,30 @@ def toward_limit(b, free, gain, side):  # noqa: ANN001,ANN201
 
 
 @njit(cache=True)
-def tighten_position(positions, dq, qdd_prev, q_min, q_max, a, jerk, frac, jump, T, unknown, free, gain, qlo, qhi,
-                     qlo_id, qhi_id, base, tolerance, pre=0.0, band=0.0, braking_fraction=1.0,
+def tighten_position(positions, dq, qdd_prev, q_min, q_max, a, jerk, frac, jump, T, unknown, free, gain, box, qlo,
+                     qhi, qlo_id, qhi_id, base, tolerance, pre=0.0, band=0.0, braking_fraction=1.0,
                      held=True):  # noqa: ANN001,ANN201
     """The position barrier's bounds on qdd (rad/s^2), intersected with [qlo, qhi] in place as
     :func:`tighten_box` does: each boundary approached with :func:`approach_bound` at braking
     ``a / frac`` and jerk ``jerk / frac`` (the command held for the latency ``pre`` (s) and one
     period), then tightened by ``unknown`` (the acceleration the model cannot predict), but never
-    beyond all the braking the limits give (``a / braking_fraction``: a row no torque meets helps no
-    one), and held for a torque's acceleration up to ``gain`` x the model's (:func:`toward_limit`,
+    beyond ``a / braking_fraction`` (what every joint gets at once: a row no torque meets helps no
+    one) -- unless the joint needs more to stop at the boundary (:func:`stopping_deceleration`; the
+    braking planned where a stop starts shrinks on the way when gravity takes the torque), which the
+    row then asks, up to what this joint's own torque box gives (``box``: sum_k |M^-1_ik| tau_max_k,
+    from ``free``) -- and held for a torque's acceleration up to ``gain`` x the model's (:func:`toward_limit`,
     ``free`` the acceleration at zero torque). ``band``: how far a reading may be off (see
     :func:`past_curve_bound`). Returns the first joint beyond a limit by more than ``tolerance`` (-1: none)."""
     outside = -1
     for i in range(positions.shape[0]):
         a_i = a[i] / frac
         j_i = jerk[i] / frac
-        a_all = a[i] / braking_fraction
+        a_every = a[i] / braking_fraction
         # the rate box's reach (jump) is no safety bound: only what lies below it is tightened
         reach = jump[i] + unknown[i]
         if math.isfinite(q_max[i]):
+            a_all = max(min(box[i] - free[i], stopping_deceleration(q_max[i] - positions[i], dq[i], pre, band)),
+                        a_every)
             b = approach_bound(q_max[i] - positions[i], dq[i], qdd_prev[i], a_i, j_i, T, reach, pre, a_all,
                                band, held) - unknown[i]
             b = max(toward_limit(b, free[i], gain[i], 1.0), -a_all)
@@ -231,6 +244,8 @@ def tighten_position(positions, dq, qdd_prev, q_min, q_max, a, jerk, frac, jump,
                 qhi[i] = b
                 qhi_id[i] = base + 2 * i + 1
         if math.isfinite(q_min[i]):
+            a_all = max(min(box[i] + free[i], stopping_deceleration(positions[i] - q_min[i], -dq[i], pre, band)),
+                        a_every)
             b = -approach_bound(positions[i] - q_min[i], -dq[i], -qdd_prev[i], a_i, j_i, T, reach, pre, a_all,
                                 band, held) + unknown[i]
             b = min(toward_limit(b, free[i], gain[i], -1.0), a_all)
@@ -631,9 +646,9 @@ def active_codes(tau, lo, hi, tau_max, Minv, qdd_free, qlo, qhi, ids, G, h_rows,
 
 
 #: rows of dynamics_terms' work buffer
-W_A, W_J, W_JUMP, W_FREE, W_PREV, W_H, W_UNKNOWN, W_DQ, W_TAU_PREV, W_GAIN = range(10)
+W_A, W_J, W_JUMP, W_FREE, W_PREV, W_H, W_UNKNOWN, W_DQ, W_TAU_PREV, W_GAIN, W_BOX = range(11)
 #: the work buffer's first row of M^-1 (its last nv rows): one array holds the tick's terms
-W_MINV = 10
+W_MINV = 11
 #: joint speed (rad/s) over which dry friction builds up (tanh), as MuJoCo's regularised friction loss
 FRICTION_SPEED = 0.01
 
@@ -669,6 +684,8 @@ def dynamics_terms(Mu, h, g, tau_prev, dq, damping, friction, tau_max, rate_max,
     A mass and inertia error also scales what a torque does, which no additive bound covers (it grows
     with the torque being chosen): ``work[W_GAIN]`` is the most a torque's acceleration may be on the
     arm as a multiple of the model's, which the barriers hold for (:func:`toward_limit`).
+    ``work[W_BOX]``: how far the torque box reaches in each joint's acceleration, sum_k |M^-1_ik|
+    tau_max_k (the most a position barrier asks of a joint past its braking curve).
     """
     n = h.shape[0]
     h_full = work[W_H]  # h with the joints' damping and friction, less the estimated disturbance
@@ -711,7 +728,9 @@ def dynamics_terms(Mu, h, g, tau_prev, dq, damping, friction, tau_max, rate_max,
         rigid = 0.0
         pay = 0.0
         delta = 0.0
+        box = 0.0
         for k in range(n):
+            box += abs(Minv[i, k]) * tau_max[k]
             rigid += Minv[i, k] * h[k]
             pay += Minv[i, k] * Jp[2, k]
             delta += abs(Minv[i, k]) * (d_fric[k] + d_extra[k])
@@ -725,6 +744,7 @@ def dynamics_terms(Mu, h, g, tau_prev, dq, damping, friction, tau_max, rate_max,
         # e the inertia's share of M_ii times e_m (M carries the held period's damping, unscaled)
         e_i = e_m * max(M[i, i] - envelope[E_HOLD] * damping[i], 0.0) / M[i, i]
         work[W_GAIN, i] = 1.0 / (1.0 - e_i)
+        work[W_BOX, i] = box
     return True
 
 
@@ -1528,8 +1548,8 @@ def tighten_joint_bounds(program, params, positions, dq, tau_prev, work, T, frac
                 tighten_rate_box(tau_prev, params[p], T, lo, hi, ids[0], ids[1], base)
         elif code == JC_POSITION:  # params: q_min, q_max, tolerance, latency (s), reading band, held
             out = tighten_position(positions, dq, prev, params[p], params[p + 1], a, jerk, div, jump, T, unknown,
-                                   free, gain, qlo, qhi, ids[2], ids[3], base, params[p + 2, 0], params[p + 3, 0],
-                                   params[p + 4, 0], frac, params[p + 5, 0] > 0.0)
+                                   free, gain, work[W_BOX], qlo, qhi, ids[2], ids[3], base, params[p + 2, 0],
+                                   params[p + 3, 0], params[p + 4, 0], frac, params[p + 5, 0] > 0.0)
         elif code == JC_VELOCITY:  # params: v_plan, v_max, tolerance, latency (s), reading band
             out = tighten_velocity(dq, params[p], params[p + 1], jerk, div, T, unknown, free, gain, qlo, qhi, ids[2],
                                    ids[3],

@@ -233,7 +233,7 @@ class SafetyLayer:
                                          self._Minv, w[kernels.W_H], w[kernels.W_FREE], np.zeros(nv),
                                          w[kernels.W_PREV], w[kernels.W_A], w[kernels.W_J], w[kernels.W_JUMP],
                                          cfg.braking_fraction, np.empty(nv), w[kernels.W_UNKNOWN],
-                                         w[kernels.W_GAIN])
+                                         w[kernels.W_GAIN], w[kernels.W_BOX])
         self._rows: Rows = self._no_rows  # the tick's rows, all row constraints' stacked
         # (constraint, its first row) per part of the stacked rows, and the same as a cache key
         self._row_owners: tuple[tuple[RowConstraint, int], ...] = tuple((c, 0) for c in self._row_constraints[:1])

@@ -203,3 +203,50 @@ def test_a_twin_lighter_than_its_model_does_not_overshoot_v_max():
     res = run_campaign(robot, "all", ticks=2000, rate_hz=250.0, seed=1, mismatch=_mismatch("default", robot))
     assert res.total_violations == 0, (res.violations, res.first_violations)
     assert res.interventions > 0
+
+
+def test_a_joint_past_its_braking_curve_may_ask_all_its_own_torque_box_gives():
+    """Panda at 1 kHz under the `sine` policy (a PD sweeping every joint past its limits): joint 2
+    leans into gravity while it brakes toward q_max, so the braking every joint gets at once, planned
+    where the stop starts, shrinks on the way (gravity takes the torque) and the arm ends past its
+    braking curve. Capped at that shrinking braking, the row let the arm through the limit by 1.2
+    mrad (117 ticks, then an outside-the-safe-set stop). The row now asks the deceleration that stops
+    the joint at its limit, up to what the joint's own torque box gives (sum_k |M^-1_ik| tau_max_k
+    from the free acceleration): no violation and no stop."""
+    from tether.policies.builtin import make_policy
+
+    robot = load("panda")
+    rate = 1000.0
+    twin = MujocoTwin(robot, control_dt=1.0 / rate)
+    twin.start()
+    layer = SafetyLayer(robot, dt=1.0 / rate)
+    monitor = ViolationMonitor.for_layer(layer)
+    tick = ControlTick(twin, make_policy("sine", robot, rate), layer)
+    book = Bookkeeping([], monitor=monitor, twin=twin.twin)
+    book.watch(tick)
+    for k in range(2500):
+        tick.run(k, k / rate)
+        book.check(tick, k)
+    assert monitor.total == 0, monitor.as_dict()
+    assert layer.stop_state is None, layer.stop_state
+
+
+def test_the_position_row_past_the_curve_asks_up_to_the_joints_own_box():
+    """The kernel alone: a joint 0.05 rad from q_max at 1 rad/s (10 rad/s^2 stops it there) whose
+    planned braking is 1 rad/s^2 (2 with every joint's share): the row asks the ~10 rad/s^2 that
+    stops it, which its own box reaches (30 from a free acceleration of 20 toward the limit), not the
+    2 every joint gets; a box that reaches 5 gets 5."""
+    from tether.safety import kernels
+
+    def bound(box: float) -> float:
+        qlo, qhi = np.full(1, -np.inf), np.full(1, np.inf)
+        ids = np.full(1, -1, dtype=np.int64)
+        one = np.ones(1)
+        kernels.tighten_position(np.array([0.95]), one, np.zeros(1), np.array([-1.0]), one, one, 100 * one, 1.0,
+                                 10 * one, 0.001, np.zeros(1), np.array([20.0]), one, np.array([box]), qlo, qhi,
+                                 ids, ids.copy(), 0, 1e-3, 0.0, 0.0, 0.5, True)
+        return float(qhi[0])
+
+    assert bound(-np.inf) == pytest.approx(-2.0)
+    assert bound(30.0) == pytest.approx(-1.0 / (2 * 0.049), rel=0.05)
+    assert bound(25.0) == pytest.approx(-5.0)
