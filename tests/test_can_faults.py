@@ -325,6 +325,10 @@ def map_check(robot: Robot, controller_map, rate_hz: float, true_map: MotorMap) 
     ("panda_joint2", {"direction": -1}, "ran"),
     ("panda_joint4", {"zero_offset": 0.3}, "zero offset of"),
     ("panda_joint2", {"zero_offset": -0.3}, "zero offset of"),
+    # a gear error scales the reading and the torque alike: the step moves ~r^2 x the model's prediction
+    ("panda_joint2", {"gear_ratio": 1.0}, "gear_ratio off"),
+    ("panda_joint2", {"gear_ratio": 4.0}, "gear_ratio off"),
+    ("panda_joint3", {"gear_ratio": 1.0}, "gear_ratio off"),  # no gravity through it at home: only motion shows it
 ])
 def test_a_wrong_map_is_refused_at_start_up_naming_the_joint(robot_factory, joint, change, named) -> None:
     robot = robot_factory("panda")

@@ -28,8 +28,9 @@ if TYPE_CHECKING:
     from tether.runtime.recorder import Recorder
 
 DEFAULT_DURATION_S = 5.0
-MAP_CHECK_HELP = ("before the run, hold the arm at rest for 0.3 s and refuse a motor map the model does not explain "
-                  "(a flipped direction, a zero offset), naming the joint")
+MAP_CHECK_HELP = ("before the run, hold the arm at rest for 0.3 s, then step each joint by 0.03 rad (0.15 s each), "
+                  "and refuse a motor map the model does not explain (a flipped direction, a zero offset, a gear "
+                  "ratio), naming the joint")
 EXIT_INTERRUPTED = 130
 
 VCAN_HELP = """\
@@ -220,7 +221,7 @@ def build_can_loop(robot: Robot, mm: MotorMap, rate_hz: float, policy_spec: str,
     """Start a CanBackend (start-up refusal -> CommandError, nothing enabled or recorded), then the
     safety layer with the motors' torque limits, the monitor (on the simulator's twin when there is
     one), the recorder and the loop. The caller runs the loop (which stops the backend at the end).
-    ``map_check``: first hold the arm at rest and refuse a map the model does not explain
+    ``map_check``: first hold the arm at rest, step each joint, and refuse a map the model does not explain
     (:mod:`tether.tools.map_check`; CommandError naming the joint, the motors left off)."""
     from tether.policies.builtin import make_policy
     from tether.runtime.can.backend import CanBackend, CanBackendError, CanStartupError
@@ -247,7 +248,7 @@ def build_can_loop(robot: Robot, mm: MotorMap, rate_hz: float, policy_spec: str,
         layer = SafetyLayer(backend.safety_robot, safety_config, dt=1.0 / rate_hz)
         backend.check_layer(layer)
         if map_check:
-            from tether.tools.map_check import MapCheckError, check_map_at_rest
+            from tether.tools.map_check import MapCheckError, check_map
 
             check_clock = RealTimeClock(rate_hz, cpu_latency_us=cpu_latency_us) if realtime else SimulatedClock(rate_hz)
             # its own layer (the run's starts clean), without the momentum observer: the check is
@@ -257,7 +258,7 @@ def build_can_loop(robot: Robot, mm: MotorMap, rate_hz: float, policy_spec: str,
 
             check_config = dataclasses.replace(safety_config, observer_bandwidth_hz=0.0)
             try:
-                check_map_at_rest(backend, SafetyLayer(backend.safety_robot, check_config, dt=1.0 / rate_hz),
+                check_map(backend, SafetyLayer(backend.safety_robot, check_config, dt=1.0 / rate_hz),
                                   check_clock)
             except MapCheckError as exc:
                 raise CommandError(f"start-up refused: {exc}") from None
