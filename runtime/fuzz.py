@@ -21,6 +21,8 @@ Attacks:
   to 2 tau_max (without configured planes: the end effector into the floor, z = 0);
 - ``tcp-whip``: the end effector whipped by a Cartesian force at up to 2 tau_max along a
   direction that changes at random, with full-torque bursts on random joints;
+- ``sweep``: a tracking controller (gravity compensation + an M(q)-scaled PD) following joint
+  sweeps at 1.5 v_max that reach past both limits: fast, smooth approaches, often into gravity;
 - ``all``: the above in turn, one per episode.
 
 When the layer stops (infeasible state, invalid command, ...) the campaign lets the stop run to
@@ -208,6 +210,30 @@ class _Attack:
             j = int(rng.integers(robot.nv))
             tau[j] = rng.choice([-2.0, 2.0]) * self.tau_max[j]
         return tau
+
+    @_attack("sweep")
+    def _sweep(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
+        """A tracking controller's approach to the limits: gravity compensation + M(q) (kp e + kd
+        de) at 20 rad/s toward joint sweeps around home that reach 1.5 v_max and 1.3 x the distance
+        to the farther limit (random phases and a frequency 0.7-1 x that per joint and episode). A
+        fast, smooth run into a limit, often leaning into gravity, which torque noise seldom makes."""
+        robot = self.robot
+        positions = robot.joint_positions(q)
+        if self.hold is None:
+            center = robot.joint_positions(robot.home)
+            lo, hi = self.layer.q_min, self.layer.q_max
+            reach = np.where(np.isfinite(lo) & np.isfinite(hi), np.maximum(hi - center, center - lo), np.pi)
+            amplitude = 1.3 * reach
+            omega = 1.5 * self.layer.v_max / amplitude * self.rng.uniform(0.7, 1.0, robot.nv)
+            self.hold = (center, amplitude, omega, self.rng.uniform(0.0, 2.0 * np.pi, robot.nv), [0])  # type: ignore[assignment]
+        center, amplitude, omega, phase, count = self.hold  # type: ignore[misc]
+        t = count[0] * self.layer.dt
+        count[0] += 1
+        ref = center + amplitude * np.sin(omega * t + phase)
+        dref = amplitude * omega * np.cos(omega * t + phase)
+        wn = 20.0
+        qdd = wn * wn * (ref - positions) + 2.0 * wn * (dref - dq)
+        return robot.inverse_dynamics(q, np.zeros(robot.nv), qdd)
 
 
 #: every attack, in the order ``all`` runs them (one per episode)

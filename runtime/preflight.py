@@ -68,6 +68,7 @@ class Preflight:
     costliest_stage: str
     max_rate_hz: float | None
     wall_s: float
+    lowest_rate_p99_us: float | None = None  # no rate held: the control part's p99 at the lowest rate tried
 
     @property
     def period_us(self) -> float:
@@ -86,7 +87,8 @@ class Preflight:
         stage = self.costliest_stage
         cost = f"; most of it in the {stage} stage (p99 {self.stage_p99_us[stage]:.0f} us)"
         if self.max_rate_hz is None:
-            return f"{head}{cost}; this machine holds no rate down to {RATE_MIN_HZ:g} Hz"
+            at = "" if self.lowest_rate_p99_us is None else f" (p99 {self.lowest_rate_p99_us:.0f} us there)"
+            return f"{head}{cost}; this machine holds no rate down to {RATE_MIN_HZ:g} Hz{at}"
         return f"{head}{cost}; this machine holds --rate {self.max_rate_hz:g}"
 
     def check(self) -> Preflight:
@@ -99,7 +101,8 @@ class Preflight:
         return {"rate_hz": self.rate_hz, "ok": self.ok, "share": self.share, "ticks": self.ticks,
                 "period_us": self.period_us, "control_p50_us": self.control_p50_us,
                 "control_p99_us": self.control_p99_us, "stage_p99_us": self.stage_p99_us,
-                "costliest_stage": self.costliest_stage, "max_rate_hz": self.max_rate_hz, "wall_s": self.wall_s}
+                "costliest_stage": self.costliest_stage, "max_rate_hz": self.max_rate_hz, "wall_s": self.wall_s,
+                "lowest_rate_p99_us": self.lowest_rate_p99_us}
 
 
 def candidate_rates(physics_dt: float | None) -> list[float]:
@@ -134,16 +137,18 @@ def assess(summary: RunSummary, rate_hz: float, *, share: float = DEFAULT_SHARE,
     costliest = CONTROL_STAGES[int(np.argmax(ns.mean(axis=0)))]
     w = CONTROL_STAGES.index("write")
     fixed = ns[:, [i for i in range(len(CONTROL_STAGES)) if i != w]].sum(axis=1)
-    best = None
+    best, lowest_p99_us = None, math.nan
     for r in sorted(candidates if candidates is not None else candidate_rates(None), reverse=True):
         scale = rate_hz / r if write_scales_with_period else 1.0
-        if float(np.percentile(fixed + ns[:, w] * scale, 99)) * 1e-3 <= share * 1e6 / r:
+        lowest_p99_us = float(np.percentile(fixed + ns[:, w] * scale, 99)) * 1e-3
+        if lowest_p99_us <= share * 1e6 / r:
             best = float(r)
             break
     return Preflight(rate_hz=float(rate_hz), share=float(share), ticks=len(ns),
                      control_p99_us=float(np.percentile(control, 99)) * 1e-3,
                      control_p50_us=float(np.percentile(control, 50)) * 1e-3, stage_p99_us=stage_p99,
-                     costliest_stage=costliest, max_rate_hz=best, wall_s=summary.wall_s)
+                     costliest_stage=costliest, max_rate_hz=best, wall_s=summary.wall_s,
+                     lowest_rate_p99_us=lowest_p99_us if best is None else None)
 
 
 def preflight(robot: Robot, policy: Policy, rate_hz: float, *, safety_config: Any = None, seed: int = 0,

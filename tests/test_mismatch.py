@@ -85,7 +85,7 @@ def test_fuzz_mismatch_reports_the_envelope_and_violations_per_attack(capsys) ->
     assert d["mismatch"]["payload_kg"] == [0.1, 0.3] and d["mismatch"]["latency_ticks"] == [1, 1]
     assert d["mismatch"]["mass_scale"] == [0.75, 1.25]  # the default envelope's
     assert set(d["violations_by_attack"]) == {"random", "bang-bang", "limits", "collision", "nan", "plane",
-                                              "tcp-whip"}
+                                              "tcp-whip", "sweep"}
     for kind, total in d["violations"].items():
         assert sum(c[kind] for c in d["violations_by_attack"].values()) == total
     assert (rc == 0) == (sum(d["violations"].values()) == 0)

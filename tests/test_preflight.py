@@ -64,8 +64,8 @@ def _check_suggestion(line: str, share: float = 0.5) -> None:
     period fits the sleep in the share; or, on a machine so loaded that even the sleep takes longer
     than the share of the slowest period, says that no rate down to 100 Hz is held."""
     if "this machine holds no rate down to 100 Hz" in line:
-        p99 = float(line.split("control part takes p99 ")[1].split()[0])
-        assert p99 > share * 1e4  # (what the measurement saw: more than half of 10 ms)
+        p99 = float(line.split("no rate down to 100 Hz (p99 ")[1].split()[0])
+        assert p99 > share * 1e4  # (at 100 Hz, the write's physics for 10 ms included: over half the period)
         return
     rate = float(line.split("this machine holds --rate ")[1].split()[0])
     assert rate in candidate_rates(0.001) and rate < 1000 and share / rate >= SLEEP_S

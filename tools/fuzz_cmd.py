@@ -22,14 +22,14 @@ if TYPE_CHECKING:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fuzz", help="attack the safety layer in the twin; exit 1 on any violation",
-                       description="Run attacks (random, bang-bang, limits, collision, nan, plane, tcp-whip, all) "
-                                   "through the safety layer in the MuJoCo twin and count guarantee violations "
+                       description="Run attacks (random, bang-bang, limits, collision, nan, plane, tcp-whip, sweep, "
+                                   "all) through the safety layer in the MuJoCo twin and count guarantee violations "
                                    "(joint limits, self-collision, and the safety planes and TCP speed limit of "
                                    "--safety-config, checked in MuJoCo's own state).")
     p.add_argument("--robot", required=True, help="robot name (see `tether robots`), URDF path or robot TOML; a "
                                                   "comma-separated list runs a campaign on each")
     p.add_argument("--attack", default="all",
-                   help="random | bang-bang | limits | collision | nan | plane | tcp-whip | all (default all)")
+                   help="random | bang-bang | limits | collision | nan | plane | tcp-whip | sweep | all (default all)")
     p.add_argument("--ticks", type=int, default=5000, help="control ticks (default 5000)")
     p.add_argument("--rate", default="500", help="control rate in Hz, 250-1000 (default 500); a comma-separated "
                                                  "list runs a campaign at each")
