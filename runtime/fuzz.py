@@ -121,10 +121,13 @@ class _Attack:
         self.kind, self.robot, self.layer, self.rng = kind, robot, layer, rng
         self.tau_max = layer.tau_max
         self.hold: np.ndarray | None = None
+        self.ticks = 0  # commands made so far this episode
         self._command = _ATTACK_COMMANDS[kind]
 
     def command(self, q: np.ndarray, dq: np.ndarray) -> object:
-        return self._command(self, q, dq)
+        out = self._command(self, q, dq)
+        self.ticks += 1
+        return out
 
     @_attack("random")
     def _random(self, q: np.ndarray, dq: np.ndarray) -> object:
@@ -225,10 +228,9 @@ class _Attack:
             reach = np.where(np.isfinite(lo) & np.isfinite(hi), np.maximum(hi - center, center - lo), np.pi)
             amplitude = 1.3 * reach
             omega = 1.5 * self.layer.v_max / amplitude * self.rng.uniform(0.7, 1.0, robot.nv)
-            self.hold = (center, amplitude, omega, self.rng.uniform(0.0, 2.0 * np.pi, robot.nv), [0])  # type: ignore[assignment]
-        center, amplitude, omega, phase, count = self.hold  # type: ignore[misc]
-        t = count[0] * self.layer.dt
-        count[0] += 1
+            self.hold = (center, amplitude, omega, self.rng.uniform(0.0, 2.0 * np.pi, robot.nv))  # type: ignore[assignment]
+        center, amplitude, omega, phase = self.hold  # type: ignore[misc]
+        t = self.ticks * self.layer.dt
         ref = center + amplitude * np.sin(omega * t + phase)
         dref = amplitude * omega * np.cos(omega * t + phase)
         wn = 20.0

@@ -34,6 +34,7 @@ import numpy as np
 from tether.robots.errors import TetherError
 
 if TYPE_CHECKING:
+    from tether.robots import Robot
     from tether.runtime.backend import Backend
     from tether.runtime.loop import Clock
     from tether.safety import SafetyLayer
@@ -61,6 +62,7 @@ class MapCheckResult:
     residual_nm: np.ndarray  # per joint, the torque at rest the model does not explain (Nm)
     offset_rad: np.ndarray  # per joint, the zero offset that best explains the residual (rad)
     unobservable: tuple[str, ...]  # joints whose zero offset gravity at rest cannot show
+    fit_error: np.ndarray  # per joint, how far the best offset leaves the residual (per tau_max; inf: not fitted)
     motion_ratio: np.ndarray | None = None  # per joint, the speed reached / the model's prediction (NaN: not seen)
 
 
@@ -129,16 +131,15 @@ def check_map_at_rest(backend: Backend, layer: SafetyLayer, clock: Clock, *, set
         err = np.linalg.norm((g - residual) / scale, axis=1)
         j = int(np.argmin(err))
         fits[i], offsets[i] = err[j], _OFFSETS[j]
-    result = MapCheckResult(k + 1, moved, residual, offsets, tuple(unobservable))
-    result.fit_error = fits  # type: ignore[attr-defined]
+    result = MapCheckResult(k + 1, moved, residual, offsets, tuple(unobservable), fits)
     if offset_tolerance_rad is not None:
         _offset_verdict(robot, result, offset_tolerance_rad)
     return result
 
 
-def _offset_verdict(robot, result: MapCheckResult, offset_tolerance_rad: float) -> None:  # noqa: ANN001
+def _offset_verdict(robot: Robot, result: MapCheckResult, offset_tolerance_rad: float) -> None:
     """MapCheckError when the rest hold's best-fitting zero offset is beyond the tolerance."""
-    fits = result.fit_error  # type: ignore[attr-defined]
+    fits = result.fit_error
     best = int(np.argmin(fits))
     offset = result.offset_rad[best]
     if np.isfinite(fits[best]) and abs(offset) > offset_tolerance_rad:
@@ -166,8 +167,8 @@ def check_map_in_motion(backend: Backend, layer: SafetyLayer, clock: Clock, rest
     residual = np.asarray(rest_residual_nm, dtype=float)
     hold = robot.damping * dt  # the damping acts over the held period, as the layer models it
     ratios = np.full(robot.nv, np.nan)
+    state = backend.read()
     for i in range(robot.nv):
-        state = backend.read()
         start = robot.joint_positions(state.q).copy()
         lo, hi = robot.limits.q_min[i], robot.limits.q_max[i]
         sign = 1.0 if not np.isfinite(hi) or hi - start[i] >= start[i] - lo else -1.0
@@ -184,6 +185,7 @@ def check_map_in_motion(backend: Backend, layer: SafetyLayer, clock: Clock, rest
                     raise MapCheckError(names[i], f"the check's motion stopped: {layer.stop_state.reason}")
                 if s is None:
                     continue
+                state = s  # the next joint's step starts where this one ends
                 if dq0 is None:
                     dq0 = s.dq[i]
                 elif abs(s.dq[i] - dq0) > abs(measured):  # the fastest yet: the torques sent before it
